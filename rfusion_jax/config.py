@@ -1,0 +1,381 @@
+"""Typed, frozen, hashable configuration loaded from YAML with dotted overrides.
+
+Every field has a default, a one-line doc and, where it matters, a valid range. Configs are
+passed to jitted code as static arguments, so every section is a frozen dataclass of scalars,
+strings and tuples (hashable by construction).
+
+    cfg = load_config("configs/default.yaml", overrides=["train.num_envs=4096"])
+
+An unknown key, a wrong type or an out-of-range value raises `ConfigError` naming the dotted
+key and the bad value.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import typing
+from pathlib import Path
+from typing import Any, Sequence
+
+import yaml
+
+
+class ConfigError(ValueError):
+    """A configuration value is unknown, of the wrong type or out of range."""
+
+    def __init__(self, key: str, value: Any, why: str):
+        self.key, self.value, self.why = key, value, why
+        super().__init__(f"config key '{key}' = {value!r}: {why}")
+
+
+def _field(default: Any, doc: str, *, lo: float | None = None, hi: float | None = None,
+           lo_open: bool = False, choices: tuple[str, ...] | None = None) -> Any:
+    """A config field with its doc and valid range [lo, hi] ((lo, hi] when lo_open)."""
+    meta = {"doc": doc, "lo": lo, "hi": hi, "lo_open": lo_open, "choices": choices}
+    if isinstance(default, type) and dataclasses.is_dataclass(default):
+        return dataclasses.field(default_factory=default, metadata=meta)
+    return dataclasses.field(default=default, metadata=meta)
+
+
+def _check_range(name: str, value: Any, meta: dict) -> None:
+    items = value if isinstance(value, tuple) else (value,)
+    for v in items:
+        if isinstance(v, float) and not math.isfinite(v):
+            raise ConfigError(name, value, "must be finite")
+        lo, hi = meta.get("lo"), meta.get("hi")
+        if lo is not None and (v <= lo if meta.get("lo_open") else v < lo):
+            raise ConfigError(name, value, f"must be {'>' if meta.get('lo_open') else '>='} {lo}")
+        if hi is not None and v > hi:
+            raise ConfigError(name, value, f"must be <= {hi}")
+    if meta.get("choices") is not None and value not in meta["choices"]:
+        raise ConfigError(name, value, f"must be one of {list(meta['choices'])}")
+
+
+class _Section:
+    """Base of every config section: validates its own fields on construction."""
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            _check_range(f.name, getattr(self, f.name), f.metadata)
+        self.check()
+
+    def check(self) -> None:
+        """Cross-field checks; raise ConfigError(field_name, value, why)."""
+
+
+_frozen = dataclasses.dataclass(frozen=True)
+
+Vec3 = tuple[float, float, float]
+
+
+@_frozen
+class WorkspaceConfig(_Section):
+    """World-frame boxes (DESIGN §2): objects on the table, and the wrist's reach."""
+
+    lower: Vec3 = _field((-0.35, -0.5, 0.0), "object workspace lower corner (m), §7")
+    upper: Vec3 = _field((0.35, 0.5, 0.3), "object workspace upper corner (m), 0.7 x 1 x 0.3 m")
+    reach_lower: Vec3 = _field((-0.35, -0.5, 0.3), "wrist reach box lower corner (m)")
+    reach_upper: Vec3 = _field((0.35, 0.5, 0.5), "wrist reach box upper corner (m)")
+
+    def check(self):
+        for lo, hi, name in ((self.lower, self.upper, "upper"),
+                             (self.reach_lower, self.reach_upper, "reach_upper")):
+            if any(h <= l for l, h in zip(lo, hi)):
+                raise ConfigError(name, hi, "must exceed its lower corner on every axis")
+
+
+@_frozen
+class WristConfig(_Section):
+    """Hand-eye calibration: sensor offsets in the wrist frame (x forward, z up, yaw about z)."""
+
+    tx_offset: Vec3 = _field((0.04, 0.0, 0.0), "transmit antenna phase centre (m)")
+    rx_offset: Vec3 = _field((-0.04, 0.0, 0.0), "receive antenna phase centre (m)")
+    camera_offset: Vec3 = _field((0.0, 0.06, 0.0), "camera optical centre (m)")
+    antenna_axis: Vec3 = _field((1.0, 0.0, 0.0), "linear polarization axis of both antennas")
+
+    def check(self):
+        if math.hypot(*self.antenna_axis) < 1e-6:
+            raise ConfigError("antenna_axis", self.antenna_axis, "must be a non-zero vector")
+
+
+@_frozen
+class RFConfig(_Section):
+    """Ranging model (§3 Step 1, §4.3, §6.1)."""
+
+    delta: float = _field(0.035, "δ: 90th percentile of round-trip error (m), Eq. 1-2, fn. 1",
+                          lo=0.0, lo_open=True)
+    outlier_rate: float = _field(0.05, "probability that a reading is a multipath outlier",
+                                 lo=0.0, hi=1.0)
+    outlier_max: float = _field(0.3, "outliers add a uniform extra path in [0, this] (m)", lo=0.0)
+    snr_ref_db: float = _field(15.0, "SNR of a co-polarized tag at ref_distance (dB)")
+    ref_distance: float = _field(0.5, "one-way distance at which SNR = snr_ref_db (m)",
+                                 lo=0.0, lo_open=True)
+    snr_threshold_db: float = _field(3.0, "readings below this SNR are discarded (dB), §4.3")
+    coupling_floor: float = _field(1e-4, "floor on the polarization coupling, avoids log(0)",
+                                   lo=0.0, lo_open=True, hi=1.0)
+
+    @property
+    def sigma(self) -> float:
+        """Gaussian σ with 90% of errors within δ: δ / Φ⁻¹(0.95) (fn. 1: ≈ 2.13 cm)."""
+        return self.delta / 1.6448536269514722
+
+
+@_frozen
+class CameraConfig(_Section):
+    """Wrist depth camera (RealSense D415-like, §6.1)."""
+
+    width: int = _field(64, "image width (px)", lo=1)
+    height: int = _field(40, "image height (px)", lo=1)
+    hfov_deg: float = _field(65.0, "horizontal field of view (deg)", lo=1.0, hi=179.0)
+    vfov_deg: float = _field(40.0, "vertical field of view (deg)", lo=1.0, hi=179.0)
+    max_range: float = _field(2.0, "farthest depth returned (m); beyond reads 0",
+                              lo=0.0, lo_open=True)
+    noise_coeff: float = _field(0.0, "depth noise σ = coeff * z^2 (1/m)", lo=0.0)
+    dropout: float = _field(0.0, "probability a pixel reads 0", lo=0.0, hi=1.0)
+
+
+@_frozen
+class FusionConfig(_Section):
+    """Dense RF-visual geometric fusion (§3)."""
+
+    voxel_size: float = _field(0.01, "voxel edge (m): 1 cm for evaluation, coarser for training",
+                               lo=0.0, lo_open=True)
+    k: int = _field(4, "k-means clusters of the candidate region (fn. 2)", lo=1)
+    kmeans_iters: int = _field(10, "fixed Lloyd iterations", lo=1)
+    max_outlier_readings: int = _field(1, "readings a candidate may violate Eq. 2 for", lo=0)
+    ransac_hypotheses: int = _field(64, "table-plane RANSAC hypotheses", lo=1)
+    ransac_threshold: float = _field(0.01, "table-plane inlier distance (m)", lo=0.0, lo_open=True)
+
+
+@_frozen
+class FeaturesConfig(_Section):
+    """RF-visual encoding (§4.1)."""
+
+    dop_cap: float = _field(1.0, "RF-DOP σ cap (dimensionless, Eq. 5) when < 3 readings or singular",
+                            lo=0.0, lo_open=True)
+    singular_tol: float = _field(1e-6, "AᵀA is singular when λmin / λmax falls below this",
+                                 lo=0.0, lo_open=True, hi=1.0)
+
+
+@_frozen
+class LocalizeConfig(_Section):
+    """Robust trilateration (§4.3) and the stopping rule (§8.2)."""
+
+    iterations: int = _field(15, "Levenberg-Marquardt iterations per solve", lo=1)
+    damping: float = _field(1e-3, "initial LM damping λ", lo=0.0, lo_open=True)
+    loss: str = _field("soft_l1", "robust loss on residuals", choices=("linear", "soft_l1",
+                                                                        "huber", "cauchy"))
+    loss_scale: float = _field(0.02, "robust loss scale (m), about σ", lo=0.0, lo_open=True)
+    outlier_threshold: float = _field(0.07, "|residual| above which a reading is rejected (m)",
+                                      lo=0.0, lo_open=True)
+    max_outliers: int = _field(2, "most readings rejected, largest residual first", lo=0)
+    min_inliers: int = _field(3, "inliers needed for a 3D fix", lo=3)
+    stop_tol: float = _field(0.04, "stopping rule: estimates agree within this (m), §8.2",
+                             lo=0.0, lo_open=True)
+    stop_consecutive: int = _field(2, "stopping rule: over this many consecutive vantage points",
+                                   lo=2)
+
+
+@_frozen
+class RewardConfig(_Section):
+    """R = ζ - β d_total - η N_actions (§4.2, fn. 5)."""
+
+    zeta: float = _field(5.0, "ζ: reward for a successful grasp")
+    beta: float = _field(1.0, "β: cost per metre travelled", lo=0.0)
+    eta: float = _field(0.1, "η: cost per vantage point", lo=0.0)
+
+
+@_frozen
+class EnvConfig(_Section):
+    """Search environment (§4.2, fn. 6)."""
+
+    action_grid: Vec3 = _field((0.4, 0.6, 0.05), "extent of the action grid around the wrist (m)",
+                               lo=0.0)
+    action_steps: Vec3 = _field((0.1, 0.15, 0.025), "grid steps in x, y, z (m)",
+                                lo=0.0, lo_open=True)
+    max_vantage_points: int = _field(13, "measurement history slots (Fig. 8 goes to 13)", lo=3)
+    success_radius: float = _field(0.03, "a grasp closes on the target within this (m)",
+                                   lo=0.0, lo_open=True)
+    pregrasp_height: float = _field(0.3, "height of the pre-grasp pose above the estimate (m)",
+                                    lo=0.0)
+    rotation_step_deg: float = _field(45.0, "gripper yaw step to recover polarization (deg)",
+                                      lo=0.0, lo_open=True, hi=180.0)
+    max_rotations: int = _field(3, "yaw steps tried at a vantage point before giving up", lo=0)
+
+    @property
+    def grid_shape(self) -> tuple[int, int, int]:
+        """Points per axis of the action grid: 5 x 5 x 3 = 75 for the paper's grid."""
+        return tuple(int(round(g / s)) + 1 for g, s in zip(self.action_grid, self.action_steps))
+
+    def check(self):
+        for g, s in zip(self.action_grid, self.action_steps):
+            if abs(g / s - round(g / s)) > 1e-6:
+                raise ConfigError("action_steps", self.action_steps,
+                                  f"must divide action_grid {self.action_grid} evenly")
+
+
+@_frozen
+class GraspConfig(_Section):
+    """RF-visual grasping (§5, §6.3)."""
+
+    attention_radius: float = _field(0.05, "RF attention mask radius around the estimate (m)",
+                                     lo=0.0, lo_open=True)
+
+
+@_frozen
+class TrainConfig(_Section):
+    """DQN training (§6.3)."""
+
+    seed: int = _field(0, "PRNG seed")
+    num_envs: int = _field(256, "parallel environments", lo=1)
+    gamma: float = _field(0.9, "discount factor γ", lo=0.0, hi=1.0)
+    learning_rate: float = _field(1e-3, "Adam learning rate", lo=0.0, lo_open=True)
+    buffer_size: int = _field(100_000, "replay buffer capacity (transitions)", lo=1)
+    min_buffer: int = _field(10_000, "transitions collected before learning starts", lo=1)
+    batch_size: int = _field(128, "minibatch size", lo=1)
+    iterations: int = _field(20_000, "gradient steps", lo=1)
+
+    def check(self):
+        if self.min_buffer > self.buffer_size:
+            raise ConfigError("min_buffer", self.min_buffer,
+                              f"must not exceed buffer_size {self.buffer_size}")
+
+
+@_frozen
+class Config(_Section):
+    """The whole configuration."""
+
+    workspace: WorkspaceConfig = _field(WorkspaceConfig, "workspace and reach boxes")
+    wrist: WristConfig = _field(WristConfig, "hand-eye calibration")
+    rf: RFConfig = _field(RFConfig, "ranging model")
+    camera: CameraConfig = _field(CameraConfig, "depth camera")
+    fusion: FusionConfig = _field(FusionConfig, "geometric fusion")
+    features: FeaturesConfig = _field(FeaturesConfig, "RF-visual encoding")
+    localize: LocalizeConfig = _field(LocalizeConfig, "trilateration and stopping")
+    reward: RewardConfig = _field(RewardConfig, "reward weights")
+    env: EnvConfig = _field(EnvConfig, "search environment")
+    grasp: GraspConfig = _field(GraspConfig, "grasping")
+    train: TrainConfig = _field(TrainConfig, "DQN training")
+
+
+def _coerce(key: str, value: Any, hint: Any) -> Any:
+    """Checks `value` against the field's type hint; ints are accepted for floats."""
+    origin = typing.get_origin(hint)
+    if origin is tuple:
+        elems = typing.get_args(hint)
+        if not isinstance(value, (list, tuple)) or len(value) != len(elems):
+            raise ConfigError(key, value, f"must be a list of {len(elems)} numbers")
+        return tuple(_coerce(key, v, t) for v, t in zip(value, elems))
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(key, value, "must be a number")
+        return float(value)
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(key, value, "must be an integer")
+        return value
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(key, value, "must be true or false")
+        return value
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(key, value, "must be a string")
+        return value
+    raise TypeError(f"unsupported config type {hint!r} for {key}")  # a bug in this module
+
+
+def _build(cls: type, data: Any, prefix: str) -> Any:
+    if not isinstance(data, dict):
+        raise ConfigError(prefix.rstrip(".") or "<root>", data, "must be a mapping")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for key, value in data.items():
+        dotted = f"{prefix}{key}"
+        if key not in names:
+            raise ConfigError(dotted, value, f"unknown key; known: {sorted(names)}")
+        hint = hints[key]
+        if isinstance(hint, type) and dataclasses.is_dataclass(hint):
+            kwargs[key] = _build(hint, value, f"{dotted}.")
+        else:
+            kwargs[key] = _coerce(dotted, value, hint)
+    try:
+        return cls(**kwargs)
+    except ConfigError as e:
+        if e.key.startswith(prefix):  # raised by a nested _build, already dotted
+            raise
+        raise ConfigError(f"{prefix}{e.key}", e.value, e.why) from None
+
+
+def _set_dotted(tree: dict, override: str) -> None:
+    key, sep, raw = override.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ConfigError(override, None, "an override must look like section.key=value")
+    try:
+        value = yaml.safe_load(raw)
+    except yaml.YAMLError as e:
+        raise ConfigError(key, raw, f"not a YAML value ({e.problem})") from None
+    *path, leaf = key.split(".")
+    node = tree
+    for part in path:
+        child = node.setdefault(part, {})
+        if not isinstance(child, dict):
+            raise ConfigError(key, value, f"'{part}' is not a section")
+        node = child
+    node[leaf] = value
+
+
+def config_from_dict(data: dict, overrides: Sequence[str] = ()) -> Config:
+    """Builds a validated Config from a nested dict plus dotted `key=value` overrides."""
+    data = json.loads(json.dumps(data or {}))  # a deep copy we may edit
+    for override in overrides:
+        _set_dotted(data, override)
+    return _build(Config, data, "")
+
+
+def load_config(path: str | Path, overrides: Sequence[str] = ()) -> Config:
+    """Loads a YAML config file; missing keys take their defaults."""
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError("<file>", str(path), "no such config file") from None
+    except yaml.YAMLError as e:
+        raise ConfigError("<file>", str(path), f"not valid YAML: {e}") from None
+    return config_from_dict(data, overrides)
+
+
+def to_dict(cfg: Any) -> dict:
+    """The config as plain nested dicts and lists (YAML/JSON-ready)."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def config_hash(cfg: Config) -> str:
+    """A short stable hash of every value, recorded beside results and checkpoints."""
+    blob = json.dumps(to_dict(cfg), sort_keys=True).encode()
+    return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def describe(cls: type = Config, prefix: str = "") -> list[tuple[str, Any, str]]:
+    """(dotted key, default, doc) for every field: the CLI prints it for `--help-config`."""
+    rows = []
+    defaults = cls()
+    for f in dataclasses.fields(cls):
+        value = getattr(defaults, f.name)
+        if dataclasses.is_dataclass(value):
+            rows += describe(type(value), f"{prefix}{f.name}.")
+        else:
+            rows.append((f"{prefix}{f.name}", value, f.metadata["doc"]))
+    return rows
+
+
+__all__ = [
+    "CameraConfig", "Config", "ConfigError", "EnvConfig", "FeaturesConfig", "FusionConfig",
+    "GraspConfig", "LocalizeConfig", "RFConfig", "RewardConfig", "TrainConfig", "WorkspaceConfig",
+    "WristConfig", "config_from_dict", "config_hash", "describe", "load_config", "to_dict",
+]
