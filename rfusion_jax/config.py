@@ -110,7 +110,7 @@ class RFConfig(_Section):
     outlier_rate: float = _field(0.05, "probability that a reading is a multipath outlier",
                                  lo=0.0, hi=1.0)
     outlier_max: float = _field(0.3, "outliers add a uniform extra path in [0, this] (m)", lo=0.0)
-    snr_ref_db: float = _field(15.0, "SNR of a co-polarized tag at ref_distance (dB)")
+    snr_ref_db: float = _field(22.0, "SNR of a co-polarized tag at ref_distance (dB)")
     ref_distance: float = _field(0.5, "one-way distance at which SNR = snr_ref_db (m)",
                                  lo=0.0, lo_open=True)
     snr_threshold_db: float = _field(3.0, "readings below this SNR are discarded (dB), §4.3")
@@ -270,6 +270,11 @@ def _coerce(key: str, value: Any, hint: Any) -> Any:
             raise ConfigError(key, value, f"must be a list of {len(elems)} numbers")
         return tuple(_coerce(key, v, t) for v, t in zip(value, elems))
     if hint is float:
+        if isinstance(value, str):  # PyYAML reads 1e-3 (no dot) as a string
+            try:
+                value = float(value)
+            except ValueError:
+                pass
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(key, value, "must be a number")
         return float(value)

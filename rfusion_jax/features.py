@@ -10,6 +10,21 @@ import jax
 import jax.numpy as jnp
 
 
+def dop_rows(antenna_positions: jax.Array, half_ranges: jax.Array, centre: jax.Array,
+             valid: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Eq. 3: the rows (a_i - c) / R_i of A, zero in invalid slots, and the usable-slot mask.
+
+    A slot is usable when `valid`, finite and R_i > 0.
+    """
+    chex.assert_rank([antenna_positions, half_ranges, centre, valid], [2, 1, 1, 1])
+    chex.assert_shape(centre, (3,))
+    valid = valid & jnp.all(jnp.isfinite(antenna_positions), axis=-1) & jnp.isfinite(half_ranges)
+    valid = valid & (half_ranges > 0)
+    r = jnp.where(valid, half_ranges, 1.0)
+    a = jnp.where(valid[:, None], antenna_positions, 0.0)
+    return jnp.where(valid[:, None], (a - centre) / r[:, None], 0.0), valid
+
+
 def rf_dop(antenna_positions: jax.Array, half_ranges: jax.Array, centre: jax.Array,
            valid: jax.Array, cap: float = 1.0,
            singular_tol: float = 1e-6) -> tuple[jax.Array, jax.Array]:
@@ -28,13 +43,7 @@ def rf_dop(antenna_positions: jax.Array, half_ranges: jax.Array, centre: jax.Arr
       sigmas (3,) = sqrt(diag Q), capped at `cap`, and ok: at least three valid readings with a
       non-singular AᵀA. Never NaN, whatever the masked slots hold.
     """
-    chex.assert_rank([antenna_positions, half_ranges, centre, valid], [2, 1, 1, 1])
-    chex.assert_shape(centre, (3,))
-    valid = valid & jnp.all(jnp.isfinite(antenna_positions), axis=-1) & jnp.isfinite(half_ranges)
-    valid = valid & (half_ranges > 0)
-    r = jnp.where(valid, half_ranges, 1.0)
-    a = jnp.where(valid[:, None], antenna_positions, 0.0)
-    rows = jnp.where(valid[:, None], (a - centre) / r[:, None], 0.0)  # Eq. 3
+    rows, valid = dop_rows(antenna_positions, half_ranges, centre, valid)
     ata = rows.T @ rows
     lam, vec = jnp.linalg.eigh(ata)
     lam_max = jnp.maximum(lam[-1], 0.0)

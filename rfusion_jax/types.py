@@ -39,3 +39,95 @@ class Estimate:
     residuals: jax.Array  # (N,) m, signed bistatic residuals; 0 in invalid slots
     inliers: jax.Array    # (N,) bool: valid and not rejected as outliers
     ok: jax.Array         # () bool: enough inliers and a well-conditioned fix
+
+
+# --- Scene geometry, camera and voxel grid (camera.py, cloud.py, fusion.py, envs/scenes.py) ---
+
+# MuJoCo's mjtGeom codes, so that a MuJoCo model converts slot for slot.
+GEOM_PLANE, GEOM_SPHERE, GEOM_CAPSULE, GEOM_ELLIPSOID, GEOM_CYLINDER, GEOM_BOX = 0, 2, 3, 4, 5, 6
+
+
+@pytree_dataclass
+class Scene:
+    """Primitive scene geometry in `max_objects` fixed slots plus the table plane z = 0.
+
+    Slot fields follow MuJoCo: `size` is geom_size (sphere (r, ·, ·), capsule and cylinder
+    (r, half-length, ·), ellipsoid and box half-extents; plane (half-x, half-y, ·), 0 meaning
+    unbounded), `rot` is geom_xmat as a world-from-geom matrix. Inactive slots are ignored.
+    The table is the plane z = 0 seen from above (one-sided, as MuJoCo's planes are), bounded to
+    |x| <= table_half[0], |y| <= table_half[1] where those are > 0.
+    """
+
+    geom_type: jax.Array   # (M,) int32 mjtGeom code: 0 plane, 2 sphere, 3 capsule, 4 ellipsoid,
+    #                        5 cylinder, 6 box
+    size: jax.Array        # (M, 3) m, MuJoCo geom_size
+    pos: jax.Array         # (M, 3) m, geom centre in world
+    rot: jax.Array         # (M, 3, 3) world-from-geom rotation
+    active: jax.Array      # (M,) bool
+    table_active: jax.Array  # () bool: the table plane z = 0 is present
+    table_half: jax.Array  # (2,) m: table half-extents in x, y; 0 = unbounded
+
+
+@dataclasses.dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole intrinsics, OpenCV convention (DESIGN §2); static and hashable.
+
+    Pixel (u, v) has its centre at integer coordinates, so the image spans u ∈ [-0.5, W - 0.5];
+    its ray in the optical frame (z forward, x right, y down) is ((u - cx)/fx, (v - cy)/fy, 1).
+    """
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    @classmethod
+    def from_fov(cls, width: int, height: int, hfov_deg: float, vfov_deg: float) -> "Intrinsics":
+        """Intrinsics whose image edges (u = -0.5, W - 0.5) span the given fields of view."""
+        import math
+
+        fx = 0.5 * width / math.tan(math.radians(hfov_deg) / 2)
+        fy = 0.5 * height / math.tan(math.radians(vfov_deg) / 2)
+        return cls(int(width), int(height), fx, fy, (width - 1) / 2, (height - 1) / 2)
+
+    @classmethod
+    def d415(cls, width: int = 64, height: int = 40) -> "Intrinsics":
+        """RealSense D415-like: 65° x 40° field of view at any resolution (§6.1)."""
+        return cls.from_fov(width, height, 65.0, 40.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class VoxelGrid:
+    """A static axis-aligned voxel grid over `bounds` = (lower (3,), upper (3,)) in metres.
+
+    Voxels are cubes of edge `resolution`; per axis n = ceil(extent / resolution) (to within
+    1e-6, so 0.7 m at 1 cm is 70). Voxel (i, j, k) has centre lower + (index + 0.5) * resolution
+    and flat index (i * ny + j) * nz + k; grid states are flat (V,) arrays in that order.
+    """
+
+    bounds: tuple[tuple[float, float, float], tuple[float, float, float]]
+    resolution: float
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        import math
+
+        lo, hi = self.bounds
+        return tuple(max(1, int(math.ceil((h - l) / self.resolution - 1e-6)))
+                     for l, h in zip(lo, hi))
+
+    @property
+    def num_voxels(self) -> int:
+        nx, ny, nz = self.shape
+        return nx * ny * nz
+
+    def centres(self):
+        """(V, 3) float32 numpy array of voxel centres, flat order (a constant under jit)."""
+        import numpy as np
+
+        axes = [l + (np.arange(n) + 0.5) * self.resolution
+                for l, n in zip(self.bounds[0], self.shape)]
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+        return grid.reshape(-1, 3).astype(np.float32)
