@@ -1,0 +1,176 @@
+"""The dense point cloud of §3 Step 2 (Fig. 3b-c): the table plane and multi-view voxel carving.
+
+The paper fills the space between the observed surface and the largest plane (the table) and
+extends that plane beyond the field of view. Here that is made exact and multi-view on a fixed
+voxel grid: a voxel is *possible* (may hold the tag) unless some camera saw through it, i.e. it
+lies in front of the surface that camera observed, or it lies below the table.
+
+Discretisation: a voxel is classified by its centre c. It is carved by a view when c projects
+into the image onto a pixel with a valid depth z_obs and its depth satisfies
+z_c < z_obs - margin, with margin = half the voxel diagonal √3·h/2 by default: the whole cell
+is then in front of the depth z_obs (on its pixel's ray), so a surface point inside the cell can
+not have produced that return, and depth noise up to the margin does not carve occupied cells.
+"""
+
+from __future__ import annotations
+
+import math
+
+import chex
+import jax
+import jax.numpy as jnp
+
+from rfusion_jax.camera import deproject
+from rfusion_jax.config import FusionConfig, WorkspaceConfig
+from rfusion_jax.types import Intrinsics, VoxelGrid
+
+TABLE_PRIOR = (0.0, 0.0, 1.0, 0.0)  # n·x + c = 0 with n = +z, c = 0: the world's table z = 0
+
+
+def voxel_grid_from_config(workspace: WorkspaceConfig, fusion: FusionConfig) -> VoxelGrid:
+    """The workspace box at the configured voxel edge (1 cm: 70 x 100 x 30 voxels)."""
+    return VoxelGrid(bounds=(tuple(workspace.lower), tuple(workspace.upper)),
+                     resolution=float(fusion.voxel_size))
+
+
+def empty_grid(grid: VoxelGrid) -> jax.Array:
+    """The grid state before any view: every voxel possible, (V,) bool."""
+    return jnp.ones((grid.num_voxels,), bool)
+
+
+def _plane_through(p: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Plane (n, c) with ‖n‖ = 1 through three points p (3, 3), and whether they span one."""
+    n = jnp.cross(p[1] - p[0], p[2] - p[0])
+    norm = jnp.linalg.norm(n)
+    ok = norm > 1e-9
+    n = jnp.where(ok, n / jnp.where(ok, norm, 1.0), jnp.array([0.0, 0.0, 1.0]))
+    return n, -jnp.dot(n, p[0]), ok
+
+
+def _orient_up(n: jax.Array, c: jax.Array) -> jax.Array:
+    """(n, c) as one (4,) array with n_z >= 0 (the normal points up, out of the table)."""
+    s = jnp.where(n[2] < 0, -1.0, 1.0)
+    return jnp.concatenate([s * n, (s * c)[None]])
+
+
+def fit_table_plane(key: jax.Array, points: jax.Array, valid: jax.Array, hypotheses: int = 64,
+                    threshold: float = 0.01) -> tuple[jax.Array, jax.Array]:
+    """The largest plane in the cloud (§3 Step 2): RANSAC, then a least-squares refit.
+
+    Each of `hypotheses` (static) hypotheses is the plane through three valid points drawn
+    uniformly at random; the one with the most points within `threshold` wins, and the plane is
+    refit to its inliers by total least squares (centroid and the smallest principal axis).
+
+    Args:
+      key: PRNG key.
+      points: (N, 3) world points (e.g. from `deproject`).
+      valid: (N,) bool.
+
+    Returns:
+      plane (4,) = (n, c) with n·x + c = 0, ‖n‖ = 1, n_z >= 0; and ok: at least three inliers
+      spanning a plane. When not ok the plane is `TABLE_PRIOR` (z = 0): finite, flagged.
+    """
+    chex.assert_rank([points, valid], [2, 1])
+    valid = valid & jnp.all(jnp.isfinite(points), axis=-1)
+    pts = jnp.where(valid[:, None], points, 0.0)
+    logits = jnp.where(valid, 0.0, -jnp.inf)
+    logits = jnp.where(jnp.any(valid), logits, 0.0)  # no valid point: draw anything, flag below
+    idx = jax.random.categorical(key, logits, shape=(hypotheses, 3))
+    normals, offsets, ok_h = jax.vmap(_plane_through)(pts[idx])
+    dist = jnp.abs(pts @ normals.T + offsets)                           # (N, hypotheses)
+    inliers = (dist < threshold) & valid[:, None]
+    score = jnp.where(ok_h, jnp.sum(inliers, axis=0), -1)
+    best = inliers[:, jnp.argmax(score)]
+
+    # least-squares refit: the plane through the inliers' centroid normal to their flattest axis
+    w = best.astype(points.dtype)
+    count = jnp.sum(w)
+    centroid = jnp.sum(pts * w[:, None], axis=0) / jnp.maximum(count, 1.0)
+    centred = (pts - centroid) * w[:, None]
+    cov = centred.T @ centred / jnp.maximum(count, 1.0)
+    evals, evecs = jnp.linalg.eigh(cov)
+    n = evecs[:, 0]
+    ok = (count >= 3) & (evals[1] > 1e-12) & jnp.all(jnp.isfinite(evecs))
+    plane = _orient_up(n, -jnp.dot(n, centroid))
+    return jnp.where(ok, plane, jnp.array(TABLE_PRIOR, points.dtype)), ok
+
+
+def plane_distance(plane: jax.Array, x: jax.Array) -> jax.Array:
+    """Signed distance n·x + c of points x (..., 3) to a (4,) plane; positive above."""
+    return x @ plane[:3] + plane[3]
+
+
+def carve_margin(grid: VoxelGrid) -> float:
+    """Default carving margin: half a voxel diagonal, √3·h/2."""
+    return 0.5 * math.sqrt(3.0) * grid.resolution
+
+
+def view_keep(grid: VoxelGrid, depth: jax.Array, intrinsics: Intrinsics, cam_pos: jax.Array,
+              cam_rot: jax.Array, margin: float | None = None) -> jax.Array:
+    """(V,) bool: the voxels that one view leaves possible (not seen through).
+
+    A voxel is seen through (False) when its centre lies in front of the camera, projects to a
+    pixel (u, v) inside the image (nearest pixel centre) whose depth z_obs is valid (> 0), and
+    its z-depth is less than z_obs - margin. Everything else (outside the view, behind the
+    surface, on pixels without a return) stays True.
+    """
+    chex.assert_shape([depth], (intrinsics.height, intrinsics.width))
+    margin = carve_margin(grid) if margin is None else margin
+    centres = jnp.asarray(grid.centres())
+    local = (centres - cam_pos) @ cam_rot                                 # optical frame, (V, 3)
+    z = local[:, 2]
+    in_front = z > 1e-6
+    z_safe = jnp.where(in_front, z, 1.0)
+    u = jnp.round(intrinsics.fx * local[:, 0] / z_safe + intrinsics.cx)
+    v = jnp.round(intrinsics.fy * local[:, 1] / z_safe + intrinsics.cy)
+    inside = in_front & (u >= 0) & (u <= intrinsics.width - 1) & (v >= 0) & \
+        (v <= intrinsics.height - 1)
+    ui = jnp.clip(u, 0, intrinsics.width - 1).astype(jnp.int32)
+    vi = jnp.clip(v, 0, intrinsics.height - 1).astype(jnp.int32)
+    z_obs = depth[vi, ui]
+    seen_through = inside & (z_obs > 0) & jnp.isfinite(z_obs) & (z < z_obs - margin)
+    return ~seen_through
+
+
+def above_plane(grid: VoxelGrid, plane: jax.Array) -> jax.Array:
+    """(V,) bool: voxels whose cell reaches above the plane (centre distance > -support).
+
+    The support of a cube of edge h along the unit normal n is h/2 · (|n_x| + |n_y| + |n_z|):
+    a cell lies wholly below the plane exactly when its centre is further below than that.
+    """
+    centres = jnp.asarray(grid.centres())
+    support = 0.5 * grid.resolution * jnp.sum(jnp.abs(plane[:3]))
+    return plane_distance(plane, centres) > -support
+
+
+def carve(grid: VoxelGrid, possible: jax.Array, depth: jax.Array, intrinsics: Intrinsics,
+          cam_pos: jax.Array, cam_rot: jax.Array, plane: jax.Array,
+          margin: float | None = None) -> jax.Array:
+    """The dense cloud after one more view (Fig. 3c, exact and multi-view).
+
+    possible ∧ view_keep(view) ∧ above_plane(plane): voxels in front of the observed surface are
+    free, voxels on or behind it and above the plane stay possible, and voxels outside the view
+    keep their state, so over any number of views the possible volume only shrinks.
+
+    Args:
+      grid: the static voxel grid; `possible` is its (V,) bool state (start: `empty_grid`).
+      depth: (H, W) z-depth image of this view, 0 where invalid.
+      cam_pos, cam_rot: the camera pose of this view (world-from-optical).
+      plane: (4,) table plane from `fit_table_plane` (or `TABLE_PRIOR`).
+      margin: depth margin (m), default half a voxel diagonal (module docstring).
+    """
+    chex.assert_shape([possible], (grid.num_voxels,))
+    keep = view_keep(grid, depth, intrinsics, cam_pos, cam_rot, margin)
+    return possible & keep & above_plane(grid, plane)
+
+
+def dense_cloud(key: jax.Array, grid: VoxelGrid, possible: jax.Array, depth: jax.Array,
+                intrinsics: Intrinsics, cam_pos: jax.Array, cam_rot: jax.Array,
+                hypotheses: int = 64, threshold: float = 0.01) -> tuple[jax.Array, jax.Array]:
+    """One view end to end: deproject, fit the table (prior z = 0 if that fails), carve.
+
+    Returns the new (V,) possible mask and the (4,) plane used.
+    """
+    points, valid = deproject(depth, intrinsics, cam_pos, cam_rot)
+    plane, _ = fit_table_plane(key, points, valid, hypotheses, threshold)
+    return carve(grid, possible, depth, intrinsics, cam_pos, cam_rot, plane), plane
