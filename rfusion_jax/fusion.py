@@ -143,3 +143,11 @@ def fuse(possible: jax.Array, voxel_centres: jax.Array, tx: jax.Array, rx: jax.A
                           max_outliers)
     centres, valid = masked_kmeans(key, voxel_centres, mask, k, iters)
     return mask, centres, valid
+
+
+def cluster_labels(points: jax.Array, mask: jax.Array, centres: jax.Array,
+                   centre_valid: jax.Array) -> jax.Array:
+    """(P,) int32 index of the nearest valid centre for masked points, -1 elsewhere."""
+    d2 = jnp.where(centre_valid[None, :], _sq_dist(points, centres), jnp.inf)
+    labels = jnp.argmin(d2, -1).astype(jnp.int32)
+    return jnp.where(mask & jnp.any(centre_valid), labels, -1)
