@@ -47,7 +47,9 @@ features:  # RF-visual encoding
 localize:  # trilateration and stopping
   iterations: 15  # Levenberg-Marquardt iterations per solve
   damping: 0.001  # initial LM damping λ
+  max_step: 0.1  # longest LM step (m): a trust region for flat valleys
   loss: soft_l1  # robust loss on residuals
+  screen_loss: cauchy  # loss of the outlier-screening fit
   loss_scale: 0.02  # robust loss scale (m), about σ
   outlier_threshold: 0.07  # |residual| above which a reading is rejected (m)
   max_outliers: 2  # most readings rejected, largest residual first

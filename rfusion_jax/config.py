@@ -166,8 +166,12 @@ class LocalizeConfig(_Section):
 
     iterations: int = _field(15, "Levenberg-Marquardt iterations per solve", lo=1)
     damping: float = _field(1e-3, "initial LM damping λ", lo=0.0, lo_open=True)
+    max_step: float = _field(0.1, "longest LM step (m): a trust region for flat valleys",
+                             lo=0.0, lo_open=True)
     loss: str = _field("soft_l1", "robust loss on residuals", choices=("linear", "soft_l1",
                                                                         "huber", "cauchy"))
+    screen_loss: str = _field("cauchy", "loss of the outlier-screening fit",
+                              choices=("linear", "soft_l1", "huber", "cauchy"))
     loss_scale: float = _field(0.02, "robust loss scale (m), about σ", lo=0.0, lo_open=True)
     outlier_threshold: float = _field(0.07, "|residual| above which a reading is rejected (m)",
                                       lo=0.0, lo_open=True)

@@ -1,14 +1,22 @@
 """Robust bistatic trilateration and the stopping rule (§4.3, §8.2).
 
 `trilaterate` minimises the robust cost ½ Σ s² ρ(r_i² / s²) of the bistatic residuals
-r_i(p) = ‖p - tx_i‖ + ‖p - rx_i‖ - d_i with a fixed number of Levenberg-Marquardt steps
-(iteratively reweighted, so its stationary points are those of the robust cost, as in scipy's
-`least_squares(loss=...)`), inside box bounds (the candidate region). It then rejects the reading
-with the largest residual while that exceeds `outlier_threshold`, up to `max_outliers` times,
-refitting after each rejection ([26]).
+r_i(p) = ‖p - tx_i‖ + ‖p - rx_i‖ - d_i with a fixed number of Levenberg-Marquardt steps on
+scipy's robust-loss model (`least_squares(loss=...)`, same ρ and scale), kept inside box bounds
+(the candidate region). Outlier rejection ([26]) drops at most `max_outliers` readings:
+1. screening fits under a redescending loss (`screen_loss`, Cauchy), which gross outliers hardly
+   pull, start from the prior and from the robust fit to every reading; the one of lower
+   screening cost drops its largest residuals beyond `outlier_threshold`. (From the prior alone
+   it fails when the prior is far; from the robust fit alone, when two outliers pull that fit
+   the same way.)
+2. a refit under `loss` on the rest, then, while the largest residual is beyond the threshold,
+   that reading is dropped and the fit redone;
+3. dropped readings that agree with the final fit are re-admitted for one last refit.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import chex
 import jax
@@ -19,31 +27,26 @@ from rfusion_jax.rf import round_trip_distance, safe_norm
 from rfusion_jax.types import Estimate
 
 _TINY = 1e-9
+_LAM_UP, _LAM_DOWN = 10.0, 3.0  # LM damping after a rejected / an accepted step
+_CURV_FLOOR = 1e-4  # smallest curvature weight of a residual
 
 
-def robust_weight(z: jax.Array, loss: str) -> jax.Array:
-    """ρ'(z) for z = (r / s)², scipy's loss definitions: the IRLS weight of each residual."""
+def robust_loss(z: jax.Array, loss: str) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(ρ, ρ', ρ'') at z = (r / s)² for scipy's loss definitions."""
     if loss == "linear":
-        return jnp.ones_like(z)
-    if loss == "soft_l1":  # ρ(z) = 2(√(1 + z) - 1)
-        return 1.0 / jnp.sqrt(1.0 + z)
-    if loss == "huber":  # ρ(z) = z if z <= 1 else 2√z - 1
-        return jnp.where(z <= 1.0, 1.0, 1.0 / jnp.sqrt(jnp.maximum(z, 1.0)))
-    if loss == "cauchy":  # ρ(z) = ln(1 + z)
-        return 1.0 / (1.0 + z)
-    raise ValueError(f"unknown robust loss {loss!r}")
-
-
-def robust_rho(z: jax.Array, loss: str) -> jax.Array:
-    """ρ(z) for the losses of `robust_weight`."""
-    if loss == "linear":
-        return z
-    if loss == "soft_l1":
-        return 2.0 * (jnp.sqrt(1.0 + z) - 1.0)
-    if loss == "huber":
-        return jnp.where(z <= 1.0, z, 2.0 * jnp.sqrt(jnp.maximum(z, 1.0)) - 1.0)
-    if loss == "cauchy":
-        return jnp.log1p(z)
+        one = jnp.ones_like(z)
+        return z, one, 0.0 * one
+    if loss == "soft_l1":  # ρ = 2(√(1 + z) - 1)
+        t = 1.0 + z
+        return 2.0 * (jnp.sqrt(t) - 1.0), t**-0.5, -0.5 * t**-1.5
+    if loss == "huber":  # ρ = z for z <= 1, else 2√z - 1
+        zc = jnp.maximum(z, 1.0)
+        inner = z <= 1.0
+        return (jnp.where(inner, z, 2.0 * jnp.sqrt(zc) - 1.0), jnp.where(inner, 1.0, zc**-0.5),
+                jnp.where(inner, 0.0, -0.5 * zc**-1.5))
+    if loss == "cauchy":  # ρ = ln(1 + z)
+        t = 1.0 + z
+        return jnp.log1p(z), 1.0 / t, -1.0 / t**2
     raise ValueError(f"unknown robust loss {loss!r}")
 
 
@@ -55,7 +58,8 @@ def _residuals(p, tx, rx, round_trip, mask):
 def _cost(p, tx, rx, round_trip, mask, params: LocalizeConfig):
     s = params.loss_scale
     r = _residuals(p, tx, rx, round_trip, mask)
-    return 0.5 * s**2 * jnp.sum(jnp.where(mask, robust_rho((r / s) ** 2, params.loss), 0.0))
+    rho, _, _ = robust_loss((r / s) ** 2, params.loss)
+    return 0.5 * s**2 * jnp.sum(jnp.where(mask, rho, 0.0))
 
 
 def _jacobian(p, tx, rx, mask):
@@ -72,22 +76,37 @@ def _solve(p0, tx, rx, round_trip, mask, lower, upper, params: LocalizeConfig):
     def step(carry, _):
         p, lam, cost = carry
         r = _residuals(p, tx, rx, round_trip, mask)
-        w = jnp.where(mask, robust_weight((r / s) ** 2, params.loss), 0.0)
+        z = (r / s) ** 2
+        _, rho1, rho2 = robust_loss(z, params.loss)
         jac = _jacobian(p, tx, rx, mask)
-        hess = (jac * w[:, None]).T @ jac
-        grad = (jac * w[:, None]).T @ r
+        # Gauss-Newton on the robust cost: gradient Jᵀρ'r and curvature Jᵀ(ρ' + 2ρ''z)J, the
+        # latter floored as scipy's least_squares does (Triggs et al.); plain IRLS would use
+        # ρ' alone and crawl wherever residuals sit beyond the loss scale.
+        curv = jnp.where(mask, jnp.maximum(rho1 + 2.0 * rho2 * z, _CURV_FLOOR), 0.0)
+        hess = (jac * curv[:, None]).T @ jac
+        grad = (jac * jnp.where(mask, rho1, 0.0)[:, None]).T @ r
         damped = hess + lam * jnp.diag(jnp.diag(hess)) + _TINY * jnp.eye(3)
-        p_new = jnp.clip(p - jnp.linalg.solve(damped, grad), lower, upper)
+        step = -jnp.linalg.solve(damped, grad)
+        step = step * jnp.minimum(1.0, params.max_step / jnp.maximum(safe_norm(step), _TINY))
+        p_new = jnp.clip(p + step, lower, upper)
         cost_new = _cost(p_new, tx, rx, round_trip, mask, params)
         better = jnp.isfinite(cost_new) & (cost_new < cost)
         p = jnp.where(better, p_new, p)
-        lam = jnp.where(better, lam / 3.0, lam * 3.0)
+        lam = jnp.where(better, lam / _LAM_DOWN, lam * _LAM_UP)
         return (p, jnp.clip(lam, 1e-9, 1e9), jnp.where(better, cost_new, cost)), None
 
     cost0 = _cost(p0, tx, rx, round_trip, mask, params)
     (p, _, _), _ = jax.lax.scan(step, (p0, jnp.asarray(params.damping, p0.dtype), cost0),
                                 None, length=params.iterations)
     return p
+
+
+def _worst_beyond(abs_res, valid, params: LocalizeConfig):
+    """The up to `max_outliers` largest residuals beyond `outlier_threshold`, leaving at least
+    `min_inliers` valid readings."""
+    rank = jnp.argsort(jnp.argsort(-jnp.where(valid, abs_res, -1.0)))  # 0 = largest
+    budget = jnp.minimum(params.max_outliers, jnp.sum(valid) - params.min_inliers)
+    return valid & (abs_res > params.outlier_threshold) & (rank < budget)
 
 
 def trilaterate(tx: jax.Array, rx: jax.Array, round_trip: jax.Array, valid: jax.Array,
@@ -124,18 +143,33 @@ def trilaterate(tx: jax.Array, rx: jax.Array, round_trip: jax.Array, valid: jax.
     p = jnp.clip(jnp.where(init_ok, init, jnp.where(jnp.isfinite(lower + upper),
                                                      0.5 * (lower + upper), 0.0)), lower, upper)
 
+    def solve(start, mask, par=params):
+        return _solve(start, tx, rx, round_trip, mask, lower, upper, par)
+
     def reject_worst(carry, _):
         p, inliers = carry
         r = jnp.abs(_residuals(p, tx, rx, round_trip, inliers))
         worst = jnp.argmax(r)
-        drop = (r[worst] > params.outlier_threshold) & (jnp.sum(inliers) > params.min_inliers)
+        drop = ((r[worst] > params.outlier_threshold) & (jnp.sum(inliers) > params.min_inliers)
+                & (jnp.sum(valid) - jnp.sum(inliers) < params.max_outliers))
         inliers = inliers.at[worst].set(inliers[worst] & ~drop)
-        p = jax.lax.cond(drop, lambda: _solve(p, tx, rx, round_trip, inliers, lower, upper,
-                                              params), lambda: p)
-        return (p, inliers), None
+        return (solve(p, inliers), inliers), None
 
-    p = _solve(p, tx, rx, round_trip, valid, lower, upper, params)
-    (p, inliers), _ = jax.lax.scan(reject_worst, (p, valid), None, length=params.max_outliers)
+    # 1. Screen under a redescending loss from two starts; keep the lower screening cost.
+    screen = dataclasses.replace(params, loss=params.screen_loss)
+    starts = jnp.stack([p, solve(p, valid)])
+    ends = jax.vmap(lambda q: solve(q, valid, screen))(starts)
+    costs = jax.vmap(lambda q: _cost(q, tx, rx, round_trip, valid, screen))(ends)
+    p = ends[jnp.argmin(costs)]
+    inliers = valid & ~_worst_beyond(jnp.abs(_residuals(p, tx, rx, round_trip, valid)), valid,
+                                     params)
+    # 2. Refit under `loss`, then drop the worst residual while it is beyond the threshold.
+    p = solve(p, inliers)
+    (p, inliers), _ = jax.lax.scan(reject_worst, (p, inliers), None, length=params.max_outliers)
+    # 3. Re-admit rejected readings that agree with the fit, and refit once more.
+    agree = jnp.abs(_residuals(p, tx, rx, round_trip, valid)) <= params.outlier_threshold
+    inliers = inliers | (valid & agree)
+    p = solve(p, inliers)
 
     residuals = _residuals(p, tx, rx, round_trip, valid)
     jac = _jacobian(p, tx, rx, inliers)

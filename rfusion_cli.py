@@ -1,0 +1,122 @@
+"""The `rfusion` command line: the one entry point above every package.
+
+    rfusion demo   [--config PATH] [--set KEY=VALUE ...] [--episodes N] [--seed S]
+    rfusion config [--config PATH] [--set KEY=VALUE ...]
+
+Errors print one line; `--debug` shows the traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent
+DEFAULT_CONFIG = ROOT / "configs" / "default.yaml"
+
+
+def _add_config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, default=DEFAULT_CONFIG,
+                   help="YAML config file (default: %(default)s)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one config value, e.g. --set train.num_envs=4096 (repeatable)")
+
+
+def _load(args):
+    from rfusion_jax.config import load_config
+    return load_config(args.config, args.overrides)
+
+
+def cmd_config(args) -> int:
+    import yaml
+
+    from rfusion_jax.config import config_hash, to_dict
+    cfg = _load(args)
+    print(yaml.safe_dump(to_dict(cfg), sort_keys=False).rstrip())
+    print(f"# config hash: {config_hash(cfg)}")
+    return 0
+
+
+def _fmt_xyz(v) -> str:
+    return "(" + ", ".join(f"{x:+.3f}" for x in v) + ")"
+
+
+def cmd_demo(args) -> int:
+    import jax
+    import numpy as np
+
+    from envs.synthetic import run_episode, sample_problem
+    cfg = _load(args)
+    if args.episodes < 1:
+        raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
+
+    def episode(key):
+        k_problem, k_run = jax.random.split(key)
+        tag, axis, start = sample_problem(k_problem, cfg)
+        return tag, run_episode(k_run, cfg, tag, axis, start)
+
+    keys = jax.random.split(jax.random.PRNGKey(args.seed), args.episodes)
+    print(f"RF-only search (greedy RF-DOP policy) for {args.episodes} random tags; "
+          f"compiling ...", flush=True)
+    t0 = time.perf_counter()
+    tags, ep = jax.block_until_ready(jax.jit(jax.vmap(episode))(keys))
+    elapsed = time.perf_counter() - t0
+    tags, ep = np.asarray(tags), jax.tree.map(np.asarray, ep)
+
+    print(f"\nEpisode 0: tag at {_fmt_xyz(tags[0])} m")
+    print(" vp  wrist (m)                  yaw°  round trip (m)  estimate (m)               fix")
+    for t in np.flatnonzero(ep.visited[0]):
+        rt = f"{ep.round_trip[0, t]:.3f}" if ep.valid[0, t] else "no read"
+        print(f" {t + 1:2d}  {_fmt_xyz(ep.wrist[0, t])}  {np.rad2deg(ep.yaw[0, t]):4.0f}  "
+              f"{rt:>14}  {_fmt_xyz(ep.estimate[0, t])}  {'ok' if ep.estimate_ok[0, t] else '-'}")
+    print(f" -> grasp at {_fmt_xyz(ep.final[0])}: error {100 * ep.error[0]:.1f} cm, "
+          f"travelled {ep.travelled[0]:.2f} m, reward {ep.reward[0]:.2f}"
+          f"{'' if ep.stopped[0] else ' (stopping rule never fired)'}")
+
+    success = ep.error <= cfg.env.success_radius
+    print(f"\nOver {args.episodes} episodes ({args.episodes / elapsed:.0f} episodes/s "
+          f"including compilation, {jax.default_backend()}):")
+    print(f"  localization error  median {100 * np.median(ep.error):.1f} cm, "
+          f"90th percentile {100 * np.percentile(ep.error, 90):.1f} cm")
+    print(f"  travelled distance  median {np.median(ep.travelled):.2f} m, "
+          f"vantage points median {np.median(ep.n_vantage):.0f}")
+    print(f"  success (within {100 * cfg.env.success_radius:.0f} cm) {100 * success.mean():.0f}%,"
+          f" stopping rule fired {100 * ep.stopped.mean():.0f}%, "
+          f"mean reward {ep.reward.mean():.2f}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="rfusion", description="RF-visual search and retrieval "
+                                 "of RFID-tagged objects (RFusion, SenSys 2021) in JAX.")
+    ap.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    demo = sub.add_parser("demo", help="run search episodes on synthetic geometry and report")
+    _add_config_args(demo)
+    demo.add_argument("--episodes", type=int, default=256,
+                      help="episodes run in one vmapped batch (default: %(default)s)")
+    demo.add_argument("--seed", type=int, default=0, help="PRNG seed (default: %(default)s)")
+    demo.set_defaults(func=cmd_demo)
+
+    config = sub.add_parser("config", help="print the resolved config and its hash")
+    _add_config_args(config)
+    config.set_defaults(func=cmd_config)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except Exception as e:  # one line for users; the traceback behind --debug
+        if args.debug:
+            raise
+        print(f"rfusion {args.command}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
