@@ -41,7 +41,7 @@ fusion:  # geometric fusion
   ransac_threshold: 0.01  # table-plane inlier distance (m)
 
 features:  # RF-visual encoding
-  dop_cap: 1.0  # RF-DOP σ cap (dimensionless, Eq. 5) when < 3 readings or singular
+  dop_cap: 1.0  # RF-DOP σ cap (dimensionless, Eq. 5): < 3 readings, singular
   singular_tol: 1e-06  # AᵀA is singular when λmin / λmax falls below this
 
 localize:  # trilateration and stopping

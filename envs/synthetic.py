@@ -17,7 +17,7 @@ from rfusion_jax.config import Config
 from rfusion_jax.features import dop_rows
 from rfusion_jax.localize import should_stop, trilaterate
 from rfusion_jax.reward import episode_reward, path_length
-from rfusion_jax.rf import sample_range, safe_norm
+from rfusion_jax.rf import safe_norm, sample_range
 from rfusion_jax.types import pytree_dataclass
 
 _RIDGE = 0.05  # regulariser of AᵀA in the greedy policy's DOP score

@@ -17,8 +17,9 @@ import hashlib
 import json
 import math
 import typing
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import yaml
 
@@ -83,7 +84,7 @@ class WorkspaceConfig(_Section):
     def check(self):
         for lo, hi, name in ((self.lower, self.upper, "upper"),
                              (self.reach_lower, self.reach_upper, "reach_upper")):
-            if any(h <= l for l, h in zip(lo, hi)):
+            if any(b <= a for a, b in zip(lo, hi)):
                 raise ConfigError(name, hi, "must exceed its lower corner on every axis")
 
 
@@ -154,7 +155,7 @@ class FusionConfig(_Section):
 class FeaturesConfig(_Section):
     """RF-visual encoding (§4.1)."""
 
-    dop_cap: float = _field(1.0, "RF-DOP σ cap (dimensionless, Eq. 5) when < 3 readings or singular",
+    dop_cap: float = _field(1.0, "RF-DOP σ cap (dimensionless, Eq. 5): < 3 readings, singular",
                             lo=0.0, lo_open=True)
     singular_tol: float = _field(1e-6, "AᵀA is singular when λmin / λmax falls below this",
                                  lo=0.0, lo_open=True, hi=1.0)

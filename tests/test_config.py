@@ -8,8 +8,15 @@ from pathlib import Path
 import pytest
 import yaml
 
-from rfusion_jax.config import (Config, ConfigError, config_from_dict, config_hash, describe,
-                                load_config, to_dict)
+from rfusion_jax.config import (
+    Config,
+    ConfigError,
+    config_from_dict,
+    config_hash,
+    describe,
+    load_config,
+    to_dict,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
@@ -37,7 +44,7 @@ def test_paper_yaml_holds_the_papers_constants():
     assert (c.localize.stop_tol, c.localize.stop_consecutive) == (0.04, 2)
     assert c.rf.snr_threshold_db == 3.0 and c.grasp.attention_radius == 0.05
     lo, hi = c.workspace.lower, c.workspace.upper
-    assert [round(h - l, 6) for l, h in zip(lo, hi)] == [0.7, 1.0, 0.3]
+    assert [round(b - a, 6) for a, b in zip(lo, hi)] == [0.7, 1.0, 0.3]
     assert c.rf.sigma == pytest.approx(0.0213, abs=1e-4)  # fn. 1: 90% within δ
 
 

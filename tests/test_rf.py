@@ -5,7 +5,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from rfusion_jax.config import RFConfig
 from rfusion_jax.rf import polarization_coupling, round_trip_distance, sample_range, snr_db
@@ -79,7 +80,8 @@ def test_snr_falls_with_distance_and_with_mismatch():
 
 
 def _many_readings(params, n=20000, seed=0):
-    p, tx, rx = jnp.array([0.1, -0.1, 0.1]), jnp.array([0.04, 0.0, 0.4]), jnp.array([-0.04, 0.0, 0.4])
+    p = jnp.array([0.1, -0.1, 0.1])
+    tx, rx = jnp.array([0.04, 0.0, 0.4]), jnp.array([-0.04, 0.0, 0.4])
     x = jnp.array([1.0, 0.0, 0.0])
     keys = jax.random.split(jax.random.PRNGKey(seed), n)
     r = jax.vmap(lambda k: sample_range(k, p, tx, rx, x, x, params))(keys)
