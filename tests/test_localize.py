@@ -203,3 +203,22 @@ def test_should_stop_needs_valid_recent_estimates():
     assert not bool(should_stop(est.at[-1].set(0.05), jnp.ones(5, bool)))
     with pytest.raises(ValueError):
         should_stop(est, jnp.ones(5, bool), consecutive=1)
+
+
+@pytest.mark.parametrize("loss", ["linear", "soft_l1", "huber", "cauchy"])
+def test_robust_loss_derivatives_match_finite_differences(loss):
+    from rfusion_jax.localize import robust_loss
+
+    z = np.concatenate([np.linspace(0.01, 0.9, 20), np.linspace(1.1, 50.0, 20)])
+    rho, d1, d2 = (np.asarray(x, np.float64) for x in robust_loss(jnp.asarray(z), loss))
+    h = 2e-3 * (1 + z)  # float32: steps large enough to beat rounding
+    up = np.asarray(robust_loss(jnp.asarray(z + h, jnp.float32), loss)[0], np.float64)
+    down = np.asarray(robust_loss(jnp.asarray(z - h, jnp.float32), loss)[0], np.float64)
+    np.testing.assert_allclose(d1, (up - down) / (2 * h), rtol=1e-2, atol=1e-4)
+    d1_up = np.asarray(robust_loss(jnp.asarray(z + h, jnp.float32), loss)[1], np.float64)
+    d1_down = np.asarray(robust_loss(jnp.asarray(z - h, jnp.float32), loss)[1], np.float64)
+    np.testing.assert_allclose(d2, (d1_up - d1_down) / (2 * h), rtol=2e-2, atol=1e-3)
+    # scipy's definitions (scipy/optimize/_lsq/least_squares.py) in float64.
+    expect = {"linear": z, "soft_l1": 2 * (np.sqrt(1 + z) - 1), "cauchy": np.log1p(z),
+              "huber": np.where(z <= 1, z, 2 * np.sqrt(z) - 1)}[loss]
+    np.testing.assert_allclose(rho, expect, rtol=1e-5)
