@@ -36,6 +36,7 @@ fusion:  # geometric fusion
   voxel_size: 0.01  # voxel edge (m): 1 cm for evaluation, coarser for training
   k: 4  # k-means clusters of the candidate region (fn. 2)
   kmeans_iters: 10  # fixed Lloyd iterations
+  cluster_sample: 256  # candidates drawn (stratified) for k-means each step
   max_outlier_readings: 1  # readings a candidate may violate Eq. 2 for
   ransac_hypotheses: 64  # table-plane RANSAC hypotheses
   ransac_threshold: 0.01  # table-plane inlier distance (m)

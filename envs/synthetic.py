@@ -15,7 +15,7 @@ import jax.numpy as jnp
 
 from rfusion_jax.config import Config
 from rfusion_jax.features import dop_rows
-from rfusion_jax.localize import should_stop, trilaterate
+from rfusion_jax.localize import best_estimate, should_stop, trilaterate
 from rfusion_jax.reward import episode_reward, path_length
 from rfusion_jax.rf import safe_norm, sample_range
 from rfusion_jax.types import pytree_dataclass
@@ -99,15 +99,6 @@ def _greedy_dop_target(cfg: Config, wrist, mids, half, valid, slot, centre, dop_
     return targets[jnp.argmin(scores)]
 
 
-def _best_of(estimates):
-    """The best of a batch of estimates from several starts: ok first, then most inliers, then
-    the smallest sum of squared inlier residuals."""
-    ssr = jnp.sum(jnp.where(estimates.inliers, estimates.residuals**2, 0.0), axis=-1)
-    n_in = jnp.sum(estimates.inliers, axis=-1)
-    best = jnp.lexsort((ssr, -n_in, ~estimates.ok))[0]
-    return jax.tree.map(lambda x: x[best], estimates)
-
-
 def run_episode(key: jax.Array, cfg: Config, tag: jax.Array, tag_axis: jax.Array,
                 start: jax.Array, dop_weight: float = 0.3) -> Episode:
     """One RF-only search episode with the greedy DOP policy (see the module docstring)."""
@@ -129,7 +120,7 @@ def run_episode(key: jax.Array, cfg: Config, tag: jax.Array, tag_axis: jax.Array
         s = dict(s, wrists=put(s["wrists"], s["wrist"]), yaws=put(s["yaws"], yaw),
                  tx=put(s["tx"], tx), rx=put(s["rx"], rx), rt=put(s["rt"], reading.round_trip),
                  valid=put(s["valid"], reading.valid), visited=put(s["visited"], True))
-        est = _best_of(jax.vmap(lambda p0: trilaterate(
+        est = best_estimate(jax.vmap(lambda p0: trilaterate(
             s["tx"], s["rx"], s["rt"], s["valid"], p0, cfg.localize, bounds=(lower, upper)))(
                 jnp.stack([s["last"], prior])))
         # Only a new valid reading makes a new estimate for the stopping rule.

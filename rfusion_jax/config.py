@@ -146,6 +146,8 @@ class FusionConfig(_Section):
                                lo=0.0, lo_open=True)
     k: int = _field(4, "k-means clusters of the candidate region (fn. 2)", lo=1)
     kmeans_iters: int = _field(10, "fixed Lloyd iterations", lo=1)
+    cluster_sample: int = _field(256, "candidates drawn (stratified) for k-means each step",
+                                 lo=1)
     max_outlier_readings: int = _field(1, "readings a candidate may violate Eq. 2 for", lo=0)
     ransac_hypotheses: int = _field(64, "table-plane RANSAC hypotheses", lo=1)
     ransac_threshold: float = _field(0.01, "table-plane inlier distance (m)", lo=0.0, lo_open=True)

@@ -182,6 +182,15 @@ def trilaterate(tx: jax.Array, rx: jax.Array, round_trip: jax.Array, valid: jax.
                     inliers=inliers, ok=ok)
 
 
+def best_estimate(estimates: Estimate) -> Estimate:
+    """The best of a batch of estimates (leading axis), e.g. from several starts: ok first,
+    then the most inliers, then the smallest sum of squared inlier residuals."""
+    ssr = jnp.sum(jnp.where(estimates.inliers, estimates.residuals**2, 0.0), axis=-1)
+    n_inliers = jnp.sum(estimates.inliers, axis=-1)
+    best = jnp.lexsort((ssr, -n_inliers, ~estimates.ok))[0]
+    return jax.tree.map(lambda x: x[best], estimates)
+
+
 def should_stop(estimates: jax.Array, valid: jax.Array, tol: float = 0.04,
                 consecutive: int = 2) -> jax.Array:
     """The stopping rule (tol, consecutive×) of §8.2, (4 cm, 2×) by default.

@@ -1,0 +1,335 @@
+"""The vectorized RF-visual search environment (§4, §6.2), gymnax-style and pure.
+
+    env = SearchEnv(config)
+    state, obs = env.reset(key, task)
+    state, obs, reward, done, info = env.step(key, state, action)
+
+Both are written for one environment and are jittable once and vmappable over thousands.
+
+A step moves the wrist in a straight line to a point of the 75-point action grid (§4.2, fn. 6),
+clipped to the reach box; takes a reading, rotating the gripper in place while polarization
+mismatch keeps the SNR below threshold (§4.3: an automatic part of a reading rather than extra
+actions, so that the action space stays the paper's 75 and a rotation, which costs no travel,
+is never a choice the agent can waste steps on); renders the wrist camera's depth image; carves
+the dense cloud with that view (§3 Step 2); adds the new reading's shell to the candidate mask
+(Eq. 2); clusters a fixed-size sample of the candidates (fn. 2); trilaterates (§4.3) from the
+previous estimate and the candidates' centre, inside the candidates' box; builds the observation
+(RF-DOP Eq. 3-5, visual extent, displacement Eq. 6, plus a few justified extras, see
+`observation`); and tests the (4 cm, 2×) stopping rule (§8.2). An episode ends when the rule
+fires or the vantage-point slots run out; it is then paid `episode_reward` (§4.2) with the
+travel to the pre-grasp pose above the estimate included (DESIGN §3).
+
+Only the newest view and reading are fused at each step: carving and Eq. 2 are both monotone
+(a voxel once carved or once inconsistent with a reading stays so), so the state keeps the
+carved mask and a per-voxel count of violated readings, and a step costs O(V) rather than
+O(V · readings). k-means runs on `fusion.cluster_sample` candidates drawn by stratified
+sampling rather than on every voxel.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from rfusion_jax.camera import deproject, intrinsics_from_config, render_depth, top_down_rotation
+from rfusion_jax.cloud import TABLE_PRIOR, carve, fit_table_plane, voxel_grid_from_config
+from rfusion_jax.config import Config
+from rfusion_jax.features import displacement, rf_dop, visual_extent
+from rfusion_jax.fusion import masked_kmeans, reading_tolerance
+from rfusion_jax.localize import best_estimate, should_stop, trilaterate
+from rfusion_jax.reward import episode_reward
+from rfusion_jax.rf import round_trip_distance, safe_norm, sample_range
+from rfusion_jax.types import RangeReading, Scene, pytree_dataclass
+
+OBS_SIZE = 16
+
+
+@pytree_dataclass
+class Task:
+    """One search problem: the scene and the tag on its target (§6.2)."""
+
+    scene: Scene
+    tag: jax.Array       # (3,) tag position (m)
+    tag_axis: jax.Array  # (3,) unit dipole axis
+
+
+@pytree_dataclass
+class SearchState:
+    """Everything one environment carries between steps (fixed shapes)."""
+
+    task: Task
+    wrist: jax.Array         # (3,) current vantage point
+    yaw: jax.Array           # () gripper yaw
+    t: jax.Array             # () int32: vantage points taken
+    done: jax.Array          # () bool
+    travelled: jax.Array     # () m along the vantage points so far
+    tx: jax.Array            # (T, 3) antennas of each reading
+    rx: jax.Array            # (T, 3)
+    round_trip: jax.Array    # (T,) 0 where invalid
+    valid: jax.Array         # (T,) bool
+    plane: jax.Array         # (4,) table plane fitted on the first view
+    possible: jax.Array      # (V,) bool: the carved dense cloud
+    violations: jax.Array    # (V,) uint8: valid readings each voxel violates (Eq. 2)
+    centres: jax.Array       # (k, 3) cluster centres C
+    centre_valid: jax.Array  # (k,) bool
+    estimate: jax.Array      # (3,) latest position estimate
+    estimate_ok: jax.Array   # () bool
+    history: jax.Array       # (S, 3) newest-last estimates for the stopping rule
+    history_ok: jax.Array    # (S,) bool
+
+
+def yaw_matrix(yaw: jax.Array) -> jax.Array:
+    """Rotation about world z by `yaw` (the gripper looks straight down)."""
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    zero, one = jnp.zeros_like(c), jnp.ones_like(c)
+    return jnp.stack([jnp.stack([c, -s, zero]), jnp.stack([s, c, zero]),
+                      jnp.stack([zero, zero, one])])
+
+
+def antennas(cfg: Config, wrist: jax.Array, yaw: jax.Array):
+    """World (tx, rx, polarization axis) for a wrist position and yaw (hand-eye offsets)."""
+    rot = yaw_matrix(yaw)
+    return (wrist + rot @ jnp.asarray(cfg.wrist.tx_offset),
+            wrist + rot @ jnp.asarray(cfg.wrist.rx_offset),
+            rot @ jnp.asarray(cfg.wrist.antenna_axis))
+
+
+def camera_pose(cfg: Config, wrist: jax.Array, yaw: jax.Array):
+    """World position and world-from-optical rotation of the wrist camera (looking down)."""
+    return wrist + yaw_matrix(yaw) @ jnp.asarray(cfg.wrist.camera_offset), top_down_rotation(yaw)
+
+
+def action_grid(cfg: Config) -> jax.Array:
+    """(A, 3) wrist displacements of the action grid centred at the wrist (§4.2, fn. 6)."""
+    axes = [jnp.linspace(-g / 2, g / 2, n)
+            for g, n in zip(cfg.env.action_grid, cfg.env.grid_shape)]
+    return jnp.stack(jnp.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+
+
+def range_with_rotation(key: jax.Array, cfg: Config, tag: jax.Array, tag_axis: jax.Array,
+                        wrist: jax.Array, yaw: jax.Array) -> tuple[RangeReading, jax.Array]:
+    """A reading at `wrist`, rotating by `rotation_step_deg` while it is invalid (§4.3).
+
+    Returns the first valid reading (the last try if none is) and the yaw it was taken at.
+    """
+    tries = cfg.env.max_rotations + 1
+    yaws = yaw + jnp.deg2rad(cfg.env.rotation_step_deg) * jnp.arange(tries)
+
+    def one(k, y):
+        tx, rx, axis = antennas(cfg, wrist, y)
+        return sample_range(k, tag, tx, rx, tag_axis, axis, cfg.rf)
+
+    readings = jax.vmap(one)(jax.random.split(key, tries), yaws)
+    pick = jnp.where(jnp.any(readings.valid), jnp.argmax(readings.valid), tries - 1)
+    return jax.tree.map(lambda x: x[pick], readings), yaws[pick]
+
+
+def stratified_sample(key: jax.Array, mask: jax.Array, size: int) -> tuple[jax.Array, jax.Array]:
+    """`size` indices drawn evenly over the True entries of `mask`, and whether any exist.
+
+    Stratified: the i-th draw is the ⌊(i + u_i) / size · n⌋-th True entry, so every part of the
+    candidate region is represented even when it holds thousands of voxels.
+    """
+    counts = jnp.cumsum(mask.astype(jnp.int32))
+    n = counts[-1]
+    u = (jnp.arange(size) + jax.random.uniform(key, (size,))) / size
+    rank = jnp.minimum(jnp.floor(u * n).astype(jnp.int32), jnp.maximum(n - 1, 0))
+    return jnp.searchsorted(counts, rank, side="right"), n > 0
+
+
+class SearchEnv:
+    """The search environment for one static `Config` (see the module docstring)."""
+
+    def __init__(self, cfg: Config):
+        self.cfg = cfg
+        self.grid = voxel_grid_from_config(cfg.workspace, cfg.fusion)
+        self.intrinsics = intrinsics_from_config(cfg.camera)
+        self.actions = action_grid(cfg)
+        self.num_actions = int(self.actions.shape[0])
+        self.tolerance = reading_tolerance(cfg.rf.delta, cfg.fusion.voxel_size)
+
+    # --- pieces of a step, each for one environment -------------------------------------------
+
+    def candidates(self, s: SearchState) -> jax.Array:
+        """(V,) bool: the candidate set I of Eq. 2 on the carved cloud, with the tolerated
+        number of outlier readings."""
+        return s.possible & (s.violations <= self.cfg.fusion.max_outlier_readings)
+
+    def _region(self, candidates):
+        """The candidates' centre and box (padded by half a voxel, inside the workspace)."""
+        cfg = self.cfg
+        pts = jnp.asarray(self.grid.centres())
+        lower, upper = jnp.asarray(cfg.workspace.lower), jnp.asarray(cfg.workspace.upper)
+        any_c = jnp.any(candidates)
+        centre = _masked_mean(pts, candidates, 0.5 * (lower + upper))
+        pad = 0.5 * cfg.fusion.voxel_size
+        lo = jnp.min(jnp.where(candidates[:, None], pts, jnp.inf), axis=0) - pad
+        hi = jnp.max(jnp.where(candidates[:, None], pts, -jnp.inf), axis=0) + pad
+        return centre, jnp.where(any_c, jnp.maximum(lo, lower), lower), jnp.where(
+            any_c, jnp.minimum(hi, upper), upper)
+
+    def _fuse(self, key, s: SearchState):
+        """Clusters (fn. 2) and a new estimate (§4.3) from the state's views and readings."""
+        cfg = self.cfg
+        candidates = self.candidates(s)
+        k_sample, k_means = jax.random.split(key)
+        idx, any_c = stratified_sample(k_sample, candidates, cfg.fusion.cluster_sample)
+        centres, centre_valid = masked_kmeans(
+            k_means, jnp.asarray(self.grid.centres())[idx],
+            jnp.broadcast_to(any_c, idx.shape), cfg.fusion.k, cfg.fusion.kmeans_iters)
+        centre, lo, hi = self._region(candidates)
+        starts = jnp.stack([jnp.clip(jnp.where(s.estimate_ok, s.estimate, centre), lo, hi),
+                            jnp.clip(centre, lo, hi)])
+        est = best_estimate(jax.vmap(lambda p0: trilaterate(
+            s.tx, s.rx, s.round_trip, s.valid, p0, cfg.localize, bounds=(lo, hi)))(starts))
+        return centres, centre_valid, est
+
+    def _measure(self, key, s: SearchState, wrist, yaw, fit_plane: bool = False):
+        """Reading, view and fusion at a new vantage point; returns the updated state.
+
+        With `fit_plane` (static; the first view) the table plane is fitted on this view's
+        cloud before carving (§3: the largest plane in the field of view) and kept.
+        """
+        cfg, c = self.cfg, self.cfg.camera
+        k_read, k_view, k_plane, k_fuse = jax.random.split(key, 4)
+        reading, yaw = range_with_rotation(k_read, cfg, s.task.tag, s.task.tag_axis, wrist, yaw)
+        tx, rx, _ = antennas(cfg, wrist, yaw)
+        cam_pos, cam_rot = camera_pose(cfg, wrist, yaw)
+        depth = render_depth(s.task.scene, cam_pos, cam_rot, self.intrinsics, c.max_range,
+                             k_view, c.noise_coeff, c.dropout)
+        if fit_plane:
+            points, pvalid = deproject(depth, self.intrinsics, cam_pos, cam_rot)
+            plane, _ = fit_table_plane(k_plane, points, pvalid, cfg.fusion.ransac_hypotheses,
+                                       cfg.fusion.ransac_threshold)
+            s = s.replace(plane=plane)
+        possible = carve(self.grid, s.possible, depth, self.intrinsics, cam_pos, cam_rot,
+                         s.plane)
+        centres_all = jnp.asarray(self.grid.centres())
+        shell = jnp.abs(jax.vmap(round_trip_distance, (0, None, None))(centres_all, tx, rx)
+                        - reading.round_trip) >= self.tolerance
+        violations = s.violations + (shell & reading.valid).astype(jnp.uint8)
+        slot = s.t
+        s = s.replace(wrist=wrist, yaw=yaw, t=s.t + 1, possible=possible,
+                      violations=jnp.minimum(violations, 250).astype(jnp.uint8),
+                      tx=s.tx.at[slot].set(tx), rx=s.rx.at[slot].set(rx),
+                      round_trip=s.round_trip.at[slot].set(reading.round_trip),
+                      valid=s.valid.at[slot].set(reading.valid))
+        centres, centre_valid, est = self._fuse(k_fuse, s)
+        fresh = est.ok & reading.valid  # only a new reading makes a new estimate (§8.2)
+        s = s.replace(centres=centres, centre_valid=centre_valid,
+                      estimate=jnp.where(est.ok, est.position, s.estimate),
+                      estimate_ok=s.estimate_ok | est.ok,
+                      history=jnp.concatenate([s.history[1:], est.position[None]]),
+                      history_ok=jnp.concatenate([s.history_ok[1:], fresh[None]]))
+        return s
+
+    # --- observation, info ----------------------------------------------------------------------
+
+    def observation(self, s: SearchState) -> jax.Array:
+        """The policy input (OBS_SIZE,), float32, never NaN.
+
+        RF-DOP (σx, σy, σz) at the candidates' centre (Eq. 3-5, capped, §4.1); the visual
+        extent (ΔX, ΔY, ΔZ) of the candidates (Fig. 5); the displacement from the gripper to
+        the cluster centres (Eq. 6); their three validity flags; and four extras: the fraction
+        of vantage-point slots used (the episode is capped, so the value of another move
+        depends on it) and the wrist position relative to the reach box's centre, normalized
+        by its half-extent (a move is clipped at the box's faces, so the same action means
+        different moves near them).
+        """
+        cfg = self.cfg
+        candidates = self.candidates(s)
+        centre, _, _ = self._region(candidates)
+        extent, extent_ok = visual_extent(candidates, jnp.asarray(self.grid.centres()))
+        mids = 0.5 * (s.tx + s.rx)
+        sigmas, dop_ok = rf_dop(mids, 0.5 * s.round_trip, centre, s.valid,
+                                cfg.features.dop_cap, cfg.features.singular_tol)
+        disp, disp_ok = displacement(s.wrist, s.centres, s.centre_valid)
+        lo, hi = jnp.asarray(cfg.workspace.reach_lower), jnp.asarray(cfg.workspace.reach_upper)
+        wrist_rel = (s.wrist - 0.5 * (lo + hi)) / (0.5 * (hi - lo))
+        flags = jnp.stack([dop_ok, extent_ok, disp_ok]).astype(jnp.float32)
+        used = (s.t / cfg.env.max_vantage_points)[None].astype(jnp.float32)
+        obs = jnp.concatenate([sigmas, extent, disp, flags, used, wrist_rel]).astype(jnp.float32)
+        return jnp.where(jnp.isfinite(obs), obs, 0.0)
+
+    def _grasp_point(self, s: SearchState):
+        return s.estimate.at[2].add(self.cfg.env.pregrasp_height)
+
+    def info(self, s: SearchState) -> dict:
+        """Ground truth for evaluation: error to the tag (x, y, z, norm), travel to the grasp
+        point, vantage points used, success (§7, §9)."""
+        err = s.estimate - s.task.tag
+        error = safe_norm(err)
+        total = s.travelled + safe_norm(self._grasp_point(s) - s.wrist)
+        return {"error_xyz": jnp.abs(err), "error": error, "travelled": total,
+                "vantage_points": s.t, "success": s.estimate_ok & (error
+                                                                  <= self.cfg.env.success_radius),
+                "estimate_ok": s.estimate_ok}
+
+    # --- the API --------------------------------------------------------------------------------
+
+    def reset(self, key: jax.Array, task: Task) -> tuple[SearchState, jax.Array]:
+        """A random initial wrist pose in the reach box (§9.1) and the first vantage point."""
+        cfg = self.cfg
+        k_pose, k_yaw, k_measure = jax.random.split(key, 3)
+        wrist = jax.random.uniform(k_pose, (3,), minval=jnp.asarray(cfg.workspace.reach_lower),
+                                   maxval=jnp.asarray(cfg.workspace.reach_upper))
+        yaw = jax.random.uniform(k_yaw, (), maxval=jnp.pi)
+        t_max, v, k = cfg.env.max_vantage_points, self.grid.num_voxels, cfg.fusion.k
+        hist = cfg.localize.stop_consecutive
+        lower, upper = jnp.asarray(cfg.workspace.lower), jnp.asarray(cfg.workspace.upper)
+        s = SearchState(
+            task=task, wrist=wrist, yaw=yaw, t=jnp.zeros((), jnp.int32),
+            done=jnp.zeros((), bool), travelled=jnp.zeros(()),
+            tx=jnp.zeros((t_max, 3)), rx=jnp.zeros((t_max, 3)), round_trip=jnp.zeros(t_max),
+            valid=jnp.zeros(t_max, bool), plane=jnp.asarray(TABLE_PRIOR),
+            possible=jnp.ones(v, bool),
+            violations=jnp.zeros(v, jnp.uint8), centres=jnp.zeros((k, 3)),
+            centre_valid=jnp.zeros(k, bool), estimate=0.5 * (lower + upper),
+            estimate_ok=jnp.zeros((), bool), history=jnp.zeros((hist, 3)),
+            history_ok=jnp.zeros(hist, bool))
+        s = self._measure(k_measure, s, wrist, yaw, fit_plane=True)
+        return s, self.observation(s)
+
+    def step(self, key: jax.Array, state: SearchState, action: jax.Array):
+        """Move to grid point `action`, measure, fuse; `(state, obs, reward, done, info)`.
+
+        A step on a finished episode changes nothing and pays nothing.
+        """
+        cfg = self.cfg
+        lo, hi = jnp.asarray(cfg.workspace.reach_lower), jnp.asarray(cfg.workspace.reach_upper)
+        target = jnp.clip(state.wrist + self.actions[action], lo, hi)
+        moved = state.replace(travelled=state.travelled + safe_norm(target - state.wrist))
+        new = self._measure(key, moved, target, state.yaw)
+        stop = should_stop(new.history, new.history_ok, cfg.localize.stop_tol,
+                           cfg.localize.stop_consecutive)
+        new = new.replace(done=stop | (new.t >= cfg.env.max_vantage_points))
+        new = jax.tree.map(lambda a, b: jnp.where(state.done, a, b), state, new)
+        info = self.info(new)
+        finished = new.done & ~state.done
+        reward = jnp.where(finished, episode_reward(
+            info["success"], info["travelled"], new.t, cfg.reward.zeta, cfg.reward.beta,
+            cfg.reward.eta), 0.0)
+        return new, self.observation(new), reward, new.done, info
+
+
+def _masked_mean(x: jax.Array, mask: jax.Array, default: jax.Array) -> jax.Array:
+    w = mask.astype(x.dtype)
+    n = jnp.sum(w)
+    return jnp.where(n > 0, jnp.sum(x * w[:, None], 0) / jnp.maximum(n, 1.0), default)
+
+
+def auto_reset(env: SearchEnv):
+    """A step that starts a new episode on the next task whenever one ends (for training).
+
+    `step(key, state, action, next_task) -> (state, obs, reward, done, info)`: when `done`, the
+    returned state and obs are those of `env.reset` on `next_task`, while reward, done and info
+    are the finished episode's.
+    """
+    def step(key, state, action, next_task):
+        k_step, k_reset = jax.random.split(key)
+        state, obs, reward, done, info = env.step(k_step, state, action)
+        reset_state, reset_obs = env.reset(k_reset, next_task)
+        state = jax.tree.map(lambda r, s: jnp.where(done, r, s), reset_state, state)
+        return state, jnp.where(done, reset_obs, obs), reward, done, info
+    return step
+
