@@ -6,7 +6,12 @@
 Scenes are built from arrays (no MuJoCo): `--objects` random primitives of every type on the
 table and one camera 0.4-0.6 m above it. Prints one JSON object: per case the compile time,
 the best steady-state time of `--repeats` calls (warm-up excluded, block_until_ready), the rate,
-and XLA's cost analysis (FLOPs and bytes accessed per call) where the backend reports it.
+and XLA's cost analysis where the backend reports it. The batch runs as `lax.map` over chunks of
+`--chunk` vmapped scenes, and XLA counts a loop body once: its `flops` and `bytes_accessed` are
+per chunk, so divide by the chunk for per-scene cost.
+
+Measured (2026-12): 2-core CPU, batch 1024: 374 / 40 images/s at 64x40 / 160x96, 69 carve +
+fuse + cluster/s at 2 cm. H100, batch 16384, chunk 1024: 210k / 34k images/s, 20k/s at 2 cm.
 """
 
 from __future__ import annotations
@@ -94,8 +99,8 @@ def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--batch", type=int, default=1024, help="scenes per call (default 1024)")
     p.add_argument("--chunk", type=int, default=0,
-                   help="scenes vmapped together inside a call (default: 8 on CPU, "
-                        "min(batch, 4096) on GPU)")
+                   help="scenes vmapped together inside a call (default: 8 on CPU, 512 on "
+                        "GPU; 4096 at 160x96 exceeds an H100's 80 GB)")
     p.add_argument("--objects", type=int, default=16, help="primitive slots per scene")
     p.add_argument("--voxel", type=float, default=0.02, help="voxel edge for carving (m)")
     p.add_argument("--readings", type=int, default=4, help="range readings per scene")
@@ -104,7 +109,7 @@ def main(argv=None) -> dict:
     p.add_argument("--out", default=None, help="also write the JSON here")
     a = p.parse_args(argv)
     backend = jax.default_backend()
-    chunk = a.chunk or (8 if backend == "cpu" else min(a.batch, 4096))
+    chunk = min(a.batch, a.chunk or (8 if backend == "cpu" else 512))
     rng = np.random.default_rng(0)
     scenes = jax.tree.map(jnp.asarray, random_scenes(rng, a.batch, a.objects))
     cam_pos, cam_rot = map(jnp.asarray, random_cameras(rng, a.batch))
