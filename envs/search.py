@@ -295,13 +295,20 @@ class SearchEnv:
 
         A step on a finished episode changes nothing and pays nothing.
         """
+        return self.step_to(key, state, state.wrist + self.actions[action])
+
+    def step_to(self, key: jax.Array, state: SearchState, target: jax.Array,
+                stopping_rule: bool = True):
+        """`step` to an absolute wrist position (clipped to the reach box), for scripted
+        baselines such as the array scan; `stopping_rule=False` (static) ends the episode only
+        when the vantage-point slots run out."""
         cfg = self.cfg
         lo, hi = jnp.asarray(cfg.workspace.reach_lower), jnp.asarray(cfg.workspace.reach_upper)
-        target = jnp.clip(state.wrist + self.actions[action], lo, hi)
+        target = jnp.clip(target, lo, hi)
         moved = state.replace(travelled=state.travelled + safe_norm(target - state.wrist))
         new = self._measure(key, moved, target, state.yaw)
         stop = should_stop(new.history, new.history_ok, cfg.localize.stop_tol,
-                           cfg.localize.stop_consecutive)
+                           cfg.localize.stop_consecutive) & stopping_rule
         new = new.replace(done=stop | (new.t >= cfg.env.max_vantage_points))
         new = jax.tree.map(lambda a, b: jnp.where(state.done, a, b), state, new)
         info = self.info(new)

@@ -1,0 +1,195 @@
+"""The search environment: shapes, no NaN, one trace, travel bookkeeping, candidates."""
+
+from pathlib import Path
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs.search import OBS_SIZE, SearchEnv, Task, action_grid, stratified_sample
+from rfusion_jax.config import load_config
+from rfusion_jax.rf import round_trip_distance
+from rfusion_jax.types import GEOM_BOX, GEOM_CAPSULE, GEOM_SPHERE, Scene
+
+ROOT = Path(__file__).resolve().parents[1]
+CFG = load_config(ROOT / "configs/smoke.yaml")
+ENV = SearchEnv(CFG)
+
+
+def random_task(seed: int, n_objects: int = 8, slots: int = 10) -> Task:
+    """Random boxes, balls and capsules resting on the table; the tag inside object 0."""
+    rng = np.random.default_rng(seed)
+    geom_type = np.full(slots, GEOM_SPHERE, np.int32)
+    size = np.full((slots, 3), 0.01, np.float32)
+    pos = np.zeros((slots, 3), np.float32)
+    rot = np.tile(np.eye(3, dtype=np.float32), (slots, 1, 1))
+    active = np.arange(slots) < n_objects
+    for i in range(n_objects):
+        kind = rng.choice([GEOM_BOX, GEOM_SPHERE, GEOM_CAPSULE])
+        a = rng.uniform(0, np.pi)
+        rot[i] = [[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]
+        if kind == GEOM_BOX:
+            size[i] = rng.uniform([0.02, 0.02, 0.015], [0.08, 0.06, 0.05])
+            h = size[i, 2]
+        elif kind == GEOM_SPHERE:
+            size[i] = [rng.uniform(0.02, 0.05), 0, 0]
+            h = size[i, 0]
+        else:  # a capsule lying on its side: its axis along the slot's x
+            size[i] = [rng.uniform(0.015, 0.03), rng.uniform(0.03, 0.08), 0]
+            rot[i] = rot[i] @ np.array([[0, 0, 1], [0, 1, 0], [-1, 0, 0]], np.float32)
+            h = size[i, 0]
+        geom_type[i] = kind
+        pos[i] = [rng.uniform(-0.3, 0.3), rng.uniform(-0.45, 0.45), h]
+    scene = Scene(geom_type=jnp.asarray(geom_type), size=jnp.asarray(size),
+                  pos=jnp.asarray(pos), rot=jnp.asarray(rot), active=jnp.asarray(active),
+                  table_active=jnp.asarray(True), table_half=jnp.zeros(2))
+    axis = rng.normal(size=3)
+    axis[2] *= 0.3
+    return Task(scene=scene, tag=jnp.asarray(pos[0] - [0, 0, 0.005], jnp.float32),
+                tag_axis=jnp.asarray(axis / np.linalg.norm(axis), jnp.float32))
+
+
+def stack(tasks):
+    return jax.tree.map(lambda *x: jnp.stack(x), *tasks)
+
+
+def rollout(env, key, task, steps):
+    k_reset, k_run = jax.random.split(key)
+    state, obs = env.reset(k_reset, task)
+
+    def body(state, k):
+        k_act, k_step = jax.random.split(k)
+        action = jax.random.randint(k_act, (), 0, env.num_actions)
+        new, obs, reward, done, info = env.step(k_step, state, action)
+        return new, (new, obs, reward, done, info, state.done)
+
+    _, out = jax.lax.scan(body, state, jax.random.split(k_run, steps))
+    return state, obs, out
+
+
+_ROLL = jax.jit(jax.vmap(lambda k, t: rollout(ENV, k, t, 2 * CFG.env.max_vantage_points)))
+TASKS = stack([random_task(s) for s in range(16)])
+KEYS = jax.random.split(jax.random.PRNGKey(0), 16)
+
+
+@pytest.fixture(scope="module")
+def rollouts():
+    return _ROLL(KEYS, TASKS)
+
+
+def test_shapes_and_dtypes(rollouts):
+    state0, obs0, (states, obs, reward, done, info, _) = rollouts
+    t = 2 * CFG.env.max_vantage_points
+    assert obs0.shape == (16, OBS_SIZE) and obs0.dtype == jnp.float32
+    assert obs.shape == (16, t, OBS_SIZE) and reward.shape == (16, t) and done.dtype == bool
+    assert state0.possible.shape == (16, ENV.grid.num_voxels)
+    assert state0.violations.dtype == jnp.uint8 and state0.t.dtype == jnp.int32
+    assert info["error_xyz"].shape == (16, t, 3)
+    assert ENV.num_actions == 75 or ENV.num_actions == int(np.prod(CFG.env.grid_shape))
+
+
+def test_no_nan_over_long_random_rollouts(rollouts):
+    for leaf in jax.tree.leaves(rollouts):
+        assert not np.any(np.isnan(np.asarray(leaf, np.float32)))
+
+
+def test_reset_and_step_trace_once():
+    chex.clear_trace_counter()
+    reset = jax.jit(chex.assert_max_traces(ENV.reset, n=1))
+    step = jax.jit(chex.assert_max_traces(ENV.step, n=1))
+    for i in range(3):
+        task = jax.tree.map(lambda x: x[i], TASKS)
+        state, _ = reset(KEYS[i], task)
+        for a in (0, 37, 74):
+            state, *_ = step(KEYS[i], state, jnp.int32(a))
+
+
+def test_episodes_end_and_pay_once(rollouts):
+    _, _, (states, obs, reward, done, info, was_done) = rollouts
+    done, was_done, reward = map(np.asarray, (done, was_done, reward))
+    # every episode ends within the slots (the first vantage point is taken at reset)
+    assert np.all(done[:, CFG.env.max_vantage_points - 2])
+    paid = (reward != 0).sum(axis=1)
+    assert np.all(paid <= 1)
+    assert np.all(reward[was_done] == 0)          # nothing after the end
+    vp = np.asarray(info["vantage_points"])
+    assert np.all(vp <= CFG.env.max_vantage_points)
+
+
+def test_travelled_is_the_sum_of_the_straight_moves(rollouts):
+    state0, _, (states, _, _, _, info, _) = rollouts
+    wrists = np.concatenate([np.asarray(state0.wrist)[:, None], np.asarray(states.wrist)], 1)
+    moves = np.linalg.norm(np.diff(wrists, axis=1), axis=-1).sum(axis=1)
+    np.testing.assert_allclose(np.asarray(states.travelled)[:, -1], moves, rtol=1e-5, atol=1e-5)
+    # info's travel adds the final move to the pre-grasp pose above the estimate
+    grasp = np.asarray(states.estimate)[:, -1] + [0, 0, CFG.env.pregrasp_height]
+    last = np.asarray(states.wrist)[:, -1]
+    np.testing.assert_allclose(np.asarray(info["travelled"])[:, -1],
+                               moves + np.linalg.norm(grasp - last, axis=-1), rtol=1e-5)
+
+
+def test_moves_follow_the_action_grid_inside_the_reach_box():
+    state, _ = jax.jit(ENV.reset)(KEYS[0], jax.tree.map(lambda x: x[0], TASKS))
+    grid = np.asarray(action_grid(CFG))
+    lo, hi = np.array(CFG.workspace.reach_lower), np.array(CFG.workspace.reach_upper)
+    step = jax.jit(ENV.step)
+    for a in (0, 12, 37, 74):
+        new, *_ = step(KEYS[1], state, jnp.int32(a))
+        expect = np.clip(np.asarray(state.wrist) + grid[a], lo, hi)
+        np.testing.assert_allclose(np.asarray(new.wrist), expect, atol=1e-6)
+
+
+def test_true_tag_stays_a_candidate_while_readings_are_within_tolerance(rollouts):
+    _, _, (states, *_rest) = rollouts
+    centres = ENV.grid.centres()
+    h = ENV.grid.resolution
+    tags = np.asarray(TASKS.tag)
+    lo = np.array(ENV.grid.bounds[0])
+    idx = np.floor((tags - lo) / h).astype(int)
+    nx, ny, nz = ENV.grid.shape
+    flat = (idx[:, 0] * ny + idx[:, 1]) * nz + idx[:, 2]
+    assert np.all(np.abs(centres[flat] - tags) <= h / 2 + 1e-6)
+    cand = np.asarray(jax.vmap(jax.vmap(ENV.candidates))(states))  # (B, T, V)
+    rt_true = np.asarray(jax.vmap(jax.vmap(jax.vmap(round_trip_distance, (None, 0, 0)),
+                                           (None, 0, 0)))(TASKS.tag, states.tx, states.rx))
+    err = np.abs(np.asarray(states.round_trip) - rt_true)
+    bad = (err >= CFG.rf.delta) & np.asarray(states.valid)
+    checked = 0
+    for b in range(16):
+        for t in range(cand.shape[1]):
+            if bad[b, t].sum() <= CFG.fusion.max_outlier_readings:
+                assert cand[b, t, flat[b]], (b, t)
+                checked += 1
+    assert checked > 100
+
+
+def test_candidate_volume_never_grows(rollouts):
+    _, _, (states, *_rest) = rollouts
+    cand = np.asarray(jax.vmap(jax.vmap(ENV.candidates))(states))
+    assert np.all(cand[:, 1:] <= cand[:, :-1])
+
+
+def test_stratified_sample_covers_the_mask():
+    mask = jnp.zeros(1000, bool).at[jnp.array([3, 500, 501, 999])].set(True)
+    idx, ok = stratified_sample(jax.random.PRNGKey(0), mask, 64)
+    assert bool(ok) and set(np.asarray(idx).tolist()) == {3, 500, 501, 999}
+    _, ok = stratified_sample(jax.random.PRNGKey(0), jnp.zeros(10, bool), 4)
+    assert not bool(ok)
+
+
+def test_auto_reset_starts_the_next_task():
+    from envs.search import auto_reset
+
+    step = jax.jit(auto_reset(ENV))
+    task0 = jax.tree.map(lambda x: x[0], TASKS)
+    task1 = jax.tree.map(lambda x: x[1], TASKS)
+    state, _ = jax.jit(ENV.reset)(KEYS[0], task0)
+    for i in range(CFG.env.max_vantage_points):
+        state, obs, reward, done, info = step(KEYS[i], state, jnp.int32(37), task1)
+        if bool(done):
+            break
+    assert bool(done)
+    assert int(state.t) == 1 and not bool(state.done)
+    np.testing.assert_array_equal(np.asarray(state.task.tag), np.asarray(task1.tag))
