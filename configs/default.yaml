@@ -84,3 +84,24 @@ train:  # DQN training
   min_buffer: 10000  # transitions collected before learning starts
   batch_size: 128  # minibatch size
   iterations: 20000  # gradient steps
+
+scenes:  # pile generator and scene banks
+  timestep: 0.002  # physics timestep of the settling simulation (s)
+  settle_steps: 1000  # physics steps a drop is settled for (DESIGN §5: 600-1000)
+  solver_iterations: 4  # Newton solver iterations per step (DESIGN §5)
+  ls_iterations: 8  # Newton line-search iterations per step
+  angular_damping: 0.002  # damping on the free joints' rotational dofs (N m s)
+  train_objects: 35  # objects per training scene (§6.2)
+  max_piles: 3  # training scenes have 0 to this many piles (§6.2)
+  eval_slots: 16  # object slots of an evaluation scene: target + distractors
+  min_distractors: 5  # fewest non-target items of an evaluation scene (§7)
+  max_distractors: 15  # most non-target items of an evaluation scene (§7)
+  pile_spread: 0.05  # σ of a 5-object pile's drop positions about its centre (m); grows as √(objects / 5)
+  pile_margin: 0.15  # pile centres keep this far inside the workspace (m)
+  max_speed: 0.05  # settled: every object's speed below this (m/s)
+  max_spin: 1.0  # settled: every object's angular speed below this (rad/s)
+  max_penetration: 0.003  # settled: no contact penetrates deeper than this (m)
+  max_attempts: 20  # drops tried per scene before the generator gives up
+  visibility_points: 64  # points inside the target that visibility rays aim at
+  camera_grid: 5  # camera positions per axis over the reach box's top and bottom
+  los_visible: 0.5  # LOS: share of target points seen from straight above

@@ -18,3 +18,11 @@ train:
   min_buffer: 64
   batch_size: 16
   iterations: 20
+scenes:
+  settle_steps: 300
+  train_objects: 8
+  eval_slots: 8
+  min_distractors: 3
+  max_distractors: 6
+  visibility_points: 16
+  camera_grid: 3

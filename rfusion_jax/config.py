@@ -252,6 +252,51 @@ class TrainConfig(_Section):
 
 
 @_frozen
+class ScenesConfig(_Section):
+    """Pile generator, evaluation categories and scene banks (§6.2, §7; envs/scenes.py)."""
+
+    timestep: float = _field(0.002, "physics timestep of the settling simulation (s)",
+                             lo=0.0, lo_open=True)
+    settle_steps: int = _field(1000, "physics steps a drop is settled for (DESIGN §5: 600-1000)",
+                               lo=1)
+    solver_iterations: int = _field(4, "Newton solver iterations per step (DESIGN §5)", lo=1)
+    ls_iterations: int = _field(8, "Newton line-search iterations per step", lo=1)
+    angular_damping: float = _field(0.002, "damping on the free joints' rotational dofs (N m s)",
+                                    lo=0.0)
+    train_objects: int = _field(35, "objects per training scene (§6.2)", lo=1)
+    max_piles: int = _field(3, "training scenes have 0 to this many piles (§6.2)", lo=0)
+    eval_slots: int = _field(16, "object slots of an evaluation scene: target + distractors",
+                             lo=2)
+    min_distractors: int = _field(5, "fewest non-target items of an evaluation scene (§7)", lo=1)
+    max_distractors: int = _field(15, "most non-target items of an evaluation scene (§7)", lo=1)
+    pile_spread: float = _field(0.05, "σ of a 5-object pile's drop positions about its centre "
+                                "(m); grows as √(objects / 5)", lo=0.0, lo_open=True)
+    pile_margin: float = _field(0.15, "pile centres keep this far inside the workspace (m)",
+                                lo=0.0)
+    max_speed: float = _field(0.05, "settled: every object's speed below this (m/s)",
+                              lo=0.0, lo_open=True)
+    max_spin: float = _field(1.0, "settled: every object's angular speed below this (rad/s)",
+                             lo=0.0, lo_open=True)
+    max_penetration: float = _field(0.003, "settled: no contact penetrates deeper than this (m)",
+                                    lo=0.0, lo_open=True)
+    max_attempts: int = _field(20, "drops tried per scene before the generator gives up", lo=1)
+    visibility_points: int = _field(64, "points inside the target that visibility rays aim at",
+                                    lo=1)
+    camera_grid: int = _field(5, "camera positions per axis over the reach box's top and bottom",
+                              lo=2)
+    los_visible: float = _field(0.5, "LOS: share of target points seen from straight above",
+                                lo=0.0, lo_open=True, hi=1.0)
+
+    def check(self):
+        if self.max_distractors < self.min_distractors:
+            raise ConfigError("max_distractors", self.max_distractors,
+                              f"must be at least min_distractors {self.min_distractors}")
+        if self.max_distractors + 1 > self.eval_slots:
+            raise ConfigError("eval_slots", self.eval_slots,
+                              f"must hold the target and max_distractors {self.max_distractors}")
+
+
+@_frozen
 class Config(_Section):
     """The whole configuration."""
 
@@ -266,6 +311,7 @@ class Config(_Section):
     env: EnvConfig = _field(EnvConfig, "search environment")
     grasp: GraspConfig = _field(GraspConfig, "grasping")
     train: TrainConfig = _field(TrainConfig, "DQN training")
+    scenes: ScenesConfig = _field(ScenesConfig, "pile generator and scene banks")
 
 
 def _coerce(key: str, value: Any, hint: Any) -> Any:
@@ -388,6 +434,6 @@ def describe(cls: type = Config, prefix: str = "") -> list[tuple[str, Any, str]]
 
 __all__ = [
     "CameraConfig", "Config", "ConfigError", "EnvConfig", "FeaturesConfig", "FusionConfig",
-    "GraspConfig", "LocalizeConfig", "RFConfig", "RewardConfig", "TrainConfig", "WorkspaceConfig",
-    "WristConfig", "config_from_dict", "config_hash", "describe", "load_config", "to_dict",
+    "GraspConfig", "LocalizeConfig", "RFConfig", "RewardConfig", "ScenesConfig", "TrainConfig",
+    "WorkspaceConfig", "WristConfig", "config_from_dict", "config_hash", "describe", "load_config", "to_dict",
 ]
