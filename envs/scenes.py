@@ -9,8 +9,15 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from rfusion_jax.types import (GEOM_BOX, GEOM_CAPSULE, GEOM_CYLINDER, GEOM_ELLIPSOID,
-                               GEOM_PLANE, GEOM_SPHERE, Scene)
+from rfusion_jax.types import (
+    GEOM_BOX,
+    GEOM_CAPSULE,
+    GEOM_CYLINDER,
+    GEOM_ELLIPSOID,
+    GEOM_PLANE,
+    GEOM_SPHERE,
+    Scene,
+)
 
 SUPPORTED_GEOMS = (GEOM_PLANE, GEOM_SPHERE, GEOM_CAPSULE, GEOM_ELLIPSOID, GEOM_CYLINDER, GEOM_BOX)
 _TABLE_TOL = 1e-9  # a plane is the table when it lies at z = 0 with normal +z to this tolerance

@@ -15,8 +15,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from rfusion_jax.config import CameraConfig
-from rfusion_jax.types import (GEOM_BOX, GEOM_CAPSULE, GEOM_CYLINDER, GEOM_ELLIPSOID,
-                               GEOM_PLANE, GEOM_SPHERE, Intrinsics, Scene)
+from rfusion_jax.types import (
+    GEOM_BOX,
+    GEOM_CAPSULE,
+    GEOM_CYLINDER,
+    GEOM_ELLIPSOID,
+    GEOM_PLANE,
+    GEOM_SPHERE,
+    Intrinsics,
+    Scene,
+)
 
 _MINVAL = 1e-15  # MuJoCo's mjMINVAL: a direction component below this counts as zero
 _INF = jnp.inf

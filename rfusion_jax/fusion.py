@@ -116,7 +116,8 @@ def masked_kmeans(key: jax.Array, points: jax.Array, mask: jax.Array, k: int = 4
     w = mask.astype(pts.dtype)
 
     def assign(centres):
-        return jax.nn.one_hot(jnp.argmin(_sq_dist(pts, centres), -1), k, dtype=pts.dtype) * w[:, None]
+        nearest = jnp.argmin(_sq_dist(pts, centres), -1)
+        return jax.nn.one_hot(nearest, k, dtype=pts.dtype) * w[:, None]
 
     def lloyd(centres, _):
         onehot = assign(centres)                                          # (P, k)

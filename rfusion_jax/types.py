@@ -84,7 +84,7 @@ class Intrinsics:
     cy: float
 
     @classmethod
-    def from_fov(cls, width: int, height: int, hfov_deg: float, vfov_deg: float) -> "Intrinsics":
+    def from_fov(cls, width: int, height: int, hfov_deg: float, vfov_deg: float) -> Intrinsics:
         """Intrinsics whose image edges (u = -0.5, W - 0.5) span the given fields of view."""
         import math
 
@@ -93,7 +93,7 @@ class Intrinsics:
         return cls(int(width), int(height), fx, fy, (width - 1) / 2, (height - 1) / 2)
 
     @classmethod
-    def d415(cls, width: int = 64, height: int = 40) -> "Intrinsics":
+    def d415(cls, width: int = 64, height: int = 40) -> Intrinsics:
         """RealSense D415-like: 65° x 40° field of view at any resolution (§6.1)."""
         return cls.from_fov(width, height, 65.0, 40.0)
 
@@ -115,8 +115,8 @@ class VoxelGrid:
         import math
 
         lo, hi = self.bounds
-        return tuple(max(1, int(math.ceil((h - l) / self.resolution - 1e-6)))
-                     for l, h in zip(lo, hi))
+        return tuple(max(1, int(math.ceil((h - lo_) / self.resolution - 1e-6)))
+                     for lo_, h in zip(lo, hi))
 
     @property
     def num_voxels(self) -> int:
@@ -127,7 +127,7 @@ class VoxelGrid:
         """(V, 3) float32 numpy array of voxel centres, flat order (a constant under jit)."""
         import numpy as np
 
-        axes = [l + (np.arange(n) + 0.5) * self.resolution
-                for l, n in zip(self.bounds[0], self.shape)]
+        axes = [lo_ + (np.arange(n) + 0.5) * self.resolution
+                for lo_, n in zip(self.bounds[0], self.shape)]
         grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
         return grid.reshape(-1, 3).astype(np.float32)

@@ -65,9 +65,6 @@ def fusion_figure(depth, intrinsics: Intrinsics, cam_pos, cam_rot, grid: VoxelGr
     nx, ny, nz = grid.shape
     h = grid.resolution
     (x0, y0, z0), (x1, y1, z1) = grid.bounds
-    xs = x0 + (np.arange(nx) + 0.5) * h
-    ys = y0 + (np.arange(ny) + 0.5) * h
-    zs = z0 + (np.arange(nz) + 0.5) * h
     shape3 = (nx, ny, nz)
     poss3, cand3, ids3 = possible.reshape(shape3), candidates.reshape(shape3), \
         cluster_ids.reshape(shape3)
@@ -137,14 +134,16 @@ def fusion_figure(depth, intrinsics: Intrinsics, cam_pos, cam_rot, grid: VoxelGr
     ax.set_title(f"(b) {pre}side section at y = {section_y:.2f} m:\n"
                  "dense cloud ∩ RF shells (Eq. 2)", fontsize=10)
     handles = [
-        Patch(color="0.55", label="possible: behind the surface, above the table, or unseen (top view: in the column)"),
+        Patch(color="0.55", label="possible: behind the surface, above the table, or unseen "
+                                  "(top view: in the column)"),
         Patch(color="0.93", label="seen free (carved)"),
         Line2D([], [], color="k", marker=".", ls="", label="observed surface points"),
         Patch(color="tab:cyan", alpha=0.35, label="RF shell |‖x−tx‖+‖x−rx‖−d| < δ"),
         Patch(color="tab:red", label="candidates (colour = k-means cluster)"),
         Line2D([], [], color="tab:cyan", marker="^", mec="k", ls="", label="antennas"),
         Line2D([], [], color="0.3", marker="s", mec="k", ls="", label="cameras"),
-        Line2D([], [], color="white", marker="X", mec="k", ls="", label="k-means cluster centres (projected)"),
+        Line2D([], [], color="white", marker="X", mec="k", ls="",
+               label="k-means cluster centres (projected)"),
         Line2D([], [], color="gold", marker="*", mec="k", ms=12, ls="", label="true tag"),
     ]
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from envs.scenes import scene_from_mujoco
-from rfusion_jax.camera import (deproject, look_at, pixel_rays, render_depth, top_down_rotation)
+from rfusion_jax.camera import deproject, look_at, pixel_rays, render_depth, top_down_rotation
 from rfusion_jax.types import Intrinsics, Scene
 
 W, H = 48, 32

@@ -9,11 +9,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from rfusion_jax.camera import add_depth_noise, deproject, look_at, render_depth, top_down_rotation
-from rfusion_jax.cloud import (TABLE_PRIOR, carve, carve_margin, empty_grid, fit_table_plane,
-                               voxel_grid_from_config)
+from rfusion_jax.cloud import (
+    TABLE_PRIOR,
+    carve,
+    carve_margin,
+    empty_grid,
+    fit_table_plane,
+    voxel_grid_from_config,
+)
 from rfusion_jax.config import FusionConfig, WorkspaceConfig
 from rfusion_jax.types import Intrinsics, Scene, VoxelGrid
 
@@ -110,7 +117,8 @@ def test_fit_table_plane_finds_tilted_plane_under_40_percent_clutter(seed):
     normal /= np.linalg.norm(normal)
     offset = rng.uniform(-0.05, 0.05)
     # 60% on the plane with 3 mm noise, 40% clutter: boxes' tops and loose points above
-    u = np.cross(normal, [1.0, 0, 0]); u /= np.linalg.norm(u)
+    u = np.cross(normal, [1.0, 0, 0])
+    u /= np.linalg.norm(u)
     w = np.cross(normal, u)
     n_table = int(0.6 * n_pts)
     ab = rng.uniform(-0.4, 0.4, (n_table, 2))

@@ -9,13 +9,21 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings, strategies as st
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
 from sklearn.cluster import KMeans
+from test_cloud import (
+    GRID,
+    INTR,
+    carve_views,
+    pixel_footprint,
+    random_pile,
+    random_views,
+    voxel_index,
+)
 
 from rfusion_jax.fusion import candidate_mask, fuse, kmeans_inertia, masked_kmeans
 from rfusion_jax.types import RangeReading, VoxelGrid
-from test_cloud import (GRID, INTR, carve_views, pixel_footprint, random_pile, random_views,
-                        voxel_index)
 
 DELTA = 0.035
 cand_jit = jax.jit(candidate_mask, static_argnames=("delta", "voxel_size"))
