@@ -101,7 +101,7 @@ scenes:  # pile generator and scene banks
   max_speed: 0.05  # settled: every object's speed below this (m/s)
   max_spin: 1.0  # settled: every object's angular speed below this (rad/s)
   max_penetration: 0.003  # settled: no contact penetrates deeper than this (m)
-  max_attempts: 20  # drops tried per scene before the generator gives up
+  max_attempts: 100  # drops tried per scene before the generator gives up
   visibility_points: 64  # points inside the target that visibility rays aim at
   camera_grid: 5  # camera positions per axis over the reach box's top and bottom
   los_visible: 0.5  # LOS: share of target points seen from straight above

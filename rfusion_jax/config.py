@@ -279,7 +279,7 @@ class ScenesConfig(_Section):
                              lo=0.0, lo_open=True)
     max_penetration: float = _field(0.003, "settled: no contact penetrates deeper than this (m)",
                                     lo=0.0, lo_open=True)
-    max_attempts: int = _field(20, "drops tried per scene before the generator gives up", lo=1)
+    max_attempts: int = _field(100, "drops tried per scene before the generator gives up", lo=1)
     visibility_points: int = _field(64, "points inside the target that visibility rays aim at",
                                     lo=1)
     camera_grid: int = _field(5, "camera positions per axis over the reach box's top and bottom",
