@@ -2,6 +2,7 @@
 
     rfusion demo   [--config PATH] [--set KEY=VALUE ...] [--episodes N] [--seed S]
     rfusion config [--config PATH] [--set KEY=VALUE ...]
+    rfusion scenes --category CATEGORY|train --count N --seed S --out PATH.npz [--backend B]
 
 Errors print one line; `--debug` shows the traceback.
 """
@@ -88,6 +89,31 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def cmd_scenes(args) -> int:
+    from envs.scenes import generate_bank, load_bank, save_bank
+    cfg = _load(args)
+    if args.count < 1:
+        raise ValueError(f"--count must be at least 1, got {args.count}")
+    t0 = time.perf_counter()
+
+    def progress(msg):
+        print(f"  [{time.perf_counter() - t0:6.1f} s] {msg}", flush=True)
+
+    print(f"Generating {args.count} '{args.category}' scenes (seed {args.seed}, backend "
+          f"{args.backend}) ...", flush=True)
+    bank = generate_bank(args.category, args.count, args.seed, cfg, backend=args.backend,
+                         settle_steps=args.settle_steps, progress=progress)
+    path = save_bank(bank, args.out)
+    load_bank(path, expect_category=args.category)  # what was written reads back
+    drops = int(bank.attempts.sum()) + bank.num_scenes
+    print(f"{bank.num_scenes} scenes, {drops} drops settled, "
+          f"{bank.active.sum(1).mean():.1f} active objects per scene, "
+          f"{time.perf_counter() - t0:.0f} s ({bank.header['backend']}); "
+          f"config hash {bank.header['config_hash']}")
+    print(f"wrote {path} ({path.stat().st_size / 1e6:.2f} MB)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="rfusion", description="RF-visual search and retrieval "
                                  "of RFID-tagged objects (RFusion, SenSys 2021) in JAX.")
@@ -100,6 +126,21 @@ def build_parser() -> argparse.ArgumentParser:
                       help="episodes run in one vmapped batch (default: %(default)s)")
     demo.add_argument("--seed", type=int, default=0, help="PRNG seed (default: %(default)s)")
     demo.set_defaults(func=cmd_demo)
+
+    from envs.scenes import CATEGORIES, TRAIN
+    scenes = sub.add_parser("scenes", help="generate a bank of settled scenes (.npz)")
+    _add_config_args(scenes)
+    scenes.add_argument("--category", required=True, choices=[TRAIN, *CATEGORIES],
+                        help="'train' (§6.2) or an evaluation category of Fig. 7")
+    scenes.add_argument("--count", type=int, required=True, help="number of scenes")
+    scenes.add_argument("--seed", type=int, default=0, help="bank seed (default: %(default)s)")
+    scenes.add_argument("--out", type=Path, required=True, help="output .npz path")
+    scenes.add_argument("--backend", default="auto", choices=["auto", "rollout", "mjx"],
+                        help="settling physics: MuJoCo C rollout (CPU default) or MJX "
+                             "(accelerator default) (default: %(default)s)")
+    scenes.add_argument("--settle-steps", type=int, default=None,
+                        help="physics steps per drop (default: scenes.settle_steps)")
+    scenes.set_defaults(func=cmd_scenes)
 
     config = sub.add_parser("config", help="print the resolved config and its hash")
     _add_config_args(config)
