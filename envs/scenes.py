@@ -440,7 +440,7 @@ def model_xml(items: Sequence[int], cfg) -> str:
     for j, k in enumerate(items):
         it = LIBRARY[int(k)]
         size = " ".join(repr(float(s)) for s in it.size)
-        lines.append(f'    <body name="slot{j}"><freejoint/><geom name="{it.name}_{j}" '
+        lines.append(f'    <body name="slot{j}"><freejoint/><geom name="geom{j}" '
                      f'type="{names[it.geom_type]}" size="{size}" mass="{it.mass!r}" '
                      f'friction="{it.friction!r} 0.005 0.0001"/></body>')
     lines += ['  </worldbody>', '</mujoco>']
@@ -494,7 +494,12 @@ def _settle_mjx(models, qpos, steps, batch: int = 1024):
     import jax.numpy as jnp
     from mujoco import mjx
 
-    first = mjx.put_model(models[0])
+    def put(m):  # geom_rbound_hfield is static but serves height fields only: share it
+        mm = mjx.put_model(m)
+        return mm.replace(_impl=mm._impl.replace(geom_rbound_hfield=hfield_rbound))
+
+    hfield_rbound = mjx.put_model(models[0])._impl.geom_rbound_hfield
+    first = put(models[0])
     _, treedef = jax.tree_util.tree_flatten(first)
     d0 = mjx.make_data(first)
 
@@ -511,7 +516,7 @@ def _settle_mjx(models, qpos, steps, batch: int = 1024):
         chunk = models[start:start + batch]
         leaves = []
         for m in chunk:
-            lv, td = jax.tree_util.tree_flatten(mjx.put_model(m))
+            lv, td = jax.tree_util.tree_flatten(put(m))
             if td != treedef:
                 raise ValueError("MJX settles a batch in one program: every scene model must "
                                  "share the slot layout (see slot_layout)")
@@ -961,6 +966,7 @@ def save_bank(bank: Bank, path: str | Path) -> Path:
     try:
         with os.fdopen(fd, "wb") as f:
             np.savez_compressed(f, header=header, **arrays)
+        os.chmod(tmp, 0o644)  # mkstemp makes it private; a bank is data to share
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
