@@ -73,9 +73,11 @@ def fit_table_plane(key: jax.Array, points: jax.Array, valid: jax.Array, hypothe
     chex.assert_rank([points, valid], [2, 1])
     valid = valid & jnp.all(jnp.isfinite(points), axis=-1)
     pts = jnp.where(valid[:, None], points, 0.0)
-    logits = jnp.where(valid, 0.0, -jnp.inf)
-    logits = jnp.where(jnp.any(valid), logits, 0.0)  # no valid point: draw anything, flag below
-    idx = jax.random.categorical(key, logits, shape=(hypotheses, 3))
+    # Three valid points per hypothesis, uniformly: the r-th valid point for uniform ranks r
+    # (no valid point: draws slot 0 and is flagged below).
+    counts = jnp.cumsum(valid.astype(jnp.int32))
+    ranks = jax.random.randint(key, (hypotheses, 3), 0, jnp.maximum(counts[-1], 1))
+    idx = jnp.minimum(jnp.searchsorted(counts, ranks, side="right"), points.shape[0] - 1)
     normals, offsets, ok_h = jax.vmap(_plane_through)(pts[idx])
     dist = jnp.abs(pts @ normals.T + offsets)                           # (N, hypotheses)
     inliers = (dist < threshold) & valid[:, None]
