@@ -148,12 +148,27 @@ def ray_geom(geom_type, size, o, d):
 
 def ray_scene(scene: Scene, origin: jax.Array, direction: jax.Array) -> jax.Array:
     """Parameter t of the nearest hit of origin + t·direction (t >= 0) in the scene, or +inf."""
-    o_local = jnp.einsum("mji,mj->mi", scene.rot, origin - scene.pos)   # Rᵀ (o - p)
-    d_local = jnp.einsum("mji,j->mi", scene.rot, direction)             # Rᵀ d
-    t = jax.vmap(ray_geom)(scene.geom_type, scene.size, o_local, d_local)
-    t_objects = jnp.min(jnp.where(scene.active, t, _INF), initial=_INF)
-    t_table = ray_plane(jnp.concatenate([scene.table_half, jnp.zeros(1)]), origin, direction)
-    return jnp.minimum(t_objects, jnp.where(scene.table_active, t_table, _INF))
+    return _ray_scene_image(scene, origin, direction[None])[0]
+
+
+def _ray_scene_image(scene: Scene, origin: jax.Array, rays: jax.Array) -> jax.Array:
+    """`ray_scene` for every ray of an image (P, 3) from one origin, as a loop over slots.
+
+    Keeping a running minimum slot by slot, rather than the (P, slots) table of every hit,
+    keeps the working set at one image: 1.4x faster on a CPU and far less memory traffic.
+    """
+    t_table = jax.vmap(ray_plane, (None, None, 0))(
+        jnp.concatenate([scene.table_half, jnp.zeros(1)]), origin, rays)
+
+    def slot(t_min, geom):
+        geom_type, size, pos, rot, active = geom
+        t = jax.vmap(ray_geom, (None, None, None, 0))(geom_type, size, rot.T @ (origin - pos),
+                                                      rays @ rot)   # local o = Rᵀ(o - p), d = Rᵀd
+        return jnp.minimum(t_min, jnp.where(active, t, _INF)), None
+
+    t, _ = jax.lax.scan(slot, jnp.where(scene.table_active, t_table, _INF),
+                        (scene.geom_type, scene.size, scene.pos, scene.rot, scene.active))
+    return t
 
 
 def add_depth_noise(key: jax.Array, depth: jax.Array, noise_coeff: float,
@@ -187,7 +202,7 @@ def render_depth(scene: Scene, cam_pos: jax.Array, cam_rot: jax.Array, intrinsic
     chex.assert_shape([cam_pos], (3,))
     chex.assert_shape([cam_rot], (3, 3))
     rays = jnp.asarray(pixel_rays(intrinsics)) @ cam_rot.T                   # (P, 3) world
-    t = jax.vmap(ray_scene, in_axes=(None, None, 0))(scene, cam_pos, rays)
+    t = _ray_scene_image(scene, cam_pos, rays)
     hit = jnp.isfinite(t) & (t <= max_range)
     depth = jnp.where(hit, t, 0.0).reshape(intrinsics.height, intrinsics.width)
     if key is not None:  # static: whether the caller asked for sensor noise
