@@ -193,3 +193,37 @@ def test_auto_reset_starts_the_next_task():
     assert bool(done)
     assert int(state.t) == 1 and not bool(state.done)
     np.testing.assert_array_equal(np.asarray(state.task.tag), np.asarray(task1.tag))
+
+
+EVAL_CFG = load_config(ROOT / "configs/default.yaml", ["fusion.voxel_size=0.03",
+                                                        "camera.width=32", "camera.height=20"])
+EVAL_ENV = SearchEnv(EVAL_CFG)
+CATEGORIES = ["los_scattered", "los_one_pile", "nlos_one_pile", "nlos_two_piles",
+              "nlos_big_small_pile"]
+
+
+def test_no_nan_over_random_rollouts_on_every_category():
+    from envs.scenes import load_bank
+
+    roll = jax.jit(jax.vmap(lambda k, t: rollout(EVAL_ENV, k, t, 15)))
+    for category in CATEGORIES:
+        bank = load_bank(ROOT / f"data/eval_{category}.npz", expect_category=category)
+        tasks = bank.tasks(np.arange(8))
+        out = roll(jax.random.split(jax.random.PRNGKey(1), 8), tasks)
+        for leaf in jax.tree.leaves(out):
+            assert not np.any(np.isnan(np.asarray(leaf, np.float32))), category
+
+
+def test_array_scan_localizes_within_3cm_median_on_the_evaluation_bank():
+    from agents.baselines import array_scan
+    from envs.scenes import load_bank
+
+    scan = jax.jit(jax.vmap(lambda k, t: EVAL_ENV.info(array_scan(EVAL_ENV, k, t))))
+    errors = []
+    for category in CATEGORIES:
+        bank = load_bank(ROOT / f"data/eval_{category}.npz", expect_category=category)
+        info = scan(jax.random.split(jax.random.PRNGKey(2), 12), bank.tasks(np.arange(12)))
+        assert np.all(np.asarray(info["vantage_points"]) == 10)
+        errors.append(np.asarray(info["error"]))
+    errors = np.concatenate(errors)
+    assert np.median(errors) < 0.03, np.median(errors)

@@ -1,0 +1,46 @@
+"""Scripted search baselines, run through the same environment as the trained agent (§9.2).
+
+Each is a jittable function of one environment; callers vmap.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from envs.search import SearchEnv, SearchState, Task
+
+ARRAY_APERTURE = (0.55, 0.40)  # §9.2: 55 cm in x, 40 cm in y, 9 points
+
+
+def array_scan_points(env: SearchEnv) -> jax.Array:
+    """(9, 3) vantage points of the antenna-array baseline: a 3 x 3 grid spanning the §9.2
+    aperture, centred on the reach box, at the middle of its height range, in boustrophedon
+    order (each row reversed after the last, so that the wrist never jumps back)."""
+    lo = jnp.asarray(env.cfg.workspace.reach_lower)
+    hi = jnp.asarray(env.cfg.workspace.reach_upper)
+    mid = 0.5 * (lo + hi)
+    xs = mid[0] + ARRAY_APERTURE[0] * jnp.array([-0.5, 0.0, 0.5])
+    ys = mid[1] + ARRAY_APERTURE[1] * jnp.array([-0.5, 0.0, 0.5])
+    rows = [[(x, y) for x in (xs if i % 2 == 0 else xs[::-1])] for i, y in enumerate(ys)]
+    return jnp.array([(x, y, mid[2]) for row in rows for (x, y) in row])
+
+
+def array_scan(env: SearchEnv, key: jax.Array, task: Task) -> SearchState:
+    """The 9-point array scan (§9.2): visit every point, trilaterate from all the readings,
+    then (in `env.info`) move to the estimate. The stopping rule is off: the scan always takes
+    its nine readings, after the one at the random start pose."""
+    if env.cfg.env.max_vantage_points < 10:
+        raise ValueError("the array scan needs env.max_vantage_points >= 10 "
+                         f"(the start and 9 points), got {env.cfg.env.max_vantage_points}")
+    k_reset, k_run = jax.random.split(key)
+    state, _ = env.reset(k_reset, task)
+
+    def visit(state, xs):
+        k, target = xs
+        state, *_ = env.step_to(k, state, target, stopping_rule=False)
+        return state, None
+
+    points = array_scan_points(env)
+    state, _ = jax.lax.scan(visit, state, (jax.random.split(k_run, len(points)), points))
+    return state
