@@ -2,6 +2,7 @@
 
     rfusion demo   [--config PATH] [--set KEY=VALUE ...] [--episodes N] [--seed S]
     rfusion config [--config PATH] [--set KEY=VALUE ...]
+    rfusion train  [--config PATH] [--set KEY=VALUE ...] (--out RUN_DIR | --resume RUN_DIR)
     rfusion scenes --category CATEGORY|train --count N --seed S --out PATH.npz [--backend B]
 
 Errors print one line; `--debug` shows the traceback.
@@ -114,6 +115,43 @@ def cmd_scenes(args) -> int:
     return 0
 
 
+def cmd_train(args) -> int:
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from agents.trainer import run_training
+    cfg = _load(args)
+    out = args.resume or args.out
+    if out is None:
+        raise ValueError("give --out RUN_DIR for a new run, or --resume RUN_DIR")
+    columns = [TextColumn("[bold]train"), BarColumn(), TextColumn("{task.completed:.0f}/"
+               "{task.total:.0f} it"), TextColumn("{task.fields[rate]}"),
+               TextColumn("{task.fields[stats]}"), TimeRemainingColumn()]
+    with Progress(*columns) as bar:
+        task = bar.add_task("train", total=cfg.train.iterations, rate="", stats="")
+        clock = {"t": time.perf_counter(), "steps": 0.0}
+
+        def on_progress(m):
+            now, steps = time.perf_counter(), float(m["env_steps"])
+            rate = (steps - clock["steps"]) / max(now - clock["t"], 1e-9)
+            clock.update(t=now, steps=steps)
+            bar.update(task, completed=float(m["iteration"]), rate=f"{rate:,.0f} env-steps/s",
+                       stats=f"ε {float(m['epsilon']):.2f}")
+
+        def on_chunk(r):
+            bar.update(task, completed=r["iteration"],
+                       stats=f"return {r['mean_return']:.2f}, eval error "
+                             f"{100 * r['eval_median_error_m']:.1f} cm, travel "
+                             f"{r['eval_median_travel_m']:.2f} m")
+        result = run_training(cfg, out, resume=args.resume is not None,
+                              on_progress=on_progress, on_chunk=on_chunk)
+    print(f"evaluation ({cfg.train.eval_bank}, {result.get('n', 0)} episodes): median error "
+          f"{100 * result.get('median_error_m', float('nan')):.2f} cm, median travel "
+          f"{result.get('median_travel_m', float('nan')):.2f} m, success "
+          f"{100 * result.get('success_rate', float('nan')):.0f}%")
+    print(f"policy: {Path(out) / 'policy.msgpack'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="rfusion", description="RF-visual search and retrieval "
                                  "of RFID-tagged objects (RFusion, SenSys 2021) in JAX.")
@@ -141,6 +179,13 @@ def build_parser() -> argparse.ArgumentParser:
     scenes.add_argument("--settle-steps", type=int, default=None,
                         help="physics steps per drop (default: scenes.settle_steps)")
     scenes.set_defaults(func=cmd_scenes)
+
+    train = sub.add_parser("train", help="train the DQN policy (checkpoints, logs, policy)")
+    _add_config_args(train)
+    train.add_argument("--out", type=Path, help="new run directory")
+    train.add_argument("--resume", type=Path, metavar="RUN_DIR",
+                       help="continue the run in RUN_DIR from its last checkpoint")
+    train.set_defaults(func=cmd_train)
 
     config = sub.add_parser("config", help="print the resolved config and its hash")
     _add_config_args(config)

@@ -77,13 +77,25 @@ grasp:  # grasping
 
 train:  # DQN training
   seed: 0  # PRNG seed
-  num_envs: 256  # parallel environments
+  num_envs: 256  # parallel environments (each iteration steps all of them)
   gamma: 0.9  # discount factor γ
   learning_rate: 0.001  # Adam learning rate
   buffer_size: 100000  # replay buffer capacity (transitions)
   min_buffer: 10000  # transitions collected before learning starts
   batch_size: 128  # minibatch size
-  iterations: 20000  # gradient steps
+  iterations: 20000  # iterations: one step of every env, then the updates
+  updates_per_iteration: 1  # gradient steps per iteration
+  target_update_interval: 100  # iterations between target-network copies
+  double_dqn: true  # double DQN target: online argmax, target value
+  eps_start: 1.0  # ε-greedy: initial exploration rate
+  eps_end: 0.05  # ε-greedy: final exploration rate
+  eps_decay_fraction: 0.5  # fraction of iterations over which ε decays
+  hidden: [256, 256]  # Q-network hidden layer widths
+  bank: data/train.npz  # training scene bank, relative to the repository
+  eval_bank: data/eval_nlos_one_pile.npz  # bank of the periodic evaluation, relative to the repository
+  eval_episodes: 64  # episodes of each periodic evaluation
+  log_interval: 100  # iterations between progress reports
+  checkpoint_interval: 1000  # iterations between checkpoints (and evaluations)
 
 scenes:  # pile generator and scene banks
   timestep: 0.002  # physics timestep of the settling simulation (s)

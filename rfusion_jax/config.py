@@ -237,13 +237,28 @@ class TrainConfig(_Section):
     """DQN training (§6.3)."""
 
     seed: int = _field(0, "PRNG seed")
-    num_envs: int = _field(256, "parallel environments", lo=1)
+    num_envs: int = _field(256, "parallel environments (each iteration steps all of them)", lo=1)
     gamma: float = _field(0.9, "discount factor γ", lo=0.0, hi=1.0)
     learning_rate: float = _field(1e-3, "Adam learning rate", lo=0.0, lo_open=True)
     buffer_size: int = _field(100_000, "replay buffer capacity (transitions)", lo=1)
     min_buffer: int = _field(10_000, "transitions collected before learning starts", lo=1)
     batch_size: int = _field(128, "minibatch size", lo=1)
-    iterations: int = _field(20_000, "gradient steps", lo=1)
+    iterations: int = _field(20_000, "iterations: one step of every env, then the updates", lo=1)
+    updates_per_iteration: int = _field(1, "gradient steps per iteration", lo=1)
+    target_update_interval: int = _field(100, "iterations between target-network copies", lo=1)
+    double_dqn: bool = _field(True, "double DQN target: online argmax, target value")
+    eps_start: float = _field(1.0, "ε-greedy: initial exploration rate", lo=0.0, hi=1.0)
+    eps_end: float = _field(0.05, "ε-greedy: final exploration rate", lo=0.0, hi=1.0)
+    eps_decay_fraction: float = _field(0.5, "fraction of iterations over which ε decays",
+                                       lo=0.0, lo_open=True, hi=1.0)
+    hidden: tuple[int, int] = _field((256, 256), "Q-network hidden layer widths", lo=1)
+    bank: str = _field("data/train.npz", "training scene bank, relative to the repository")
+    eval_bank: str = _field("data/eval_nlos_one_pile.npz",
+                            "bank of the periodic evaluation, relative to the repository")
+    eval_episodes: int = _field(64, "episodes of each periodic evaluation", lo=1)
+    log_interval: int = _field(100, "iterations between progress reports", lo=1)
+    checkpoint_interval: int = _field(1000, "iterations between checkpoints (and evaluations)",
+                                      lo=1)
 
     def check(self):
         if self.min_buffer > self.buffer_size:

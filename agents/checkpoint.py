@@ -1,0 +1,123 @@
+"""Checkpoints and shipped policies: flax msgpack with a JSON header, written atomically.
+
+A file is one msgpack map {"header": <JSON text>, "state": <flax state dict>}. It is read with
+`flax.serialization.msgpack_restore` (no pickle) and checked before use: the format and its
+version, every field the caller expects in the header (observation size, actions, network,
+config hash ...), and the shape and dtype of every array against a template. Anything that does
+not match raises `CheckpointError` saying what.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+from flax import serialization
+
+FORMAT = "rfusion-jax-checkpoint"
+FORMAT_VERSION = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file is missing, corrupt, truncated or does not match what is expected."""
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """Writes `data` to a temporary file beside `path`, syncs it, then renames it over `path`:
+    a crash leaves either the old file or the new one, never a torn one."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the usual permissions
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def save(path: str | Path, tree: Any, header: dict) -> Path:
+    """Saves the pytree `tree` (arrays) with `header` (JSON-serializable) at `path`."""
+    header = {"format": FORMAT, "format_version": FORMAT_VERSION, **header}
+    state = flat_state(tree)
+    blob = serialization.msgpack_serialize({"header": json.dumps(header, sort_keys=True),
+                                            "state": state})
+    write_atomic(Path(path), blob)
+    return Path(path)
+
+
+def read_header(path: str | Path) -> tuple[dict, Any]:
+    """(header, raw state dict) of a checkpoint, after the format checks."""
+    path = Path(path)
+    try:
+        blob = path.read_bytes()
+    except FileNotFoundError:
+        raise CheckpointError(f"{path}: no such checkpoint") from None
+    try:
+        raw = serialization.msgpack_restore(blob)
+    except Exception as e:  # msgpack raises several types on truncated or corrupt input
+        raise CheckpointError(f"{path}: corrupt or truncated checkpoint ({type(e).__name__}: "
+                              f"{e})") from None
+    if not isinstance(raw, dict) or set(raw) != {"header", "state"}:
+        raise CheckpointError(f"{path}: not an rfusion-jax checkpoint (no header and state)")
+    try:
+        header = json.loads(raw["header"])
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"{path}: unreadable header ({e})") from None
+    if header.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: header field 'format' is {header.get('format')!r}, "
+                              f"expected {FORMAT!r}")
+    if header.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(f"{path}: header field 'format_version' is "
+                              f"{header.get('format_version')!r}, this code reads "
+                              f"{FORMAT_VERSION}")
+    return header, raw["state"]
+
+
+def load(path: str | Path, template: Any, expect: dict | None = None) -> tuple[Any, dict]:
+    """Restores a checkpoint onto `template` (a pytree of arrays of the expected shapes).
+
+    Args:
+      path: the file.
+      template: the pytree the state must match, leaf for leaf in shape and dtype.
+      expect: header fields that must equal the given values (e.g. {"obs_size": 16}).
+
+    Returns:
+      (tree, header). Raises `CheckpointError` naming the first mismatch.
+    """
+    header, state = read_header(path)
+    for field, value in (expect or {}).items():
+        if header.get(field) != value:
+            raise CheckpointError(f"{path}: header field {field!r} is {header.get(field)!r}, "
+                                  f"expected {value!r}")
+    want = flat_state(template)
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{path}: the state is not a mapping of arrays")
+    missing, extra = sorted(set(want) - set(state)), sorted(set(state) - set(want))
+    if missing or extra:
+        raise CheckpointError(f"{path}: arrays missing {missing[:5]}, unexpected {extra[:5]}")
+    for name, w in want.items():
+        g = np.asarray(state[name])
+        if g.shape != w.shape or g.dtype != w.dtype:
+            raise CheckpointError(f"{path}: '{name}' has shape {g.shape} {g.dtype}, expected "
+                                  f"{w.shape} {w.dtype}")
+    leaves, treedef = jax.tree_util.tree_flatten(template)
+    names = list(want)
+    return jax.tree_util.tree_unflatten(treedef, [state[n] for n in names]), header
+
+
+def flat_state(tree: Any) -> dict[str, np.ndarray]:
+    """{key path: numpy array} for every leaf, in flattening order (any registered pytree)."""
+    flat, _ = jax.tree_util.tree_flatten_with_path(jax.device_get(tree))
+    return {jax.tree_util.keystr(p): np.asarray(x) for p, x in flat}

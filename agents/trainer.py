@@ -1,0 +1,108 @@
+"""`rfusion train`: chunks of the jitted DQN loop, with logs, evaluations and checkpoints.
+
+Between chunks of `checkpoint_interval` iterations (the only host round trips) it appends the
+chunk's metrics to `metrics.jsonl` and TensorBoard, evaluates the greedy policy on the
+evaluation bank, and writes `checkpoint.msgpack` (the whole loop state) atomically. `resume`
+continues from that file and gives the same result as an uninterrupted run with the same seed,
+because the chunk boundaries are the same. At the end `policy.msgpack` holds the policy.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from agents.checkpoint import CheckpointError, load, save
+from agents.dqn import greedy_policy, make_train, save_policy
+from agents.evaluate import evaluate, run_policy, summary
+from envs.scenes import load_bank
+from rfusion_jax.config import Config, config_hash, to_dict
+
+ROOT = Path(__file__).resolve().parents[1]
+CHECKPOINT = "checkpoint.msgpack"
+POLICY = "policy.msgpack"
+
+
+def bank_path(name: str) -> Path:
+    path = Path(name)
+    return path if path.is_absolute() else ROOT / path
+
+
+def eval_tasks(cfg: Config):
+    """The first `eval_episodes` episodes of the evaluation bank (cycling if it has fewer)."""
+    bank = load_bank(bank_path(cfg.train.eval_bank))
+    scenes, targets = bank.episodes()
+    idx = np.arange(cfg.train.eval_episodes) % len(scenes)
+    return bank.tasks(scenes[idx], targets[idx])
+
+
+def run_training(cfg: Config, out_dir: Path, resume: bool = False,
+                 on_progress: Callable[[dict], None] | None = None,
+                 on_chunk: Callable[[dict], None] | None = None) -> dict:
+    """Trains (or resumes) into `out_dir`; returns the final evaluation summary."""
+    out_dir = Path(out_dir)
+    t = cfg.train
+    bank = load_bank(bank_path(t.bank), expect_category="train")
+    tasks = bank.tasks(*bank.episodes())
+    train = make_train(cfg, tasks, report=on_progress)
+    env = train.env
+    key = jax.random.PRNGKey(t.seed)
+    carry = jax.jit(train.init)(key)
+    header = {"kind": "train-state", "config": to_dict(cfg), "config_hash": config_hash(cfg)}
+    ckpt = out_dir / CHECKPOINT
+    if resume:
+        carry, got = load(ckpt, carry, expect={"kind": "train-state",
+                                               "config_hash": config_hash(cfg)})
+        if got.get("iteration", 0) > t.iterations:
+            raise CheckpointError(f"{ckpt}: at iteration {got['iteration']}, beyond "
+                                  f"train.iterations={t.iterations}")
+    elif ckpt.exists():
+        raise FileExistsError(f"{out_dir} already holds a run; pass --resume to continue it "
+                              f"or choose another --out")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "config.json").write_text(json.dumps(to_dict(cfg), indent=2) + "\n")
+    run = jax.jit(train.run, static_argnums=1)
+    evaluation = eval_tasks(cfg)
+    k_eval = jax.random.PRNGKey(t.seed + 1)
+    writer = _tensorboard(out_dir)
+    done = int(carry.iteration)
+    last_eval = None
+    while done < t.iterations:
+        n = min(t.checkpoint_interval - done % t.checkpoint_interval, t.iterations - done)
+        t0 = time.perf_counter()
+        carry, m = run(carry, n)
+        m = {k: float(v) for k, v in jax.device_get(m).items()}
+        m["env_steps_per_second"] = n * t.num_envs / (time.perf_counter() - t0)
+        done = int(carry.iteration)
+        policy = greedy_policy(train.network, carry.params)
+        last_eval = summary(evaluate(env, lambda k, task: run_policy(env, policy, k, task),
+                                     evaluation, k_eval))
+        record = {**m, **{f"eval_{k}": v for k, v in last_eval.items()}}
+        with open(out_dir / "metrics.jsonl", "a") as f:
+            f.write(json.dumps({k: v if np.isfinite(v) else None for k, v in record.items()})
+                    + "\n")
+        if writer is not None:
+            for k, v in record.items():
+                if np.isfinite(v):
+                    writer.add_scalar(k, v, int(m["env_steps"]))
+            writer.flush()
+        save(ckpt, carry, {**header, "iteration": done})
+        if on_chunk is not None:
+            on_chunk(record)
+    save_policy(out_dir / POLICY, train.network, carry.params, cfg, done,
+                extra={"eval": last_eval, "eval_bank": t.eval_bank})
+    return last_eval or {}
+
+
+def _tensorboard(out_dir: Path):
+    try:
+        from tensorboardX import SummaryWriter
+    except ImportError:  # logs still go to metrics.jsonl
+        return None
+    return SummaryWriter(str(out_dir / "tb"))
+

@@ -1,0 +1,20 @@
+# The shipped policy's training run (`rfusion train --config configs/train.yaml`): 2 cm voxels
+# (8x fewer than the 1 cm evaluation grid, the coarser grid that issue 3 allows for training),
+# thousands of parallel episodes, several gradient steps per iteration of the vectorized loop.
+# Keys not listed take their defaults (configs/default.yaml).
+
+fusion:
+  voxel_size: 0.02
+train:
+  num_envs: 1024
+  iterations: 300
+  updates_per_iteration: 8
+  batch_size: 256
+  buffer_size: 500000
+  min_buffer: 20000
+  target_update_interval: 50
+  learning_rate: 0.0005
+  eps_decay_fraction: 0.6
+  eval_episodes: 128
+  log_interval: 50
+  checkpoint_interval: 100
