@@ -4,7 +4,8 @@ Between chunks of `checkpoint_interval` iterations (the only host round trips) i
 chunk's metrics to `metrics.jsonl` and TensorBoard, evaluates the greedy policy on the
 evaluation bank, and writes `checkpoint.msgpack` (the whole loop state) atomically. `resume`
 continues from that file and gives the same result as an uninterrupted run with the same seed,
-because the chunk boundaries are the same. At the end `policy.msgpack` holds the policy.
+because the chunk boundaries are the same. After every chunk `policy.msgpack` holds the latest
+policy.
 """
 
 from __future__ import annotations
@@ -92,10 +93,11 @@ def run_training(cfg: Config, out_dir: Path, resume: bool = False,
                     writer.add_scalar(k, v, int(m["env_steps"]))
             writer.flush()
         save(ckpt, carry, {**header, "iteration": done})
+        # The latest policy too, so that an interrupted run still leaves one to use.
+        save_policy(out_dir / POLICY, train.network, carry.params, cfg, done,
+                    extra={"eval": last_eval, "eval_bank": t.eval_bank})
         if on_chunk is not None:
             on_chunk(record)
-    save_policy(out_dir / POLICY, train.network, carry.params, cfg, done,
-                extra={"eval": last_eval, "eval_bank": t.eval_bank})
     return last_eval or {}
 
 

@@ -39,10 +39,11 @@ def state_bytes(state) -> int:
 
 def jax_case(env: SearchEnv, bank, batch: int, steps: int, repeats: int, seed: int) -> dict:
     key = jax.random.PRNGKey(seed)
-    n = bank.num_scenes
+    scenes, targets = bank.episodes()
     rng = np.random.default_rng(seed)
-    tasks = bank.tasks(rng.integers(n, size=batch))
-    next_tasks = bank.tasks(rng.integers(n, size=batch))
+    pick = lambda: rng.integers(len(scenes), size=batch)
+    tasks = bank.tasks(scenes[(i := pick())], targets[i])
+    next_tasks = bank.tasks(scenes[(j := pick())], targets[j])
     reset = jax.jit(jax.vmap(env.reset))
     step = auto_reset(env)
 
@@ -182,7 +183,8 @@ def scene_mjcf(scene) -> str:
 
 def reference_case(env: SearchEnv, bank, steps: int, seed: int) -> dict:
     rng = np.random.default_rng(seed)
-    task = jax.tree.map(lambda x: x[0], bank.tasks(rng.integers(bank.num_scenes, size=1)))
+    scenes, targets = bank.episodes()
+    task = jax.tree.map(lambda x: x[0], bank.tasks(scenes[:1], targets[:1]))
     ref = SequentialReference(env, task)
     keys = jax.random.split(jax.random.PRNGKey(seed), steps + 1)
     ref.step(0, keys[0])  # warm-up (compiles the sensor model)
@@ -212,8 +214,8 @@ def main(argv=None) -> dict:
     out = {"benchmark": "env", "backend": jax.default_backend(),
            "device": str(jax.devices()[0]), "config_hash": config_hash(cfg),
            "voxel_size_m": cfg.fusion.voxel_size, "voxels": env.grid.num_voxels,
-           "image": [cfg.camera.width, cfg.camera.height], "max_objects":
-           int(bank.tasks(np.zeros(1, int)).scene.active.shape[-1]), "cases": []}
+           "image": [cfg.camera.width, cfg.camera.height], "max_objects": bank.max_objects,
+           "cases": []}
     for batch in args.batches:
         out["cases"].append(jax_case(env, bank, batch, args.steps, args.repeats, args.seed))
         print(json.dumps(out["cases"][-1]), flush=True)

@@ -5,9 +5,11 @@
 
 fusion:
   voxel_size: 0.02
+env:
+  success_radius: 0.02  # pay only fixes within 2 cm: the policy must buy aperture for accuracy
 train:
   num_envs: 1024
-  iterations: 300
+  iterations: 6000
   updates_per_iteration: 8
   batch_size: 256
   buffer_size: 500000
@@ -16,5 +18,5 @@ train:
   learning_rate: 0.0005
   eps_decay_fraction: 0.6
   eval_episodes: 128
-  log_interval: 50
-  checkpoint_interval: 100
+  log_interval: 100
+  checkpoint_interval: 1000
