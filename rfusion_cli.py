@@ -3,6 +3,7 @@
     rfusion demo   [--config PATH] [--set KEY=VALUE ...] [--episodes N] [--seed S]
     rfusion config [--config PATH] [--set KEY=VALUE ...]
     rfusion train  [--config PATH] [--set KEY=VALUE ...] (--out RUN_DIR | --resume RUN_DIR)
+    rfusion eval   [--policy PATH] [--bank PATH ...] [--methods rfusion,array,random] --out DIR
     rfusion scenes --category CATEGORY|train --count N --seed S --out PATH.npz [--backend B]
 
 Errors print one line; `--debug` shows the traceback.
@@ -143,12 +144,28 @@ def cmd_train(args) -> int:
                              f"{100 * r['eval_median_error_m']:.1f} cm, travel "
                              f"{r['eval_median_travel_m']:.2f} m")
         result = run_training(cfg, out, resume=args.resume is not None,
-                              on_progress=on_progress, on_chunk=on_chunk)
+                              on_progress=on_progress, on_chunk=on_chunk,
+                              init_policy=args.init_policy)
     print(f"evaluation ({cfg.train.eval_bank}, {result.get('n', 0)} episodes): median error "
           f"{100 * result.get('median_error_m', float('nan')):.2f} cm, median travel "
           f"{result.get('median_travel_m', float('nan')):.2f} m, success "
           f"{100 * result.get('success_rate', float('nan')):.0f}%")
     print(f"policy: {Path(out) / 'policy.msgpack'}")
+    return 0
+
+
+def cmd_eval(args) -> int:
+    from agents.evaluate import run_eval
+    banks = args.bank or sorted((ROOT / "data").glob("eval_*.npz"))
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    result = run_eval(args.policy, banks, methods, args.seed, args.out)
+    print(f"{'method':<10} {'n':>5} {'median err':>11} {'p90 err':>8} {'median travel':>14} "
+          f"{'vantage':>8} {'success':>8}")
+    for name, r in result["methods"].items():
+        print(f"{name:<10} {r['n']:>5} {100 * r['median_error_m']:>9.2f}cm "
+              f"{100 * r['p90_error_m']:>6.1f}cm {r['median_travel_m']:>12.2f} m "
+              f"{r['median_vantage_points']:>8.0f} {100 * r['success_rate']:>7.0f}%")
+    print(f"summary: {Path(args.out) / 'summary.json'}")
     return 0
 
 
@@ -185,7 +202,20 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--out", type=Path, help="new run directory")
     train.add_argument("--resume", type=Path, metavar="RUN_DIR",
                        help="continue the run in RUN_DIR from its last checkpoint")
+    train.add_argument("--init-policy", type=Path, metavar="POLICY",
+                       help="start from this policy's network (a second training stage)")
     train.set_defaults(func=cmd_train)
+
+    ev = sub.add_parser("eval", help="evaluate the policy and baselines on scene banks")
+    ev.add_argument("--policy", type=Path, default=ROOT / "checkpoints" / "policy.msgpack",
+                    help="policy file (default: the shipped one)")
+    ev.add_argument("--bank", type=Path, action="append",
+                    help="scene bank (repeatable; default: every data/eval_*.npz)")
+    ev.add_argument("--methods", default="rfusion,array,random",
+                    help="comma-separated methods (default: %(default)s)")
+    ev.add_argument("--seed", type=int, default=0, help="PRNG seed (default: %(default)s)")
+    ev.add_argument("--out", type=Path, required=True, help="output directory")
+    ev.set_defaults(func=cmd_eval)
 
     config = sub.add_parser("config", help="print the resolved config and its hash")
     _add_config_args(config)

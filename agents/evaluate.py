@@ -40,12 +40,85 @@ def evaluate(env: SearchEnv, episode: Callable[[jax.Array, Task], SearchState], 
     return jax.tree.map(np.asarray, info)
 
 
-def summary(info: dict, success_radius: float | None = None) -> dict:
-    """Medians and 90th percentiles of error and travel, vantage points, success rate."""
-    err = info["error"]
+def summary(info: dict) -> dict:
+    """Medians and 90th percentiles of error (norm and per axis) and travel, vantage points,
+    success rate; metres, success as a fraction."""
+    err, xyz = info["error"], info["error_xyz"]
     return {"n": int(err.shape[0]), "median_error_m": float(np.median(err)),
             "p90_error_m": float(np.percentile(err, 90)),
+            "median_error_xyz_m": np.median(xyz, axis=0).tolist(),
+            "p90_error_xyz_m": np.percentile(xyz, 90, axis=0).tolist(),
             "median_travel_m": float(np.median(info["travelled"])),
             "p90_travel_m": float(np.percentile(info["travelled"], 90)),
             "median_vantage_points": float(np.median(info["vantage_points"])),
             "success_rate": float(np.mean(info["success"]))}
+
+
+def method_episodes(env: SearchEnv, policy: Callable[[jax.Array], jax.Array] | None) -> dict:
+    """name -> episode(key, task) for every method this module runs."""
+    from agents.baselines import array_scan
+
+    def random_policy(key, task):
+        k_act, k_run = jax.random.split(key)
+        n = env.cfg.env.max_vantage_points
+        actions = jax.random.randint(k_act, (n,), 0, env.num_actions)
+        k_reset, k_steps = jax.random.split(k_run)
+        state, _ = env.reset(k_reset, task)
+
+        def body(state, xs):
+            k, a = xs
+            state, *_ = env.step(k, state, a)
+            return state, None
+
+        state, _ = jax.lax.scan(body, state, (jax.random.split(k_steps, n - 1), actions[1:]))
+        return state
+
+    methods = {"array": lambda k, t: array_scan(env, k, t), "random": random_policy}
+    if policy is not None:
+        methods["rfusion"] = lambda k, t: run_policy(env, policy, k, t)
+    return methods
+
+
+def run_eval(policy_path, bank_paths, methods, seed: int, out_dir) -> dict:
+    """Every method on every episode of the banks, paired, with the environment built from the
+    policy's own config; writes and returns `summary.json`'s content."""
+    import json
+    import subprocess
+    from pathlib import Path
+
+    from agents.dqn import greedy_policy, load_policy
+    from envs.scenes import load_bank
+    from rfusion_jax.config import config_hash
+
+    cfg, network, params, header = load_policy(policy_path)
+    env = SearchEnv(cfg)
+    episodes = method_episodes(env, greedy_policy(network, params))
+    unknown = [m for m in methods if m not in episodes]
+    if unknown:
+        raise ValueError(f"unknown method(s) {unknown}; choose from {sorted(episodes)}")
+    per_method = {m: [] for m in methods}
+    banks = []
+    for b, path in enumerate(bank_paths):
+        bank = load_bank(path)
+        banks.append({"path": str(path), "category": bank.category,
+                      "scenes": bank.num_scenes})
+        tasks = bank.tasks(*bank.episodes())
+        key = jax.random.fold_in(jax.random.PRNGKey(seed), b)
+        for m in methods:
+            per_method[m].append(evaluate(env, episodes[m], tasks, key))
+    joined = {m: jax.tree.map(lambda *x: np.concatenate(x), *infos)
+              for m, infos in per_method.items()}
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                                cwd=Path(__file__).resolve().parents[1]).stdout.strip()
+    except OSError:
+        commit = ""
+    result = {"methods": {m: summary(info) for m, info in joined.items()}, "bank": banks,
+              "commit": commit, "config_hash": config_hash(cfg), "seed": seed,
+              "policy": str(policy_path), "policy_iteration": header.get("iteration")}
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "summary.json").write_text(json.dumps(result, indent=2) + "\n")
+    np.savez_compressed(out / "episodes.npz", **{f"{m}.{k}": v for m, info in joined.items()
+                                                 for k, v in info.items()})
+    return result

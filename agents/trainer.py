@@ -19,7 +19,7 @@ import jax
 import numpy as np
 
 from agents.checkpoint import CheckpointError, load, save
-from agents.dqn import greedy_policy, make_train, save_policy
+from agents.dqn import greedy_policy, load_policy, make_train, save_policy
 from agents.evaluate import evaluate, run_policy, summary
 from envs.scenes import load_bank
 from rfusion_jax.config import Config, config_hash, to_dict
@@ -44,8 +44,13 @@ def eval_tasks(cfg: Config):
 
 def run_training(cfg: Config, out_dir: Path, resume: bool = False,
                  on_progress: Callable[[dict], None] | None = None,
-                 on_chunk: Callable[[dict], None] | None = None) -> dict:
-    """Trains (or resumes) into `out_dir`; returns the final evaluation summary."""
+                 on_chunk: Callable[[dict], None] | None = None,
+                 init_policy: Path | None = None) -> dict:
+    """Trains (or resumes) into `out_dir`; returns the final evaluation summary.
+
+    `init_policy` starts a new run from a saved policy's network (online and target) instead
+    of a random one: a second stage of training, with its own schedule.
+    """
     out_dir = Path(out_dir)
     t = cfg.train
     bank = load_bank(bank_path(t.bank), expect_category="train")
@@ -55,6 +60,16 @@ def run_training(cfg: Config, out_dir: Path, resume: bool = False,
     key = jax.random.PRNGKey(t.seed)
     carry = jax.jit(train.init)(key)
     header = {"kind": "train-state", "config": to_dict(cfg), "config_hash": config_hash(cfg)}
+    if init_policy is not None and not resume:
+        _, network, params, policy_header = load_policy(init_policy)
+        shape = lambda n: (n.num_actions, tuple(n.hidden))  # noqa: E731
+        if shape(network) != shape(train.network):
+            raise CheckpointError(f"{init_policy}: its network (actions, hidden) "
+                                  f"{shape(network)} differs from this config's "
+                                  f"{shape(train.network)}")
+        carry = carry.replace(params=params, target_params=params)
+        header["init_policy"] = {"path": str(init_policy),
+                                 "iteration": policy_header.get("iteration")}
     ckpt = out_dir / CHECKPOINT
     if resume:
         carry, got = load(ckpt, carry, expect={"kind": "train-state",
@@ -85,20 +100,25 @@ def run_training(cfg: Config, out_dir: Path, resume: bool = False,
                                      evaluation, k_eval))
         record = {**m, **{f"eval_{k}": v for k, v in last_eval.items()}}
         with open(out_dir / "metrics.jsonl", "a") as f:
-            f.write(json.dumps({k: v if np.isfinite(v) else None for k, v in record.items()})
-                    + "\n")
+            f.write(json.dumps({k: v if not _scalar(v) or np.isfinite(v) else None
+                                for k, v in record.items()}) + "\n")
         if writer is not None:
             for k, v in record.items():
-                if np.isfinite(v):
+                if _scalar(v) and np.isfinite(v):
                     writer.add_scalar(k, v, int(m["env_steps"]))
             writer.flush()
         save(ckpt, carry, {**header, "iteration": done})
         # The latest policy too, so that an interrupted run still leaves one to use.
         save_policy(out_dir / POLICY, train.network, carry.params, cfg, done,
-                    extra={"eval": last_eval, "eval_bank": t.eval_bank})
+                    extra={"eval": last_eval, "eval_bank": t.eval_bank,
+                           "init_policy": header.get("init_policy")})
         if on_chunk is not None:
             on_chunk(record)
     return last_eval or {}
+
+
+def _scalar(v) -> bool:
+    return isinstance(v, (int, float))
 
 
 def _tensorboard(out_dir: Path):
