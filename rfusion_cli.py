@@ -158,7 +158,7 @@ def cmd_eval(args) -> int:
     from agents.evaluate import run_eval
     banks = args.bank or sorted((ROOT / "data").glob("eval_*.npz"))
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    result = run_eval(args.policy, banks, methods, args.seed, args.out)
+    result = run_eval(args.policy, banks, methods, args.seed, args.out, tuple(args.overrides))
     print(f"{'method':<10} {'n':>5} {'median err':>11} {'p90 err':>8} {'median travel':>14} "
           f"{'vantage':>8} {'success':>8}")
     for name, r in result["methods"].items():
@@ -215,6 +215,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="comma-separated methods (default: %(default)s)")
     ev.add_argument("--seed", type=int, default=0, help="PRNG seed (default: %(default)s)")
     ev.add_argument("--out", type=Path, required=True, help="output directory")
+    ev.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a value of the policy's config, e.g. --set "
+                         "localize.stop_tol=0.03 (repeatable)")
     ev.set_defaults(func=cmd_eval)
 
     config = sub.add_parser("config", help="print the resolved config and its hash")

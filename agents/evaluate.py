@@ -79,18 +79,21 @@ def method_episodes(env: SearchEnv, policy: Callable[[jax.Array], jax.Array] | N
     return methods
 
 
-def run_eval(policy_path, bank_paths, methods, seed: int, out_dir) -> dict:
+def run_eval(policy_path, bank_paths, methods, seed: int, out_dir,
+             overrides: tuple[str, ...] = ()) -> dict:
     """Every method on every episode of the banks, paired, with the environment built from the
-    policy's own config; writes and returns `summary.json`'s content."""
+    policy's own config (plus dotted `overrides`); writes and returns `summary.json`'s
+    content."""
     import json
     import subprocess
     from pathlib import Path
 
     from agents.dqn import greedy_policy, load_policy
     from envs.scenes import load_bank
-    from rfusion_jax.config import config_hash
+    from rfusion_jax.config import config_from_dict, config_hash, to_dict
 
     cfg, network, params, header = load_policy(policy_path)
+    cfg = config_from_dict(to_dict(cfg), overrides)
     env = SearchEnv(cfg)
     episodes = method_episodes(env, greedy_policy(network, params))
     unknown = [m for m in methods if m not in episodes]
@@ -115,7 +118,8 @@ def run_eval(policy_path, bank_paths, methods, seed: int, out_dir) -> dict:
         commit = ""
     result = {"methods": {m: summary(info) for m, info in joined.items()}, "bank": banks,
               "commit": commit, "config_hash": config_hash(cfg), "seed": seed,
-              "policy": str(policy_path), "policy_iteration": header.get("iteration")}
+              "policy": str(policy_path), "policy_iteration": header.get("iteration"),
+              "overrides": list(overrides)}
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(result, indent=2) + "\n")

@@ -1,0 +1,175 @@
+"""The DQN pieces against plain references, the jitted loop end to end, checkpoints, resume."""
+
+import collections
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from agents.checkpoint import CheckpointError, load, read_header, save
+from agents.dqn import (HParams, QNetwork, epsilon, load_policy, make_train, replay_add,
+                        replay_init, replay_sample, save_policy, td_loss)
+from envs.scenes import load_bank
+from envs.search import OBS_SIZE
+from rfusion_jax.config import load_config
+
+ROOT = Path(__file__).resolve().parents[1]
+CFG = load_config(ROOT / "configs/smoke.yaml", ["train.log_interval=5"])
+
+
+def test_replay_is_a_ring_buffer():
+    buf = replay_init(5)
+    ref = collections.deque(maxlen=5)
+    rng = np.random.default_rng(0)
+    for step in range(4):
+        n = 3
+        obs = rng.normal(size=(n, OBS_SIZE)).astype(np.float32)
+        act = rng.integers(0, 75, n)
+        buf = replay_add(buf, obs, act, np.full(n, step, np.float32), obs + 1, np.zeros(n, bool))
+        ref.extend(zip(obs, act))
+    assert int(buf.size) == 5 and int(buf.ptr) == 12 % 5
+    stored = {(tuple(np.round(o, 5)), int(a)) for o, a in zip(np.asarray(buf.obs),
+                                                                np.asarray(buf.action))}
+    assert stored == {(tuple(np.round(o, 5)), int(a)) for o, a in ref}
+    obs, act, rew, nxt, done = replay_sample(jax.random.PRNGKey(0), buf, 64)
+    assert obs.shape == (64, OBS_SIZE) and np.all(np.isin(np.asarray(act), np.asarray(buf.action)))
+
+
+@pytest.mark.parametrize("double", [True, False])
+def test_td_loss_matches_a_numpy_reference(double):
+    net = QNetwork(7, (16,))
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(0), 3)
+    params = net.init(k1, jnp.zeros((1, OBS_SIZE)))
+    target = net.init(k2, jnp.zeros((1, OBS_SIZE)))
+    rng = np.random.default_rng(1)
+    obs, nxt = (rng.normal(size=(32, OBS_SIZE)).astype(np.float32) for _ in range(2))
+    act = rng.integers(0, 7, 32)
+    rew = rng.normal(size=32).astype(np.float32)
+    done = rng.random(32) < 0.3
+    got = float(td_loss(params, target, net, (obs, act, rew, nxt, done), 0.9, double))
+    q = np.asarray(net.apply(params, obs), np.float64)
+    qn_t = np.asarray(net.apply(target, nxt), np.float64)
+    a_star = np.argmax(np.asarray(net.apply(params, nxt)) if double else qn_t, axis=1)
+    y = rew + 0.9 * (1 - done) * qn_t[np.arange(32), a_star]
+    err = q[np.arange(32), act] - y
+    huber = np.where(np.abs(err) <= 1, 0.5 * err**2, np.abs(err) - 0.5)
+    assert got == pytest.approx(huber.mean(), rel=1e-5)
+
+
+def test_epsilon_decays_linearly_then_holds():
+    t = CFG.train
+    horizon = t.eps_decay_fraction * t.iterations
+    for it in (0, horizon / 2, horizon, 2 * horizon):
+        expect = t.eps_start + min(it / horizon, 1) * (t.eps_end - t.eps_start)
+        assert float(epsilon(CFG, jnp.float32(it), jnp.float32(t.eps_end))) == pytest.approx(
+            expect, abs=1e-6)
+
+
+@pytest.fixture(scope="module")
+def tasks():
+    bank = load_bank(ROOT / "data/train.npz", expect_category="train")
+    scenes, targets = bank.episodes()
+    return bank.tasks(scenes[:16], targets[:16])
+
+
+def test_train_runs_jitted_and_learns_something(tasks):
+    reports = []
+    train = make_train(CFG, tasks, report=lambda m: reports.append(float(m["iteration"])))
+    carry0 = jax.jit(train.init)(jax.random.PRNGKey(0))
+    carry, summary = jax.jit(train)(jax.random.PRNGKey(0))
+    jax.effects_barrier()
+    assert reports == [5.0, 10.0, 15.0, 20.0]  # progress through jax.debug.callback
+    assert int(carry.iteration) == CFG.train.iterations
+    assert int(carry.replay.size) == CFG.train.iterations * CFG.train.num_envs
+    for leaf in jax.tree.leaves(carry.params):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+    changed = jax.tree.map(lambda a, b: bool(jnp.any(a != b)), carry.params, carry0.params)
+    assert any(jax.tree.leaves(changed))  # gradient steps happened after min_buffer
+    assert np.isfinite(float(summary["loss"])) and float(summary["episodes"]) > 0
+
+
+def test_sweep_over_seeds_and_learning_rates_in_one_compile(tasks):
+    train = make_train(CFG, tasks)
+    hp = HParams.from_config(CFG)
+    hps = jax.tree.map(lambda x: jnp.stack([x, x]), hp).replace(
+        learning_rate=jnp.array([1e-3, 1e-2]))
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    carry, summary = jax.jit(jax.vmap(train))(keys, hps)
+    w = [np.asarray(jax.tree.leaves(carry.params)[0][i]) for i in range(2)]
+    assert not np.allclose(w[0], w[1])
+    assert summary["loss"].shape == (2,)
+
+
+def test_checkpoints_round_trip_and_refuse_bad_files(tmp_path):
+    tree = {"a": jnp.arange(6.0).reshape(2, 3), "b": {"c": jnp.ones(4, jnp.int32)}}
+    path = save(tmp_path / "x.msgpack", tree, {"kind": "test", "step": 3})
+    back, header = load(path, tree, expect={"kind": "test"})
+    np.testing.assert_array_equal(np.asarray(back["a"]), np.asarray(tree["a"]))
+    assert header["step"] == 3 and not list(tmp_path.glob(".*tmp"))
+    with pytest.raises(CheckpointError, match="'kind'"):
+        load(path, tree, expect={"kind": "other"})
+    with pytest.raises(CheckpointError, match="shape"):
+        load(path, {"a": jnp.zeros((3, 2)), "b": {"c": jnp.ones(4, jnp.int32)}})
+    with pytest.raises(CheckpointError, match="missing"):
+        load(path, {"a": tree["a"]} | {"b": {"c": tree["b"]["c"], "d": jnp.zeros(1)}})
+    blob = path.read_bytes()
+    (tmp_path / "cut.msgpack").write_bytes(blob[: len(blob) // 2])
+    with pytest.raises(CheckpointError, match="corrupt or truncated"):
+        read_header(tmp_path / "cut.msgpack")
+    (tmp_path / "junk.msgpack").write_bytes(b"\x00not msgpack at all")
+    with pytest.raises(CheckpointError):
+        read_header(tmp_path / "junk.msgpack")
+    with pytest.raises(CheckpointError, match="no such"):
+        read_header(tmp_path / "missing.msgpack")
+
+
+def test_policy_files_round_trip_and_refuse_other_observation_sizes(tmp_path):
+    net = QNetwork(75, tuple(CFG.train.hidden))
+    params = net.init(jax.random.PRNGKey(0), jnp.zeros((1, OBS_SIZE)))
+    path = save_policy(tmp_path / "p.msgpack", net, params, CFG, 7)
+    cfg, net2, params2, header = load_policy(path)
+    assert cfg == CFG and header["iteration"] == 7
+    x = jnp.ones((1, OBS_SIZE))
+    np.testing.assert_allclose(np.asarray(net2.apply(params2, x)), np.asarray(net.apply(params, x)))
+    with pytest.raises(CheckpointError, match="obs_size"):
+        load_policy(path, obs_size=OBS_SIZE + 3)
+
+
+def test_shipped_policy_loads():
+    cfg, net, params, header = load_policy(ROOT / "checkpoints/policy.msgpack")
+    assert header["obs_size"] == OBS_SIZE and net.num_actions == 75
+
+
+def test_resume_gives_the_same_result_as_an_uninterrupted_run(tmp_path, tasks):
+    from agents import trainer
+
+    cfg = load_config(ROOT / "configs/smoke.yaml", ["train.checkpoint_interval=10",
+                                                    "train.eval_episodes=2"])
+    trainer.run_training(cfg, tmp_path / "full")
+
+    class Stop(Exception):
+        pass
+
+    def interrupt(record):
+        raise Stop
+
+    with pytest.raises(Stop):
+        trainer.run_training(cfg, tmp_path / "cut", on_chunk=interrupt)
+    header, _ = read_header(tmp_path / "cut" / trainer.CHECKPOINT)
+    assert header["iteration"] == 10
+    with pytest.raises(FileExistsError):
+        trainer.run_training(cfg, tmp_path / "cut")
+    trainer.run_training(cfg, tmp_path / "cut", resume=True)
+    _, _, full, _ = load_policy(tmp_path / "full" / trainer.POLICY)
+    _, _, resumed, _ = load_policy(tmp_path / "cut" / trainer.POLICY)
+    for a, b in zip(jax.tree.leaves(full), jax.tree.leaves(resumed)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    lines = [json.loads(x) for x in (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in lines] == [10.0, 20.0]
+    other = load_config(ROOT / "configs/smoke.yaml", ["train.checkpoint_interval=10",
+                                                      "train.eval_episodes=2", "train.seed=5"])
+    with pytest.raises(CheckpointError, match="config_hash"):
+        trainer.run_training(other, tmp_path / "cut", resume=True)
