@@ -1,6 +1,6 @@
 """The `rfusion` command line: the one entry point above every package.
 
-    rfusion demo   [--config PATH] [--set KEY=VALUE ...] [--episodes N] [--seed S]
+    rfusion demo   [--policy PATH] [--set KEY=VALUE ...] [--episodes N] [--seed S] [--out DIR]
     rfusion config [--config PATH] [--set KEY=VALUE ...]
     rfusion train  [--config PATH] [--set KEY=VALUE ...] (--out RUN_DIR | --resume RUN_DIR)
     rfusion eval   [--policy PATH] [--bank PATH ...] [--methods rfusion,array,random] --out DIR
@@ -50,44 +50,65 @@ def cmd_demo(args) -> int:
     import jax
     import numpy as np
 
-    from envs.synthetic import run_episode, sample_problem
-    cfg = _load(args)
+    from agents.baselines import array_scan
+    from agents.dqn import greedy_policy, load_policy
+    from agents.evaluate import run_policy
+    from envs.scenes import CATEGORIES, load_bank
+    from envs.search import SearchEnv
+    from rfusion_jax.config import config_from_dict, to_dict
+    from rfusion_jax.viz import save_demo_figure
+
     if args.episodes < 1:
         raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
+    print("1. Dense RF-visual fusion on a small pile (render, carve, Eq. 2, k-means) ...",
+          flush=True)
+    figure = save_demo_figure(Path(args.out) / "fusion.png", seed=args.seed)
+    print(f"   figure: {figure}")
 
-    def episode(key):
-        k_problem, k_run = jax.random.split(key)
-        tag, axis, start = sample_problem(k_problem, cfg)
-        return tag, run_episode(k_run, cfg, tag, axis, start)
+    cfg, network, params, header = load_policy(args.policy)
+    cfg = config_from_dict(to_dict(cfg), args.overrides)
+    env = SearchEnv(cfg)
+    policy = greedy_policy(network, params)
+    methods = {"rfusion": jax.jit(jax.vmap(lambda k, t: run_policy(env, policy, k, t))),
+               "array scan": jax.jit(jax.vmap(lambda k, t: array_scan(env, k, t)))}
+    info = jax.jit(jax.vmap(env.info))
+    print(f"2. Search with the shipped policy ({args.policy}, iteration "
+          f"{header.get('iteration')}) and the 9-point array scan (§9.2) on the first "
+          f"{args.episodes} built-in scenes of each category (compiling ...)", flush=True)
+    print(f"   {'category':<20} {'method':<11} {'median error':>12} {'median travel':>14} "
+          f"{'vantage points':>15}")
+    totals = {m: {"error": [], "travelled": []} for m in methods}
+    shown = None
+    for c, category in enumerate(CATEGORIES):
+        bank = load_bank(ROOT / "data" / f"eval_{category}.npz", expect_category=category)
+        scenes, targets = bank.episodes()
+        n = min(args.episodes, len(scenes))
+        tasks = bank.tasks(scenes[:n], targets[:n])
+        keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(args.seed), c), n)
+        for name, run in methods.items():
+            states = run(keys, tasks)
+            r = jax.tree.map(np.asarray, info(states))
+            totals[name]["error"] += list(r["error"])
+            totals[name]["travelled"] += list(r["travelled"])
+            print(f"   {category:<20} {name:<11} {100 * np.median(r['error']):>10.1f} cm "
+                  f"{np.median(r['travelled']):>12.2f} m {np.median(r['vantage_points']):>15.0f}")
+            if name == "rfusion" and category.startswith("nlos") and shown is None:
+                shown = (category, jax.tree.map(lambda x: np.asarray(x[0]), states))
+    ours, scan = (np.median(totals[m]["travelled"]) for m in methods)
+    print(f"   all: rfusion travels {ours:.2f} m against the scan's {scan:.2f} m "
+          f"({scan / ours:.1f}x less), median error "
+          f"{100 * np.median(totals['rfusion']['error']):.1f} cm against "
+          f"{100 * np.median(totals['array scan']['error']):.1f} cm")
 
-    keys = jax.random.split(jax.random.PRNGKey(args.seed), args.episodes)
-    print(f"RF-only search (greedy RF-DOP policy) for {args.episodes} random tags; "
-          f"compiling ...", flush=True)
-    t0 = time.perf_counter()
-    tags, ep = jax.block_until_ready(jax.jit(jax.vmap(episode))(keys))
-    elapsed = time.perf_counter() - t0
-    tags, ep = np.asarray(tags), jax.tree.map(np.asarray, ep)
-
-    print(f"\nEpisode 0: tag at {_fmt_xyz(tags[0])} m")
-    print(" vp  wrist (m)                  yaw°  round trip (m)  estimate (m)               fix")
-    for t in np.flatnonzero(ep.visited[0]):
-        rt = f"{ep.round_trip[0, t]:.3f}" if ep.valid[0, t] else "no read"
-        print(f" {t + 1:2d}  {_fmt_xyz(ep.wrist[0, t])}  {np.rad2deg(ep.yaw[0, t]):4.0f}  "
-              f"{rt:>14}  {_fmt_xyz(ep.estimate[0, t])}  {'ok' if ep.estimate_ok[0, t] else '-'}")
-    print(f" -> grasp at {_fmt_xyz(ep.final[0])}: error {100 * ep.error[0]:.1f} cm, "
-          f"travelled {ep.travelled[0]:.2f} m, reward {ep.reward[0]:.2f}"
-          f"{'' if ep.stopped[0] else ' (stopping rule never fired)'}")
-
-    success = ep.error <= cfg.env.success_radius
-    print(f"\nOver {args.episodes} episodes ({args.episodes / elapsed:.0f} episodes/s "
-          f"including compilation, {jax.default_backend()}):")
-    print(f"  localization error  median {100 * np.median(ep.error):.1f} cm, "
-          f"90th percentile {100 * np.percentile(ep.error, 90):.1f} cm")
-    print(f"  travelled distance  median {np.median(ep.travelled):.2f} m, "
-          f"vantage points median {np.median(ep.n_vantage):.0f}")
-    print(f"  success (within {100 * cfg.env.success_radius:.0f} cm) {100 * success.mean():.0f}%,"
-          f" stopping rule fired {100 * ep.stopped.mean():.0f}%, "
-          f"mean reward {ep.reward.mean():.2f}")
+    category, s = shown
+    print(f"3. One rfusion episode ({category}, scene 0): tag hidden at {_fmt_xyz(s.task.tag)} m")
+    print("   vp  wrist (m)                  round trip (m)")
+    for t in range(int(s.t)):
+        rt = f"{s.round_trip[t]:.3f}" if s.valid[t] else "no read"
+        print(f"   {t + 1:2d}  {_fmt_xyz(s.wrists[t])}  {rt:>14}")
+    err = float(np.linalg.norm(s.estimate - s.task.tag))
+    print(f"   -> stopped by the (4 cm, 2x) rule; estimate {_fmt_xyz(s.estimate)} m, error "
+          f"{100 * err:.1f} cm; the gripper moves above it to grasp")
     return 0
 
 
@@ -175,11 +196,17 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     sub = ap.add_subparsers(dest="command", required=True)
 
-    demo = sub.add_parser("demo", help="run search episodes on synthetic geometry and report")
-    _add_config_args(demo)
-    demo.add_argument("--episodes", type=int, default=256,
-                      help="episodes run in one vmapped batch (default: %(default)s)")
+    demo = sub.add_parser("demo", help="the fusion figure, then the shipped policy searching "
+                          "the built-in scenes beside the array scan")
+    demo.add_argument("--policy", type=Path, default=ROOT / "checkpoints" / "policy.msgpack",
+                      help="policy file (default: the shipped one)")
+    demo.add_argument("--set", dest="overrides", action="append", default=[],
+                      metavar="KEY=VALUE", help="override a value of the policy's config")
+    demo.add_argument("--episodes", type=int, default=4,
+                      help="scenes per category (default: %(default)s)")
     demo.add_argument("--seed", type=int, default=0, help="PRNG seed (default: %(default)s)")
+    demo.add_argument("--out", type=Path, default=Path("runs/demo"),
+                      help="where the figure goes (default: %(default)s)")
     demo.set_defaults(func=cmd_demo)
 
     from envs.scenes import CATEGORIES, TRAIN

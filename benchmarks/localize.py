@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.optimize import least_squares
 
-from envs.synthetic import antennas, sample_problem
+from envs.search import antennas
 from rfusion_jax.config import load_config
 from rfusion_jax.localize import trilaterate
 from rfusion_jax.rf import sample_range
@@ -30,11 +30,23 @@ from rfusion_jax.rf import sample_range
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def sample_problem(key, cfg):
+    """A tag uniform in the workspace with a dipole at a random yaw, tilted up to 30° from the
+    table (tags on items lying on it), and its unit axis."""
+    k_tag, k_axis = jax.random.split(key)
+    tag = jax.random.uniform(k_tag, (3,), minval=jnp.asarray(cfg.workspace.lower),
+                             maxval=jnp.asarray(cfg.workspace.upper))
+    yaw, tilt = jax.random.uniform(k_axis, (2,), minval=jnp.array([0.0, -jnp.pi / 6]),
+                                   maxval=jnp.array([jnp.pi, jnp.pi / 6]))
+    axis = jnp.array([jnp.cos(yaw) * jnp.cos(tilt), jnp.sin(yaw) * jnp.cos(tilt), jnp.sin(tilt)])
+    return tag, axis
+
+
 def make_problems(key, cfg, n_problems: int, n_vantage: int):
     """Stacked (tag, tx, rx, round_trip, valid) for `n_problems` random problems."""
     def one(k):
         k_prob, k_wrist, k_yaw, k_read = jax.random.split(k, 4)
-        tag, axis, _ = sample_problem(k_prob, cfg)
+        tag, axis = sample_problem(k_prob, cfg)
         wrists = jax.random.uniform(k_wrist, (n_vantage, 3),
                                     minval=jnp.asarray(cfg.workspace.reach_lower),
                                     maxval=jnp.asarray(cfg.workspace.reach_upper))

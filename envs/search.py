@@ -63,6 +63,8 @@ class SearchState:
     t: jax.Array             # () int32: vantage points taken
     done: jax.Array          # () bool
     travelled: jax.Array     # () m along the vantage points so far
+    wrists: jax.Array        # (T, 3) wrist position of each vantage point
+    yaws: jax.Array          # (T,) gripper yaw of each reading
     tx: jax.Array            # (T, 3) antennas of each reading
     rx: jax.Array            # (T, 3)
     round_trip: jax.Array    # (T,) 0 where invalid
@@ -210,6 +212,7 @@ class SearchEnv:
         violations = s.violations + (shell & reading.valid).astype(jnp.uint8)
         slot = s.t
         s = s.replace(wrist=wrist, yaw=yaw, t=s.t + 1, possible=possible,
+                      wrists=s.wrists.at[slot].set(wrist), yaws=s.yaws.at[slot].set(yaw),
                       violations=jnp.minimum(violations, 250).astype(jnp.uint8),
                       tx=s.tx.at[slot].set(tx), rx=s.rx.at[slot].set(rx),
                       round_trip=s.round_trip.at[slot].set(reading.round_trip),
@@ -280,6 +283,7 @@ class SearchEnv:
         s = SearchState(
             task=task, wrist=wrist, yaw=yaw, t=jnp.zeros((), jnp.int32),
             done=jnp.zeros((), bool), travelled=jnp.zeros(()),
+            wrists=jnp.zeros((t_max, 3)), yaws=jnp.zeros(t_max),
             tx=jnp.zeros((t_max, 3)), rx=jnp.zeros((t_max, 3)), round_trip=jnp.zeros(t_max),
             valid=jnp.zeros(t_max, bool), plane=jnp.asarray(TABLE_PRIOR),
             possible=jnp.ones(v, bool),

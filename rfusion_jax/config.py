@@ -450,5 +450,6 @@ def describe(cls: type = Config, prefix: str = "") -> list[tuple[str, Any, str]]
 __all__ = [
     "CameraConfig", "Config", "ConfigError", "EnvConfig", "FeaturesConfig", "FusionConfig",
     "GraspConfig", "LocalizeConfig", "RFConfig", "RewardConfig", "ScenesConfig", "TrainConfig",
-    "WorkspaceConfig", "WristConfig", "config_from_dict", "config_hash", "describe", "load_config", "to_dict",
+    "WorkspaceConfig", "WristConfig", "config_from_dict", "config_hash", "describe",
+    "load_config", "to_dict",
 ]

@@ -10,8 +10,18 @@ import numpy as np
 import pytest
 
 from agents.checkpoint import CheckpointError, load, read_header, save
-from agents.dqn import (HParams, QNetwork, epsilon, load_policy, make_train, replay_add,
-                        replay_init, replay_sample, save_policy, td_loss)
+from agents.dqn import (
+    HParams,
+    QNetwork,
+    epsilon,
+    load_policy,
+    make_train,
+    replay_add,
+    replay_init,
+    replay_sample,
+    save_policy,
+    td_loss,
+)
 from envs.scenes import load_bank
 from envs.search import OBS_SIZE
 from rfusion_jax.config import load_config

@@ -227,3 +227,11 @@ def test_array_scan_localizes_within_3cm_median_on_the_evaluation_bank():
         errors.append(np.asarray(info["error"]))
     errors = np.concatenate(errors)
     assert np.median(errors) < 0.03, np.median(errors)
+
+
+def test_action_grid_is_the_papers_75_moves():
+    grid = np.asarray(action_grid(load_config(ROOT / "configs/paper.yaml")))
+    assert grid.shape == (75, 3)
+    for axis, step, half in zip(range(3), (0.1, 0.15, 0.025), (0.2, 0.3, 0.025)):
+        values = np.unique(grid[:, axis].round(6))
+        np.testing.assert_allclose(values, np.arange(-half, half + 1e-9, step), atol=1e-6)
