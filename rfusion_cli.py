@@ -140,7 +140,13 @@ def cmd_scenes(args) -> int:
 def cmd_train(args) -> int:
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
+    import os
+
+    import jax
+
     from agents.trainer import run_training
+    if os.environ.get("JAX_COORDINATOR_ADDRESS"):  # multi-host: one process per host
+        jax.distributed.initialize()
     cfg = _load(args)
     out = args.resume or args.out
     if out is None:

@@ -135,6 +135,29 @@ def td_loss(params, target_params, network: QNetwork, batch, gamma: float, doubl
     return jnp.mean(optax.huber_loss(q_sa, target))
 
 
+def env_sharding(num_envs: int) -> Callable[[Any], Any]:
+    """A constraint that splits every per-environment array across all local devices along its
+    leading (environment) axis; the network and the replay buffer stay replicated, so XLA
+    inserts the gathers the updates need. The identity on one device.
+
+    Across hosts, call `jax.distributed.initialize()` first (README): `jax.devices()` then
+    lists every host's devices and the same program runs on all of them.
+    """
+    devices = jax.devices()
+    if len(devices) == 1:
+        return lambda tree: tree
+    if num_envs % len(devices):
+        raise ValueError(f"train.num_envs={num_envs} must be a multiple of the "
+                         f"{len(devices)} devices to shard environments across them")
+    mesh = jax.sharding.Mesh(devices, ("envs",))
+    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("envs"))
+
+    def constrain(tree):
+        return jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, sharding)
+                            if x.ndim and x.shape[0] == num_envs else x, tree)
+    return constrain
+
+
 def make_train(cfg: Config, tasks: Task, env: SearchEnv | None = None,
                report: Callable[[dict], None] | None = None):
     """Builds `train(key, hparams=None) -> (carry, metrics)` plus `init` and `run` for chunks.
@@ -151,6 +174,7 @@ def make_train(cfg: Config, tasks: Task, env: SearchEnv | None = None,
     env = env or SearchEnv(cfg)
     t = cfg.train
     network = QNetwork(env.num_actions, tuple(t.hidden))
+    shard = env_sharding(t.num_envs)
     n_tasks = jax.tree.leaves(tasks)[0].shape[0]
     env_step = auto_reset(env)
 
@@ -165,8 +189,8 @@ def make_train(cfg: Config, tasks: Task, env: SearchEnv | None = None,
         hp = HParams.from_config(cfg) if hparams is None else hparams
         k_net, k_tasks, k_reset, k_loop = jax.random.split(key, 4)
         params = network.init(k_net, jnp.zeros((1, OBS_SIZE)))
-        env_state, obs = jax.vmap(env.reset)(jax.random.split(k_reset, t.num_envs),
-                                             pick_tasks(k_tasks, t.num_envs))
+        env_state, obs = shard(jax.vmap(env.reset)(jax.random.split(k_reset, t.num_envs),
+                                                   pick_tasks(k_tasks, t.num_envs)))
         return TrainCarry(params=params, target_params=params,
                           opt_state=optimizer(hp).init(params), replay=replay_init(t.buffer_size),
                           env_state=env_state, obs=obs, key=k_loop,
@@ -181,9 +205,9 @@ def make_train(cfg: Config, tasks: Task, env: SearchEnv | None = None,
         explore = jax.random.uniform(k_eps, (t.num_envs,)) < eps
         random_a = jax.random.randint(k_act, (t.num_envs,), 0, env.num_actions)
         action = jnp.where(explore, random_a, jnp.argmax(q, axis=1)).astype(jnp.int32)
-        env_state, next_obs, _, done, info = jax.vmap(env_step)(
+        env_state, next_obs, _, done, info = shard(jax.vmap(env_step)(
             jax.random.split(k_env, t.num_envs), c.env_state, action,
-            pick_tasks(k_tasks, t.num_envs))
+            pick_tasks(k_tasks, t.num_envs)))
         reward = jnp.where(done, episode_reward(info["success"], info["travelled"],
                                                 info["vantage_points"], hp.zeta, hp.beta,
                                                 hp.eta), 0.0)

@@ -183,3 +183,33 @@ def test_resume_gives_the_same_result_as_an_uninterrupted_run(tmp_path, tasks):
                                                       "train.eval_episodes=2", "train.seed=5"])
     with pytest.raises(CheckpointError, match="config_hash"):
         trainer.run_training(other, tmp_path / "cut", resume=True)
+
+
+def test_environments_shard_across_local_devices(tmp_path):
+    """On 4 (forced host) devices the environment state is split 4 ways and training runs."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "shard.py"
+    script.write_text(f"""
+import os
+os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
+import sys
+sys.path.insert(0, {str(ROOT)!r})
+import jax, numpy as np
+from rfusion_jax.config import load_config
+from envs.scenes import load_bank
+from agents.dqn import make_train
+cfg = load_config({str(ROOT / "configs/smoke.yaml")!r}, ["train.iterations=4",
+                                                         "train.min_buffer=4"])
+bank = load_bank({str(ROOT / "data/train.npz")!r})
+s, t = bank.episodes()
+carry, m = jax.jit(make_train(cfg, bank.tasks(s[:8], t[:8])))(jax.random.PRNGKey(0))
+assert jax.device_count() == 4
+assert len(carry.env_state.possible.sharding.device_set) == 4
+assert np.isfinite(float(m["loss"]))
+print("sharded ok")
+""")
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                         timeout=600)
+    assert out.returncode == 0 and "sharded ok" in out.stdout, out.stderr[-2000:]
