@@ -138,11 +138,10 @@ def cmd_scenes(args) -> int:
 
 
 def cmd_train(args) -> int:
-    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
-
     import os
 
     import jax
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
     from agents.trainer import run_training
     if os.environ.get("JAX_COORDINATOR_ADDRESS"):  # multi-host: one process per host
