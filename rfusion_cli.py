@@ -69,7 +69,8 @@ def cmd_demo(args) -> int:
     cfg = config_from_dict(to_dict(cfg), args.overrides)
     env = SearchEnv(cfg)
     policy = greedy_policy(network, params)
-    methods = {"rfusion": jax.jit(jax.vmap(lambda k, t: run_policy(env, policy, k, t))),
+    methods = {"rfusion": jax.jit(jax.vmap(lambda k, t: run_policy(
+                   env, lambda _, obs: policy(obs), k, t))),
                "array scan": jax.jit(jax.vmap(lambda k, t: array_scan(env, k, t)))}
     info = jax.jit(jax.vmap(env.info))
     print(f"2. Search with the shipped policy ({args.policy}, iteration "

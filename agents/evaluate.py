@@ -11,15 +11,16 @@ import numpy as np
 from envs.search import SearchEnv, SearchState, Task
 
 
-def run_policy(env: SearchEnv, policy: Callable[[jax.Array], jax.Array], key: jax.Array,
-               task: Task) -> SearchState:
-    """One episode of `policy` (obs -> action) from reset until done."""
+def run_policy(env: SearchEnv, policy: Callable[[jax.Array, jax.Array], jax.Array],
+               key: jax.Array, task: Task) -> SearchState:
+    """One episode of `policy` (key, obs -> action) from reset until done."""
     k_reset, k_run = jax.random.split(key)
     state, obs = env.reset(k_reset, task)
 
     def body(carry, k):
         state, obs = carry
-        state, obs, *_ = env.step(k, state, policy(obs))
+        k_act, k_step = jax.random.split(k)
+        state, obs, *_ = env.step(k_step, state, policy(k_act, obs))
         return (state, obs), None
 
     (state, _), _ = jax.lax.scan(body, (state, obs), jax.random.split(
@@ -58,24 +59,13 @@ def method_episodes(env: SearchEnv, policy: Callable[[jax.Array], jax.Array] | N
     """name -> episode(key, task) for every method this module runs."""
     from agents.baselines import array_scan
 
-    def random_policy(key, task):
-        k_act, k_run = jax.random.split(key)
-        n = env.cfg.env.max_vantage_points
-        actions = jax.random.randint(k_act, (n,), 0, env.num_actions)
-        k_reset, k_steps = jax.random.split(k_run)
-        state, _ = env.reset(k_reset, task)
+    def random_policy(key, obs):
+        return jax.random.randint(key, (), 0, env.num_actions)
 
-        def body(state, xs):
-            k, a = xs
-            state, *_ = env.step(k, state, a)
-            return state, None
-
-        state, _ = jax.lax.scan(body, state, (jax.random.split(k_steps, n - 1), actions[1:]))
-        return state
-
-    methods = {"array": lambda k, t: array_scan(env, k, t), "random": random_policy}
+    methods = {"array": lambda k, t: array_scan(env, k, t),
+               "random": lambda k, t: run_policy(env, random_policy, k, t)}
     if policy is not None:
-        methods["rfusion"] = lambda k, t: run_policy(env, policy, k, t)
+        methods["rfusion"] = lambda k, t: run_policy(env, lambda _, obs: policy(obs), k, t)
     return methods
 
 

@@ -96,8 +96,8 @@ def run_training(cfg: Config, out_dir: Path, resume: bool = False,
         m["env_steps_per_second"] = n * t.num_envs / (time.perf_counter() - t0)
         done = int(carry.iteration)
         policy = greedy_policy(train.network, carry.params)
-        last_eval = summary(evaluate(env, lambda k, task: run_policy(env, policy, k, task),
-                                     evaluation, k_eval))
+        episode = lambda k, task: run_policy(env, lambda _, obs: policy(obs), k, task)  # noqa: E731
+        last_eval = summary(evaluate(env, episode, evaluation, k_eval))
         record = {**m, **{f"eval_{k}": v for k, v in last_eval.items()}}
         with open(out_dir / "metrics.jsonl", "a") as f:
             f.write(json.dumps({k: v if not _scalar(v) or np.isfinite(v) else None
