@@ -145,6 +145,7 @@ class SearchEnv:
     def __init__(self, cfg: Config):
         self.cfg = cfg
         self.grid = voxel_grid_from_config(cfg.workspace, cfg.fusion)
+        self.voxel_centres = self.grid.centres()  # (V, 3) numpy, a constant under jit
         self.intrinsics = intrinsics_from_config(cfg.camera)
         self.actions = action_grid(cfg)
         self.num_actions = int(self.actions.shape[0])
@@ -160,7 +161,7 @@ class SearchEnv:
     def _region(self, candidates):
         """The candidates' centre and box (padded by half a voxel, inside the workspace)."""
         cfg = self.cfg
-        pts = jnp.asarray(self.grid.centres())
+        pts = jnp.asarray(self.voxel_centres)
         lower, upper = jnp.asarray(cfg.workspace.lower), jnp.asarray(cfg.workspace.upper)
         any_c = jnp.any(candidates)
         centre = _masked_mean(pts, candidates, 0.5 * (lower + upper))
@@ -177,7 +178,7 @@ class SearchEnv:
         k_sample, k_means = jax.random.split(key)
         idx, any_c = stratified_sample(k_sample, candidates, cfg.fusion.cluster_sample)
         centres, centre_valid = masked_kmeans(
-            k_means, jnp.asarray(self.grid.centres())[idx],
+            k_means, jnp.asarray(self.voxel_centres)[idx],
             jnp.broadcast_to(any_c, idx.shape), cfg.fusion.k, cfg.fusion.kmeans_iters)
         centre, lo, hi = self._region(candidates)
         starts = jnp.stack([jnp.clip(jnp.where(s.estimate_ok, s.estimate, centre), lo, hi),
@@ -206,7 +207,7 @@ class SearchEnv:
             s = s.replace(plane=plane)
         possible = carve(self.grid, s.possible, depth, self.intrinsics, cam_pos, cam_rot,
                          s.plane)
-        centres_all = jnp.asarray(self.grid.centres())
+        centres_all = jnp.asarray(self.voxel_centres)
         shell = jnp.abs(jax.vmap(round_trip_distance, (0, None, None))(centres_all, tx, rx)
                         - reading.round_trip) >= self.tolerance
         violations = s.violations + (shell & reading.valid).astype(jnp.uint8)
@@ -242,7 +243,7 @@ class SearchEnv:
         cfg = self.cfg
         candidates = self.candidates(s)
         centre, _, _ = self._region(candidates)
-        extent, extent_ok = visual_extent(candidates, jnp.asarray(self.grid.centres()))
+        extent, extent_ok = visual_extent(candidates, jnp.asarray(self.voxel_centres))
         mids = 0.5 * (s.tx + s.rx)
         sigmas, dop_ok = rf_dop(mids, 0.5 * s.round_trip, centre, s.valid,
                                 cfg.features.dop_cap, cfg.features.singular_tol)
