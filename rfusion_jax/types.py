@@ -131,3 +131,19 @@ class VoxelGrid:
                 for lo_, n in zip(self.bounds[0], self.shape)]
         grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
         return grid.reshape(-1, 3).astype(np.float32)
+
+
+@pytree_dataclass
+class GraspPose:
+    """A top-down parallel-jaw grasp in the world frame (§5): what the grasp planner
+    (`agents/grasp.py`) hands to the retrieval loop (`envs/retrieval.py`) and to the robot.
+
+    The fingers close along the horizontal line through `centre` at angle `yaw` from world x
+    (closing direction (cos yaw, sin yaw, 0)); yaw and yaw + π are the same grasp.
+    """
+
+    centre: jax.Array   # (3,) m: grasp point (fingertip centre) in world
+    yaw: jax.Array      # () rad: closing direction about world z
+    width: jax.Array    # () m: opening before closing, <= the gripper's stroke
+    quality: jax.Array  # () GG-CNN quality in [0, 1] at the chosen pixel
+    valid: jax.Array    # () bool: a grasp was found (inside the attention mask, finite depth)
