@@ -3,7 +3,9 @@
     rfusion demo   [--policy PATH] [--set KEY=VALUE ...] [--episodes N] [--seed S] [--out DIR]
     rfusion config [--config PATH] [--set KEY=VALUE ...]
     rfusion train  [--config PATH] [--set KEY=VALUE ...] (--out RUN_DIR | --resume RUN_DIR)
-    rfusion eval   [--policy PATH] [--bank PATH ...] [--methods rfusion,array,random] --out DIR
+    rfusion eval   [--policy PATH] [--no-vision-policy PATH] [--bank PATH ...]
+                   [--methods rfusion,array,no_rl_vision,rl_no_vision,no_rotation,random]
+                   [--orientation-scenes N] [--seed S] --out DIR
     rfusion scenes --category CATEGORY|train --count N --seed S --out PATH.npz [--backend B]
 
 Errors print one line; `--debug` shows the traceback.
@@ -185,14 +187,21 @@ def cmd_eval(args) -> int:
     from agents.evaluate import run_eval
     banks = args.bank or sorted((ROOT / "data").glob("eval_*.npz"))
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    result = run_eval(args.policy, banks, methods, args.seed, args.out, tuple(args.overrides))
-    print(f"{'method':<10} {'n':>5} {'median err':>11} {'p90 err':>8} {'median travel':>14} "
+    from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+    with Progress(SpinnerColumn(), TextColumn("[bold]eval"), TextColumn("{task.description}"),
+                  TimeElapsedColumn()) as bar:
+        task = bar.add_task("loading")
+        result = run_eval(args.policy, banks, methods, args.seed, args.out,
+                          tuple(args.overrides), no_vision_policy=args.no_vision_policy,
+                          orientation_scenes=args.orientation_scenes,
+                          progress=lambda msg: bar.update(task, description=msg))
+    print(f"{'method':<13} {'n':>5} {'median err':>11} {'p90 err':>8} {'median travel':>14} "
           f"{'vantage':>8} {'success':>8}")
     for name, r in result["methods"].items():
-        print(f"{name:<10} {r['n']:>5} {100 * r['median_error_m']:>9.2f}cm "
+        print(f"{name:<13} {r['n']:>5} {100 * r['median_error_m']:>9.2f}cm "
               f"{100 * r['p90_error_m']:>6.1f}cm {r['median_travel_m']:>12.2f} m "
               f"{r['median_vantage_points']:>8.0f} {100 * r['success_rate']:>7.0f}%")
-    print(f"summary: {Path(args.out) / 'summary.json'}")
+    print(f"summary: {Path(args.out) / 'summary.json'}; report: {Path(args.out) / 'report.md'}")
     return 0
 
 
@@ -244,8 +253,14 @@ def build_parser() -> argparse.ArgumentParser:
                     help="policy file (default: the shipped one)")
     ev.add_argument("--bank", type=Path, action="append",
                     help="scene bank (repeatable; default: every data/eval_*.npz)")
-    ev.add_argument("--methods", default="rfusion,array,random",
-                    help="comma-separated methods (default: %(default)s)")
+    ev.add_argument("--no-vision-policy", type=Path,
+                    default=ROOT / "checkpoints" / "policy_rl_no_vision.msgpack",
+                    help="the RF-only policy of method rl_no_vision (default: the shipped one)")
+    ev.add_argument("--methods", default="rfusion,array,no_rl_vision,rl_no_vision,no_rotation,"
+                    "random", help="comma-separated methods (default: %(default)s)")
+    ev.add_argument("--orientation-scenes", type=int, default=20,
+                    help="scenes per bank for Table 1, at each of 6 tag orientations "
+                         "(0: skip; default: %(default)s)")
     ev.add_argument("--seed", type=int, default=0, help="PRNG seed (default: %(default)s)")
     ev.add_argument("--out", type=Path, required=True, help="output directory")
     ev.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",

@@ -26,6 +26,17 @@ def array_scan_points(env: SearchEnv) -> jax.Array:
     return jnp.array([(x, y, mid[2]) for row in rows for (x, y) in row])
 
 
+def visit(env: SearchEnv, key: jax.Array, state: SearchState, points: jax.Array) -> SearchState:
+    """Take a reading at each of `points` (P, 3) in order, the stopping rule off."""
+    def one(state, xs):
+        k, target = xs
+        state, *_ = env.step_to(k, state, target, stopping_rule=False)
+        return state, None
+
+    state, _ = jax.lax.scan(one, state, (jax.random.split(key, len(points)), points))
+    return state
+
+
 def array_scan(env: SearchEnv, key: jax.Array, task: Task) -> SearchState:
     """The 9-point array scan (§9.2): visit every point, trilaterate from all the readings,
     then (in `env.info`) move to the estimate. The stopping rule is off: the scan always takes
@@ -35,12 +46,30 @@ def array_scan(env: SearchEnv, key: jax.Array, task: Task) -> SearchState:
                          f"(the start and 9 points), got {env.cfg.env.max_vantage_points}")
     k_reset, k_run = jax.random.split(key)
     state, _ = env.reset(k_reset, task)
+    return visit(env, k_run, state, array_scan_points(env))
 
-    def visit(state, xs):
-        k, target = xs
-        state, *_ = env.step_to(k, state, target, stopping_rule=False)
-        return state, None
 
-    points = array_scan_points(env)
-    state, _ = jax.lax.scan(visit, state, (jax.random.split(k_run, len(points)), points))
-    return state
+SQUARE_SIDE = 0.6  # §9.2b: RFusion (No RL, Vision) visits the corners of a 0.6 m square
+
+
+def square_points(env: SearchEnv, state: SearchState) -> jax.Array:
+    """(4, 3) corners of the §9.2b square centred (in x-y) on the candidates' mean, at the
+    wrist's height, as a tour that starts at the corner nearest the wrist."""
+    centre, _, _ = env.candidate_region(env.candidates(state))
+    corners = centre[:2] + 0.5 * SQUARE_SIDE * jnp.array(
+        [[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
+    first = jnp.argmin(jnp.sum((corners - state.wrist[:2]) ** 2, axis=-1))
+    corners = jnp.roll(corners, -first, axis=0)
+    return jnp.concatenate([corners, jnp.full((4, 1), state.wrist[2])], axis=-1)
+
+
+def square_scan(env: SearchEnv, key: jax.Array, task: Task) -> SearchState:
+    """RFusion (No RL, Vision), §9.2b: geometric fusion at the random start, then the four
+    corners of a 0.6 m square around the candidates' mean; it stops after the fifth reading.
+    Localization stays constrained by the fusion (the candidates' box) as in RFusion."""
+    if env.cfg.env.max_vantage_points < 5:
+        raise ValueError("the square scan needs env.max_vantage_points >= 5, got "
+                         f"{env.cfg.env.max_vantage_points}")
+    k_reset, k_run = jax.random.split(key)
+    state, _ = env.reset(k_reset, task)
+    return visit(env, k_run, state, square_points(env, state))

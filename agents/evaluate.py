@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from collections.abc import Callable
 
 import jax
@@ -9,36 +11,91 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.search import SearchEnv, SearchState, Task
+from rfusion_jax.localize import should_stop
+
+STOPPING_CRITERIA = ((0.01, 3), (0.04, 3), (0.06, 3), (0.01, 2), (0.04, 2), (0.06, 2))  # §8.2
+TAG_ORIENTATIONS_DEG = (0, 30, 60, 90, 120, 150)  # Table 1 (§9.4)
 
 
-def run_policy(env: SearchEnv, policy: Callable[[jax.Array, jax.Array], jax.Array],
-               key: jax.Array, task: Task) -> SearchState:
-    """One episode of `policy` (key, obs -> action) from reset until done."""
+def rollout(env: SearchEnv, policy: Callable[[jax.Array, jax.Array], jax.Array],
+            key: jax.Array, task: Task, stopping_rule: bool = True) -> tuple[SearchState, dict]:
+    """One episode of `policy` (key, obs -> action) from reset until done or out of slots.
+
+    Returns the final state and, per vantage point (leading axis: the reset, then each step),
+    `env.info` plus the newest estimate and whether it was fresh (the stopping rule's
+    history). With `stopping_rule=False` (static) it takes every slot, so the same run answers
+    "what if it had stopped after n readings" (Fig. 8) or at another rule (Fig. 9).
+    """
     k_reset, k_run = jax.random.split(key)
     state, obs = env.reset(k_reset, task)
+
+    def record(state):
+        return {**env.info(state), "estimate": state.history[-1], "fresh": state.history_ok[-1]}
 
     def body(carry, k):
         state, obs = carry
         k_act, k_step = jax.random.split(k)
-        state, obs, *_ = env.step(k_step, state, policy(k_act, obs))
-        return (state, obs), None
+        state, obs, *_ = env.step(k_step, state, policy(k_act, obs), stopping_rule)
+        return (state, obs), record(state)
 
-    (state, _), _ = jax.lax.scan(body, (state, obs), jax.random.split(
-        k_run, env.cfg.env.max_vantage_points - 1))
-    return state
+    first = record(state)
+    (state, _), steps = jax.lax.scan(body, (state, obs), jax.random.split(
+        k_run, env.cfg.env.max_vantage_points - env.cfg.env.start_points))
+    return state, jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, steps)
+
+
+def run_policy(env: SearchEnv, policy: Callable[[jax.Array, jax.Array], jax.Array],
+               key: jax.Array, task: Task) -> SearchState:
+    """The final state of one episode of `policy` (key, obs -> action)."""
+    return rollout(env, policy, key, task)[0]
+
+
+def episode_keys(key: jax.Array, n: int) -> jax.Array:
+    """Episode i's key, fold_in(key, i), whatever the method: methods run with the same keys
+    on the same tasks share scenes, start poses and noise (paired trials)."""
+    return jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(n))
+
+
+def paired(fn: Callable[[jax.Array, Task], dict], tasks: Task, keys: jax.Array) -> dict:
+    """`fn(key, task)` over every (key, task) pair (leading axis) in one jitted vmap, as
+    numpy."""
+    return jax.tree.map(np.asarray, jax.jit(jax.vmap(fn))(keys, tasks))
 
 
 def evaluate(env: SearchEnv, episode: Callable[[jax.Array, Task], SearchState], tasks: Task,
              key: jax.Array) -> dict:
-    """`episode(key, task) -> final state` over every task (leading axis), in one vmap.
+    """`episode(key, task) -> final state` over every task with `episode_keys(key, n)`;
+    returns numpy per-episode `env.info`."""
+    keys = episode_keys(key, jax.tree.leaves(tasks)[0].shape[0])
+    return paired(lambda k, t: env.info(episode(k, t)), tasks, keys)
 
-    Episode i uses key fold_in(key, i) whatever the method, so methods compared with the same
-    key share scenes, start poses and noise (paired trials). Returns numpy per-episode info.
-    """
-    n = jax.tree.leaves(tasks)[0].shape[0]
-    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(n))
-    info = jax.jit(jax.vmap(lambda k, t: env.info(episode(k, t))))(keys, tasks)
-    return jax.tree.map(np.asarray, info)
+
+def stop_index(estimates: jax.Array, fresh: jax.Array, tol: float,
+               consecutive: int) -> jax.Array:
+    """The first vantage point (index into a `rollout` record) at which the (tol,
+    consecutive×) rule of §8.2 fires, or the last one if it never does."""
+    t = estimates.shape[0]
+    pad = consecutive - 1
+    est = jnp.concatenate([jnp.zeros((pad, 3)), estimates])
+    ok = jnp.concatenate([jnp.zeros(pad, bool), fresh])
+    fires = jax.vmap(lambda i: should_stop(
+        jax.lax.dynamic_slice_in_dim(est, i, consecutive),
+        jax.lax.dynamic_slice_in_dim(ok, i, consecutive), tol, consecutive))(jnp.arange(t))
+    return jnp.where(jnp.any(fires), jnp.argmax(fires), t - 1)
+
+
+def at_stop(steps: dict, tol: float, consecutive: int) -> dict:
+    """The `rollout` record of one episode where the (tol, consecutive×) rule stops it."""
+    i = stop_index(steps["estimate"], steps["fresh"], tol, consecutive)
+    return jax.tree.map(lambda x: x[i], steps)
+
+
+def with_tag_orientation(tasks: Task, degrees: float) -> Task:
+    """The tasks with every tag lying flat at `degrees` from world x (Table 1: the angle to
+    the antennas' polarization when the gripper starts at yaw 0)."""
+    a = jnp.deg2rad(degrees)
+    axis = jnp.array([jnp.cos(a), jnp.sin(a), 0.0])
+    return tasks.replace(tag_axis=jnp.broadcast_to(axis, tasks.tag_axis.shape))
 
 
 def summary(info: dict) -> dict:
@@ -55,64 +112,164 @@ def summary(info: dict) -> dict:
             "success_rate": float(np.mean(info["success"]))}
 
 
-def method_episodes(env: SearchEnv, policy: Callable[[jax.Array], jax.Array] | None) -> dict:
-    """name -> episode(key, task) for every method this module runs."""
-    from agents.baselines import array_scan
+METHODS = ("rfusion", "array", "no_rl_vision", "rl_no_vision", "no_rotation", "random")
+NO_VISION_OVERRIDES = ("env.use_vision=false", "env.start_points=3")  # §9.2b
 
-    def random_policy(key, obs):
-        return jax.random.randint(key, (), 0, env.num_actions)
 
-    methods = {"array": lambda k, t: array_scan(env, k, t),
-               "random": lambda k, t: run_policy(env, random_policy, k, t)}
-    if policy is not None:
-        methods["rfusion"] = lambda k, t: run_policy(env, lambda _, obs: policy(obs), k, t)
-    return methods
+@dataclasses.dataclass(frozen=True)
+class Method:
+    """One evaluated method: its environment and its episode (key, task) -> final state."""
+
+    env: SearchEnv
+    episode: Callable[[jax.Array, Task], SearchState]
+
+
+def greedy_episode(env: SearchEnv, policy: Callable[[jax.Array], jax.Array]):
+    """episode(key, task) running a deterministic policy obs -> action."""
+    return lambda k, t: run_policy(env, lambda _, obs: policy(obs), k, t)
+
+
+def build_methods(names, cfg, policy: Callable[[jax.Array], jax.Array] | None,
+                  no_vision: tuple | None = None) -> dict[str, Method]:
+    """name -> Method for `names` (a subset of METHODS). `cfg` is the main policy's config;
+    `no_vision` is (cfg, policy) of the RF-only policy, needed for `rl_no_vision`."""
+    from agents.baselines import array_scan, square_scan
+    from rfusion_jax.config import config_from_dict, to_dict
+
+    unknown = [m for m in names if m not in METHODS]
+    if unknown:
+        raise ValueError(f"unknown method(s) {unknown}; choose from {list(METHODS)}")
+    env = SearchEnv(cfg)
+    out = {}
+    for m in names:
+        if m in ("rfusion", "no_rotation") and policy is None:
+            raise ValueError(f"method {m!r} needs --policy")
+        if m == "rfusion":
+            out[m] = Method(env, greedy_episode(env, policy))
+        elif m == "no_rotation":  # §9.4: the gripper never turns to recover polarization
+            e = SearchEnv(config_from_dict(to_dict(cfg), ("env.max_rotations=0",)))
+            out[m] = Method(e, greedy_episode(e, policy))
+        elif m == "array":
+            out[m] = Method(env, lambda k, t: array_scan(env, k, t))
+        elif m == "no_rl_vision":
+            out[m] = Method(env, lambda k, t: square_scan(env, k, t))
+        elif m == "rl_no_vision":
+            if no_vision is None:
+                raise ValueError("method 'rl_no_vision' needs --no-vision-policy")
+            e = SearchEnv(no_vision[0])
+            if e.cfg.env.use_vision or e.cfg.env.start_points != 3:
+                raise ValueError("the no-vision policy's config must have env.use_vision=false "
+                                 f"and env.start_points=3, got {e.cfg.env.use_vision} and "
+                                 f"{e.cfg.env.start_points}")
+            out[m] = Method(e, greedy_episode(e, no_vision[1]))
+        else:  # random
+            out[m] = Method(env, lambda k, t, env=env: run_policy(
+                env, lambda key, obs: jax.random.randint(key, (), 0, env.num_actions), k, t))
+    return out
+
+
+def _git_commit() -> str:
+    import subprocess
+    from pathlib import Path
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                              cwd=Path(__file__).resolve().parents[1]).stdout.strip()
+    except OSError:
+        return ""
+
+
+def _concat(parts: list) -> dict:
+    return jax.tree.map(lambda *x: np.concatenate(x), *parts)
 
 
 def run_eval(policy_path, bank_paths, methods, seed: int, out_dir,
-             overrides: tuple[str, ...] = ()) -> dict:
-    """Every method on every episode of the banks, paired, with the environment built from the
-    policy's own config (plus dotted `overrides`); writes and returns `summary.json`'s
-    content."""
-    import json
-    import subprocess
+             overrides: tuple[str, ...] = (), no_vision_policy=None,
+             orientation_scenes: int = 20, progress: Callable[[str], None] | None = None) -> dict:
+    """Every method on every episode of the banks, paired; the figures and the report.
+
+    The environments are built from the policies' own configs (plus dotted `overrides`).
+    Per bank, episode i of every method shares scene, start pose and noise key. With
+    `rfusion` it also rolls RFusion out without its stopping rule (Fig. 8, Fig. 9); with
+    `rfusion` and `no_rotation`, Table 1 on the first `orientation_scenes` scenes of each
+    bank, tags flat at each orientation and the gripper starting at yaw 0. Writes
+    `summary.json`, `episodes.npz`, the figures' JSON and PNG, `report.json` and `report.md`
+    under `out_dir`; returns `summary.json`'s content.
+    """
     from pathlib import Path
 
     from agents.dqn import greedy_policy, load_policy
+    from agents.report import write_report
     from envs.scenes import load_bank
     from rfusion_jax.config import config_from_dict, config_hash, to_dict
 
-    cfg, network, params, header = load_policy(policy_path)
-    cfg = config_from_dict(to_dict(cfg), overrides)
-    env = SearchEnv(cfg)
-    episodes = method_episodes(env, greedy_policy(network, params))
-    unknown = [m for m in methods if m not in episodes]
-    if unknown:
-        raise ValueError(f"unknown method(s) {unknown}; choose from {sorted(episodes)}")
-    per_method = {m: [] for m in methods}
-    banks = []
-    for b, path in enumerate(bank_paths):
-        bank = load_bank(path)
-        banks.append({"path": str(path), "category": bank.category,
-                      "scenes": bank.num_scenes})
-        tasks = bank.tasks(*bank.episodes())
-        key = jax.random.fold_in(jax.random.PRNGKey(seed), b)
-        for m in methods:
-            per_method[m].append(evaluate(env, episodes[m], tasks, key))
-    joined = {m: jax.tree.map(lambda *x: np.concatenate(x), *infos)
-              for m, infos in per_method.items()}
-    try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                                cwd=Path(__file__).resolve().parents[1]).stdout.strip()
-    except OSError:
-        commit = ""
-    result = {"methods": {m: summary(info) for m, info in joined.items()}, "bank": banks,
-              "commit": commit, "config_hash": config_hash(cfg), "seed": seed,
+    say = progress or (lambda msg: None)
+    cfg, policy, header = None, None, {}
+    if policy_path is not None:
+        cfg, network, params, header = load_policy(policy_path)
+        cfg = config_from_dict(to_dict(cfg), overrides)
+        policy = greedy_policy(network, params)
+    no_vision = None
+    if "rl_no_vision" in methods:
+        if no_vision_policy is None:
+            raise ValueError("method 'rl_no_vision' needs --no-vision-policy")
+        nv_cfg, nv_net, nv_params, _ = load_policy(no_vision_policy)
+        no_vision = (config_from_dict(to_dict(nv_cfg), overrides),
+                     greedy_policy(nv_net, nv_params))
+    if cfg is None:
+        raise ValueError("give --policy: the environment is built from its config")
+    built = build_methods(methods, cfg, policy, no_vision)
+    banks = [load_bank(p) for p in bank_paths]
+    # All banks in one batch (one compile per method); bank b's episode i has key
+    # fold_in(fold_in(seed, b), i) for every method.
+    root = jax.random.PRNGKey(seed)
+    per_bank = [bank.tasks(*bank.episodes()) for bank in banks]
+    tasks = _concat(per_bank)
+    keys = jnp.concatenate([episode_keys(jax.random.fold_in(root, b), len(t.tag))
+                            for b, t in enumerate(per_bank)])
+    infos = {}
+    for m, method in built.items():
+        say(f"{m} on {len(keys)} episodes")
+        infos[m] = paired(lambda k, t, e=method.env, f=method.episode: e.info(f(k, t)),
+                          tasks, keys)
+    steps = stopped = oriented = None
+    if "rfusion" in built:
+        say("rfusion without its stopping rule (Fig. 8, Fig. 9)")
+        env = built["rfusion"].env
+        steps = paired(lambda k, t: rollout(env, lambda _, o: policy(o), k, t,
+                                            stopping_rule=False)[1], tasks, keys)
+        stopped = {c: jax.tree.map(np.asarray, jax.vmap(lambda s, c=c: at_stop(s, *c))(steps))
+                   for c in STOPPING_CRITERIA}
+    if "rfusion" in built and "no_rotation" in built and orientation_scenes > 0:
+        few = [jax.tree.map(lambda x: x[:orientation_scenes], t) for t in per_bank]
+        few_keys = jnp.concatenate([k[:orientation_scenes] for k in jnp.split(
+            keys, np.cumsum([len(t.tag) for t in per_bank])[:-1])])
+        few = _concat(few)
+        n = len(few_keys)
+        all_deg = _concat([with_tag_orientation(few, d) for d in TAG_ORIENTATIONS_DEG])
+        oriented = {}
+        for m in ("rfusion", "no_rotation"):
+            say(f"{m} at {len(TAG_ORIENTATIONS_DEG)} tag orientations (Table 1)")
+            e = SearchEnv(config_from_dict(to_dict(built[m].env.cfg),
+                                           ("env.start_yaw_max_deg=0",)))
+            info = paired(lambda k, t, e=e: e.info(greedy_episode(e, policy)(k, t)), all_deg,
+                          jnp.tile(few_keys, (len(TAG_ORIENTATIONS_DEG), 1)))
+            oriented[m] = {d: jax.tree.map(lambda x, i=i: x[i * n:(i + 1) * n], info)
+                           for i, d in enumerate(TAG_ORIENTATIONS_DEG)}
+    result = {"methods": {m: summary(info) for m, info in infos.items()},
+              "bank": [{"path": str(p), "category": bk.category, "scenes": bk.num_scenes,
+                        "generator_version": bk.header["generator_version"]}
+                       for p, bk in zip(bank_paths, banks)],
+              "commit": _git_commit(), "config_hash": config_hash(cfg), "seed": seed,
               "policy": str(policy_path), "policy_iteration": header.get("iteration"),
+              "no_vision_policy": None if no_vision_policy is None else str(no_vision_policy),
               "overrides": list(overrides)}
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(result, indent=2) + "\n")
-    np.savez_compressed(out / "episodes.npz", **{f"{m}.{k}": v for m, info in joined.items()
-                                                 for k, v in info.items()})
+    arrays = {f"{m}.{k}": v for m, info in infos.items() for k, v in info.items()}
+    if steps is not None:
+        arrays.update({f"rfusion_steps.{k}": v for k, v in steps.items()})
+    np.savez_compressed(out / "episodes.npz", **arrays)
+    say("figures and report")
+    write_report(out, infos, steps, stopped, oriented)
     return result

@@ -71,9 +71,52 @@ env:  # search environment
   pregrasp_height: 0.3  # height of the pre-grasp pose above the estimate (m)
   rotation_step_deg: 45.0  # gripper yaw step to recover polarization (deg)
   max_rotations: 3  # yaw steps tried at a vantage point before giving up
+  use_vision: true  # carve the dense cloud with depth images (§3); false: RF only, RFusion (RL, No Vision) of §9.2b
+  start_points: 1  # random vantage points before the policy acts (§9.1: 1; §9.2b RL, No Vision: 3)
+  start_yaw_max_deg: 180.0  # initial gripper yaw uniform in [0, this) (deg); 0 starts at yaw 0 (Table 1)
 
 grasp:  # grasping
   attention_radius: 0.05  # RF attention mask radius around the estimate (m)
+  attention_from_size: false  # adapt the mask radius to the target's size (§5 fn. 10) when the caller knows it
+  attention_size_scale: 0.5  # adapted radius: max(attention_radius, this x the target's longest extent)
+  crop_size: 96  # side of the square GG-CNN depth crop (px), a multiple of 12
+  crop_fov_deg: 40.0  # field of view of the crop (deg): the central square of the D415 view
+  sigma: 2.0  # Gaussian σ smoothing GG-CNN's output maps (px)
+  max_width_px: 64.0  # gripper opening (px) that width 1 stands for
+  stroke: 0.085  # gripper stroke (m): Robotiq 2F-85
+  width_margin: 0.01  # opening beyond the predicted width (m), up to the stroke
+  grasp_depth: 0.02  # fingertips close this far below the surface seen (m), at most half the height above the table
+
+grasp_train:  # GG-CNN training
+  seed: 0  # PRNG seed
+  bank: data/train.npz  # scenes of the training crops, relative to the repository
+  val_banks: data/eval_*.npz  # glob of the held-out validation banks (every designated target)
+  train_crops: 4000  # training crops rendered before training
+  crop_slots: 16  # a training crop renders this many objects nearest its centre
+  steps: 4000  # Adam steps
+  batch_size: 16  # crops per step
+  learning_rate: 0.001  # Adam learning rate, cosine-decayed to 10%
+  estimate_noise: 0.02  # σ of the crop centre's error about the tag (m)
+  zoom_min: 0.8  # zoom: camera height scaled by U(zoom_min, zoom_max)
+  zoom_max: 1.25  # zoom: upper end of the camera-height scale
+  rotate: true  # rotation: camera yaw uniform in [0, 2π)
+  depth_noise: 0.005  # depth noise σ = this · z² (1/m)
+  dropout: 0.002  # probability a crop pixel reads 0
+  max_tilt_deg: 30.0  # boxes tilted more, and capsules standing within this of vertical, are special (labels)
+  log_interval: 50  # steps between progress reports
+  checkpoint_interval: 500  # steps between checkpoints and validations
+
+retrieval:  # retrieval loop
+  fingertip_offset: [0.0, 0.0, -0.17]  # fingertip centre in the wrist frame (m): the 2F-85's pads below the wrist antennas, §6.1
+  closing_samples: 64  # points along the closing line that find the held item
+  grip_compliance: 0.06  # an item this much wider than the opening still fits (m): the paper's occluders fold, ours are rigid
+  lift_height: 0.2  # the gripper rises this far with what it holds (m), §5
+  verify_tolerance: 0.1  # a held target reads within this of the antenna-to-fingertip round trip (m), §5 Grasping Verification
+  relocalize_tolerance: 0.07  # re-localize when the reading before a retry is this far from the estimate's round trip (m), §5
+  max_empty_grasps: 3  # abort after this many consecutive grasps that lift nothing, §9.5
+  max_picks: 12  # grasp attempts of one episode before it counts as failed
+  max_localizations: 3  # localization rounds of one episode (the first plus re-localizations after the target moved), §5
+  settle_steps: 500  # physics steps the rest re-settles for after a lift (MuJoCo C rollout)
 
 train:  # DQN training
   seed: 0  # PRNG seed
@@ -117,3 +160,49 @@ scenes:  # pile generator and scene banks
   visibility_points: 64  # points inside the target that visibility rays aim at
   camera_grid: 5  # camera positions per axis over the reach box's top and bottom
   los_visible: 0.5  # LOS: share of target points seen from straight above
+
+hardware:  # the robot, its sensors and safety
+  host: 192.168.1.10  # UR5e controller address (RTDE port 30004)
+  rtde_port: 30004  # RTDE port, probed before ur-rtde connects
+  gripper_host: ""  # Robotiq 2F-85 URCap address; empty: the same as host
+  gripper_port: 63352  # Robotiq URCap ASCII socket port
+  ranger: llrp  # RFID ranger: an LLRP reader (phase slope) or two BladeRFs (§6.1)
+  reader_host: 192.168.1.20  # LLRP reader address
+  reader_port: 5084  # LLRP port
+  epc: ""  # EPC of the target tag (hex); required on the robot
+  camera_serial: ""  # RealSense serial number; empty: the only one connected
+  camera_width: 1280  # D415 depth stream width (px)
+  camera_height: 720  # D415 depth stream height (px)
+  camera_fps: 30  # D415 depth stream frame rate
+  depth_filters: true  # apply the spatial, temporal and hole-filling filters
+  world_in_base: [0.5, 0.0, 0.0]  # world origin (table centre) in the UR base frame (m)
+  world_yaw_deg: 0.0  # world x axis about base z (deg)
+  speed: 0.1  # tool speed of linear moves (m/s)
+  acceleration: 0.3  # tool acceleration of linear moves (m/s²)
+  max_speed: 0.25  # cap on any commanded tool speed (m/s)
+  max_acceleration: 0.8  # cap on any commanded tool acceleration (m/s²)
+  min_fingertip_z: 0.01  # fingertips never go below this height (m)
+  arrive_tolerance: 0.005  # a move has arrived within this distance (m)
+  connect_timeout_s: 3.0  # an unreachable device fails within this (s)
+  call_timeout_s: 5.0  # watchdog on every device call but moves (s)
+  move_timeout_s: 30.0  # watchdog on a move: stopped if longer (s)
+  max_staleness_s: 0.5  # readings older than this stop the arm (s)
+  rtde_watchdog_hz: 10.0  # the UR controller stops unless kicked this often
+  gripper_speed: 128  # Robotiq SPE (0-255)
+  gripper_force: 64  # Robotiq FOR (0-255)
+  gripper_stroke: 0.085  # 2F-85 opening at POS 0 (m); POS 255 is closed
+  llrp_freq_start_hz: 902750000.0  # LLRP hop table: channel 1 (Hz, FCC)
+  llrp_freq_step_hz: 500000.0  # LLRP hop table: channel spacing (Hz)
+  llrp_dwell_s: 1.0  # LLRP: time reads are collected over the hops (s)
+  llrp_min_channels: 8  # LLRP: channels needed for a phase-slope range
+  noise_floor_dbm: -80.0  # receiver noise floor: SNR = RSSI - this (dBm)
+  range_offset: 0.0  # system delay (cables) subtracted from round trips (m)
+  bladerf_reader_serial: ""  # BladeRF running the Gen2 reader at 910 MHz
+  bladerf_hopper_serial: ""  # BladeRF that hops 950-1200 MHz (§6.1)
+  bladerf_sample_rate: 4000000.0  # BladeRF sample rate (Hz)
+  bladerf_samples: 60000  # samples captured per hop (15 ms at 4 MHz)
+  bladerf_max_low_snr: 10  # repeat a sweep with more hops below the SNR threshold than this (§6.1)
+  bladerf_retries: 4  # most repeats of a sweep (§6.1)
+  sim_bank: data/eval_nlos_one_pile.npz  # scene bank of the sim robot
+  sim_scene: 0  # scene of `sim_bank` the sim robot runs
+  ggcnn: checkpoints/ggcnn.msgpack  # GG-CNN weights of the grasp stage

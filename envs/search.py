@@ -158,7 +158,7 @@ class SearchEnv:
         number of outlier readings."""
         return s.possible & (s.violations <= self.cfg.fusion.max_outlier_readings)
 
-    def _region(self, candidates):
+    def candidate_region(self, candidates):
         """The candidates' centre and box (padded by half a voxel, inside the workspace)."""
         cfg = self.cfg
         pts = jnp.asarray(self.voxel_centres)
@@ -180,7 +180,7 @@ class SearchEnv:
         centres, centre_valid = masked_kmeans(
             k_means, jnp.asarray(self.voxel_centres)[idx],
             jnp.broadcast_to(any_c, idx.shape), cfg.fusion.k, cfg.fusion.kmeans_iters)
-        centre, lo, hi = self._region(candidates)
+        centre, lo, hi = self.candidate_region(candidates)
         starts = jnp.stack([jnp.clip(jnp.where(s.estimate_ok, s.estimate, centre), lo, hi),
                             jnp.clip(centre, lo, hi)])
         est = best_estimate(jax.vmap(lambda p0: trilaterate(
@@ -188,25 +188,40 @@ class SearchEnv:
         return centres, centre_valid, est
 
     def _measure(self, key, s: SearchState, wrist, yaw, fit_plane: bool = False):
-        """Reading, view and fusion at a new vantage point; returns the updated state.
+        """Simulated reading and view at a new vantage point, then `update`."""
+        cfg, c = self.cfg, self.cfg.camera
+        k_read, k_view, k_plane, k_fuse = jax.random.split(key, 4)
+        reading, yaw = range_with_rotation(k_read, cfg, s.task.tag, s.task.tag_axis, wrist, yaw)
+        if cfg.env.use_vision:
+            cam_pos, cam_rot = camera_pose(cfg, wrist, yaw)
+            depth = render_depth(s.task.scene, cam_pos, cam_rot, self.intrinsics, c.max_range,
+                                 k_view, c.noise_coeff, c.dropout)
+        else:  # static: no camera, nothing rendered; `update` ignores the image
+            depth = jnp.zeros((c.height, c.width))
+        return self.update(s, wrist, yaw, depth, reading, k_plane, k_fuse, fit_plane)
+
+    def update(self, s: SearchState, wrist, yaw, depth, reading: RangeReading, k_plane, k_fuse,
+               fit_plane: bool = False) -> SearchState:
+        """Carve, fuse and trilaterate with a depth image (H, W) and a reading taken at `wrist`,
+        `yaw`: the sensing-independent part of a step, which the robot runs on its own sensors
+        (hardware/runner.py). Returns the state with this vantage point added.
 
         With `fit_plane` (static; the first view) the table plane is fitted on this view's
         cloud before carving (§3: the largest plane in the field of view) and kept.
         """
-        cfg, c = self.cfg, self.cfg.camera
-        k_read, k_view, k_plane, k_fuse = jax.random.split(key, 4)
-        reading, yaw = range_with_rotation(k_read, cfg, s.task.tag, s.task.tag_axis, wrist, yaw)
+        cfg = self.cfg
         tx, rx, _ = antennas(cfg, wrist, yaw)
         cam_pos, cam_rot = camera_pose(cfg, wrist, yaw)
-        depth = render_depth(s.task.scene, cam_pos, cam_rot, self.intrinsics, c.max_range,
-                             k_view, c.noise_coeff, c.dropout)
-        if fit_plane:
-            points, pvalid = deproject(depth, self.intrinsics, cam_pos, cam_rot)
-            plane, _ = fit_table_plane(k_plane, points, pvalid, cfg.fusion.ransac_hypotheses,
-                                       cfg.fusion.ransac_threshold)
-            s = s.replace(plane=plane)
-        possible = carve(self.grid, s.possible, depth, self.intrinsics, cam_pos, cam_rot,
-                         s.plane)
+        possible = s.possible
+        if cfg.env.use_vision:  # static: RFusion (RL, No Vision) never carves (§9.2b)
+            if fit_plane:
+                points, pvalid = deproject(depth, self.intrinsics, cam_pos, cam_rot)
+                plane, _ = fit_table_plane(k_plane, points, pvalid,
+                                           cfg.fusion.ransac_hypotheses,
+                                           cfg.fusion.ransac_threshold)
+                s = s.replace(plane=plane)
+            possible = carve(self.grid, possible, depth, self.intrinsics, cam_pos, cam_rot,
+                             s.plane)
         centres_all = jnp.asarray(self.voxel_centres)
         shell = jnp.abs(jax.vmap(round_trip_distance, (0, None, None))(centres_all, tx, rx)
                         - reading.round_trip) >= self.tolerance
@@ -242,7 +257,7 @@ class SearchEnv:
         """
         cfg = self.cfg
         candidates = self.candidates(s)
-        centre, _, _ = self._region(candidates)
+        centre, _, _ = self.candidate_region(candidates)
         extent, extent_ok = visual_extent(candidates, jnp.asarray(self.voxel_centres))
         mids = 0.5 * (s.tx + s.rx)
         sigmas, dop_ok = rf_dop(mids, 0.5 * s.round_trip, centre, s.valid,
@@ -271,17 +286,13 @@ class SearchEnv:
 
     # --- the API --------------------------------------------------------------------------------
 
-    def reset(self, key: jax.Array, task: Task) -> tuple[SearchState, jax.Array]:
-        """A random initial wrist pose in the reach box (§9.1) and the first vantage point."""
+    def blank_state(self, task: Task, wrist: jax.Array, yaw: jax.Array) -> SearchState:
+        """The state at `wrist`, `yaw` before any vantage point (nothing carved or read)."""
         cfg = self.cfg
-        k_pose, k_yaw, k_measure = jax.random.split(key, 3)
-        wrist = jax.random.uniform(k_pose, (3,), minval=jnp.asarray(cfg.workspace.reach_lower),
-                                   maxval=jnp.asarray(cfg.workspace.reach_upper))
-        yaw = jax.random.uniform(k_yaw, (), maxval=jnp.pi)
         t_max, v, k = cfg.env.max_vantage_points, self.grid.num_voxels, cfg.fusion.k
         hist = cfg.localize.stop_consecutive
         lower, upper = jnp.asarray(cfg.workspace.lower), jnp.asarray(cfg.workspace.upper)
-        s = SearchState(
+        return SearchState(
             task=task, wrist=wrist, yaw=yaw, t=jnp.zeros((), jnp.int32),
             done=jnp.zeros((), bool), travelled=jnp.zeros(()),
             wrists=jnp.zeros((t_max, 3)), yaws=jnp.zeros(t_max),
@@ -292,15 +303,48 @@ class SearchEnv:
             centre_valid=jnp.zeros(k, bool), estimate=0.5 * (lower + upper),
             estimate_ok=jnp.zeros((), bool), history=jnp.zeros((hist, 3)),
             history_ok=jnp.zeros(hist, bool))
+
+    def reset(self, key: jax.Array, task: Task) -> tuple[SearchState, jax.Array]:
+        """A random initial wrist pose in the reach box (§9.1) and the first vantage point;
+        then `env.start_points - 1` more at random poses (§9.2b: RL, No Vision starts with
+        three, since RF-DOP needs three readings)."""
+        cfg = self.cfg
+        k_pose, k_yaw, k_measure, k_more = jax.random.split(key, 4)
+        lo, hi = jnp.asarray(cfg.workspace.reach_lower), jnp.asarray(cfg.workspace.reach_upper)
+        wrist = jax.random.uniform(k_pose, (3,), minval=lo, maxval=hi)
+        yaw = jax.random.uniform(k_yaw, (), maxval=jnp.deg2rad(cfg.env.start_yaw_max_deg))
+        s = self.blank_state(task, wrist, yaw)
         s = self._measure(k_measure, s, wrist, yaw, fit_plane=True)
+        if cfg.env.start_points > 1:
+            def more(s, k):
+                k_pose, k_measure = jax.random.split(k)
+                target = jax.random.uniform(k_pose, (3,), minval=lo, maxval=hi)
+                s = s.replace(travelled=s.travelled + safe_norm(target - s.wrist))
+                return self._measure(k_measure, s, target, s.yaw), None
+            s, _ = jax.lax.scan(more, s, jax.random.split(k_more, cfg.env.start_points - 1))
         return s, self.observation(s)
 
-    def step(self, key: jax.Array, state: SearchState, action: jax.Array):
+    def clip_to_reach(self, target: jax.Array) -> jax.Array:
+        """A wrist target clipped to the reach box (DESIGN §2)."""
+        ws = self.cfg.workspace
+        return jnp.clip(target, jnp.asarray(ws.reach_lower), jnp.asarray(ws.reach_upper))
+
+    def is_done(self, s: SearchState, stopping_rule: bool = True) -> jax.Array:
+        """The episode ends when the stopping rule fires (§8.2; unless `stopping_rule` is
+        False, static) or the vantage-point slots run out."""
+        cfg = self.cfg
+        stop = should_stop(s.history, s.history_ok, cfg.localize.stop_tol,
+                           cfg.localize.stop_consecutive) & stopping_rule
+        return stop | (s.t >= cfg.env.max_vantage_points)
+
+    def step(self, key: jax.Array, state: SearchState, action: jax.Array,
+             stopping_rule: bool = True):
         """Move to grid point `action`, measure, fuse; `(state, obs, reward, done, info)`.
 
-        A step on a finished episode changes nothing and pays nothing.
+        A step on a finished episode changes nothing and pays nothing. `stopping_rule` as in
+        `step_to`.
         """
-        return self.step_to(key, state, state.wrist + self.actions[action])
+        return self.step_to(key, state, state.wrist + self.actions[action], stopping_rule)
 
     def step_to(self, key: jax.Array, state: SearchState, target: jax.Array,
                 stopping_rule: bool = True):
@@ -308,13 +352,10 @@ class SearchEnv:
         baselines such as the array scan; `stopping_rule=False` (static) ends the episode only
         when the vantage-point slots run out."""
         cfg = self.cfg
-        lo, hi = jnp.asarray(cfg.workspace.reach_lower), jnp.asarray(cfg.workspace.reach_upper)
-        target = jnp.clip(target, lo, hi)
+        target = self.clip_to_reach(target)
         moved = state.replace(travelled=state.travelled + safe_norm(target - state.wrist))
         new = self._measure(key, moved, target, state.yaw)
-        stop = should_stop(new.history, new.history_ok, cfg.localize.stop_tol,
-                           cfg.localize.stop_consecutive) & stopping_rule
-        new = new.replace(done=stop | (new.t >= cfg.env.max_vantage_points))
+        new = new.replace(done=self.is_done(new, stopping_rule))
         new = jax.tree.map(lambda a, b: jnp.where(state.done, a, b), state, new)
         info = self.info(new)
         finished = new.done & ~state.done

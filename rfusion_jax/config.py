@@ -211,6 +211,12 @@ class EnvConfig(_Section):
     rotation_step_deg: float = _field(45.0, "gripper yaw step to recover polarization (deg)",
                                       lo=0.0, lo_open=True, hi=180.0)
     max_rotations: int = _field(3, "yaw steps tried at a vantage point before giving up", lo=0)
+    use_vision: bool = _field(True, "carve the dense cloud with depth images (§3); false: RF "
+                              "only, RFusion (RL, No Vision) of §9.2b")
+    start_points: int = _field(1, "random vantage points before the policy acts (§9.1: 1; "
+                               "§9.2b RL, No Vision: 3)", lo=1)
+    start_yaw_max_deg: float = _field(180.0, "initial gripper yaw uniform in [0, this) (deg); "
+                                      "0 starts at yaw 0 (Table 1)", lo=0.0, hi=180.0)
 
     @property
     def grid_shape(self) -> tuple[int, int, int]:
@@ -222,6 +228,9 @@ class EnvConfig(_Section):
             if abs(g / s - round(g / s)) > 1e-6:
                 raise ConfigError("action_steps", self.action_steps,
                                   f"must divide action_grid {self.action_grid} evenly")
+        if self.start_points >= self.max_vantage_points:
+            raise ConfigError("start_points", self.start_points,
+                              f"must be below max_vantage_points ({self.max_vantage_points})")
 
 
 @_frozen
@@ -230,6 +239,90 @@ class GraspConfig(_Section):
 
     attention_radius: float = _field(0.05, "RF attention mask radius around the estimate (m)",
                                      lo=0.0, lo_open=True)
+    attention_from_size: bool = _field(False, "adapt the mask radius to the target's size "
+                                       "(§5 fn. 10) when the caller knows it")
+    attention_size_scale: float = _field(0.5, "adapted radius: max(attention_radius, this x "
+                                         "the target's longest extent)", lo=0.0, lo_open=True)
+    crop_size: int = _field(96, "side of the square GG-CNN depth crop (px), a multiple of 12",
+                            lo=12)
+    crop_fov_deg: float = _field(40.0, "field of view of the crop (deg): the central square of "
+                                 "the D415 view", lo=1.0, hi=179.0)
+    sigma: float = _field(2.0, "Gaussian σ smoothing GG-CNN's output maps (px)", lo=0.0)
+    max_width_px: float = _field(64.0, "gripper opening (px) that width 1 stands for",
+                                 lo=0.0, lo_open=True)
+    stroke: float = _field(0.085, "gripper stroke (m): Robotiq 2F-85", lo=0.0, lo_open=True)
+    width_margin: float = _field(0.01, "opening beyond the predicted width (m), up to the stroke",
+                                 lo=0.0)
+    grasp_depth: float = _field(0.02, "fingertips close this far below the surface seen (m), "
+                                "at most half the height above the table", lo=0.0)
+
+    def check(self):
+        if self.crop_size % 12:
+            raise ConfigError("crop_size", self.crop_size, "must be a multiple of 12 (GG-CNN "
+                              "strides 3 x 2 x 2)")
+
+
+@_frozen
+class GraspTrainConfig(_Section):
+    """GG-CNN training on simulated top-down crops (agents/grasp_train.py)."""
+
+    seed: int = _field(0, "PRNG seed")
+    bank: str = _field("data/train.npz", "scenes of the training crops, relative to the "
+                       "repository")
+    val_banks: str = _field("data/eval_*.npz", "glob of the held-out validation banks (every "
+                            "designated target)")
+    train_crops: int = _field(4000, "training crops rendered before training", lo=1)
+    crop_slots: int = _field(16, "a training crop renders this many objects nearest its centre",
+                             lo=1)
+    steps: int = _field(4000, "Adam steps", lo=1)
+    batch_size: int = _field(16, "crops per step", lo=1)
+    learning_rate: float = _field(1e-3, "Adam learning rate, cosine-decayed to 10%",
+                                  lo=0.0, lo_open=True)
+    estimate_noise: float = _field(0.02, "σ of the crop centre's error about the tag (m)", lo=0.0)
+    zoom_min: float = _field(0.8, "zoom: camera height scaled by U(zoom_min, zoom_max)",
+                             lo=0.0, lo_open=True)
+    zoom_max: float = _field(1.25, "zoom: upper end of the camera-height scale",
+                             lo=0.0, lo_open=True)
+    rotate: bool = _field(True, "rotation: camera yaw uniform in [0, 2π)")
+    depth_noise: float = _field(0.005, "depth noise σ = this · z² (1/m)", lo=0.0)
+    dropout: float = _field(0.002, "probability a crop pixel reads 0", lo=0.0, hi=1.0)
+    max_tilt_deg: float = _field(30.0, "boxes tilted more, and capsules standing within this "
+                                 "of vertical, are special (labels)", lo=0.0, hi=90.0)
+    log_interval: int = _field(50, "steps between progress reports", lo=1)
+    checkpoint_interval: int = _field(500, "steps between checkpoints and validations", lo=1)
+
+    def check(self):
+        if self.zoom_max < self.zoom_min:
+            raise ConfigError("zoom_max", self.zoom_max, f"must be at least zoom_min "
+                              f"{self.zoom_min}")
+
+
+@_frozen
+class RetrievalConfig(_Section):
+    """The retrieval loop in simulation (§5, §8.3, §9.3, §9.5; envs/retrieval.py)."""
+
+    fingertip_offset: Vec3 = _field((0.0, 0.0, -0.17), "fingertip centre in the wrist frame "
+                                    "(m): the 2F-85's pads below the wrist antennas, §6.1")
+    closing_samples: int = _field(64, "points along the closing line that find the held item",
+                                  lo=3)
+    grip_compliance: float = _field(0.06, "an item this much wider than the opening still "
+                                    "fits (m): the paper's occluders fold, ours are rigid", lo=0.0)
+    lift_height: float = _field(0.2, "the gripper rises this far with what it holds (m), §5",
+                                lo=0.0, lo_open=True)
+    verify_tolerance: float = _field(0.1, "a held target reads within this of the antenna-to-"
+                                     "fingertip round trip (m), §5 Grasping Verification",
+                                     lo=0.0, lo_open=True)
+    relocalize_tolerance: float = _field(0.07, "re-localize when the reading before a retry "
+                                         "is this far from the estimate's round trip (m), §5",
+                                         lo=0.0, lo_open=True)
+    max_empty_grasps: int = _field(3, "abort after this many consecutive grasps that lift "
+                                   "nothing, §9.5", lo=1)
+    max_picks: int = _field(12, "grasp attempts of one episode before it counts as failed",
+                            lo=1)
+    max_localizations: int = _field(3, "localization rounds of one episode (the first plus "
+                                    "re-localizations after the target moved), §5", lo=1)
+    settle_steps: int = _field(500, "physics steps the rest re-settles for after a lift "
+                               "(MuJoCo C rollout)", lo=1)
 
 
 @_frozen
@@ -312,6 +405,85 @@ class ScenesConfig(_Section):
 
 
 @_frozen
+class HardwareConfig(_Section):
+    """The robot of §6.1 (hardware/): addresses, safety limits, watchdogs, the tag, the sim.
+
+    Hand-eye offsets are the `wrist` section; world poses are converted to the UR base frame
+    with `world_in_base` and `world_yaw_deg`.
+    """
+
+    host: str = _field("192.168.1.10", "UR5e controller address (RTDE port 30004)")
+    rtde_port: int = _field(30004, "RTDE port, probed before ur-rtde connects", lo=1, hi=65535)
+    gripper_host: str = _field("", "Robotiq 2F-85 URCap address; empty: the same as host")
+    gripper_port: int = _field(63352, "Robotiq URCap ASCII socket port", lo=1, hi=65535)
+    ranger: str = _field("llrp", "RFID ranger: an LLRP reader (phase slope) or two BladeRFs "
+                         "(§6.1)", choices=("llrp", "bladerf"))
+    reader_host: str = _field("192.168.1.20", "LLRP reader address")
+    reader_port: int = _field(5084, "LLRP port", lo=1, hi=65535)
+    epc: str = _field("", "EPC of the target tag (hex); required on the robot")
+    camera_serial: str = _field("", "RealSense serial number; empty: the only one connected")
+    camera_width: int = _field(1280, "D415 depth stream width (px)", lo=1)
+    camera_height: int = _field(720, "D415 depth stream height (px)", lo=1)
+    camera_fps: int = _field(30, "D415 depth stream frame rate", lo=1)
+    depth_filters: bool = _field(True, "apply the spatial, temporal and hole-filling filters")
+    world_in_base: Vec3 = _field((0.5, 0.0, 0.0), "world origin (table centre) in the UR base "
+                                 "frame (m)")
+    world_yaw_deg: float = _field(0.0, "world x axis about base z (deg)", lo=-180.0, hi=180.0)
+    speed: float = _field(0.1, "tool speed of linear moves (m/s)", lo=0.0, lo_open=True)
+    acceleration: float = _field(0.3, "tool acceleration of linear moves (m/s²)", lo=0.0,
+                                 lo_open=True)
+    max_speed: float = _field(0.25, "cap on any commanded tool speed (m/s)", lo=0.0,
+                              lo_open=True, hi=1.0)
+    max_acceleration: float = _field(0.8, "cap on any commanded tool acceleration (m/s²)",
+                                     lo=0.0, lo_open=True, hi=3.0)
+    min_fingertip_z: float = _field(0.01, "fingertips never go below this height (m)", lo=0.0)
+    arrive_tolerance: float = _field(0.005, "a move has arrived within this distance (m)",
+                                     lo=0.0, lo_open=True)
+    connect_timeout_s: float = _field(3.0, "an unreachable device fails within this (s)",
+                                      lo=0.0, lo_open=True, hi=30.0)
+    call_timeout_s: float = _field(5.0, "watchdog on every device call but moves (s)",
+                                   lo=0.0, lo_open=True)
+    move_timeout_s: float = _field(30.0, "watchdog on a move: stopped if longer (s)",
+                                   lo=0.0, lo_open=True)
+    max_staleness_s: float = _field(0.5, "readings older than this stop the arm (s)", lo=0.0,
+                                    lo_open=True)
+    rtde_watchdog_hz: float = _field(10.0, "the UR controller stops unless kicked this often",
+                                     lo=0.0, lo_open=True)
+    gripper_speed: int = _field(128, "Robotiq SPE (0-255)", lo=0, hi=255)
+    gripper_force: int = _field(64, "Robotiq FOR (0-255)", lo=0, hi=255)
+    gripper_stroke: float = _field(0.085, "2F-85 opening at POS 0 (m); POS 255 is closed",
+                                   lo=0.0, lo_open=True)
+    llrp_freq_start_hz: float = _field(902.75e6, "LLRP hop table: channel 1 (Hz, FCC)",
+                                       lo=0.0, lo_open=True)
+    llrp_freq_step_hz: float = _field(0.5e6, "LLRP hop table: channel spacing (Hz)", lo=0.0,
+                                      lo_open=True)
+    llrp_dwell_s: float = _field(1.0, "LLRP: time reads are collected over the hops (s)",
+                                 lo=0.0, lo_open=True)
+    llrp_min_channels: int = _field(8, "LLRP: channels needed for a phase-slope range", lo=2)
+    noise_floor_dbm: float = _field(-80.0, "receiver noise floor: SNR = RSSI - this (dBm)")
+    range_offset: float = _field(0.0, "system delay (cables) subtracted from round trips (m)")
+    bladerf_reader_serial: str = _field("", "BladeRF running the Gen2 reader at 910 MHz")
+    bladerf_hopper_serial: str = _field("", "BladeRF that hops 950-1200 MHz (§6.1)")
+    bladerf_sample_rate: float = _field(4e6, "BladeRF sample rate (Hz)", lo=0.0, lo_open=True)
+    bladerf_samples: int = _field(60_000, "samples captured per hop (15 ms at 4 MHz)", lo=64)
+    bladerf_max_low_snr: int = _field(10, "repeat a sweep with more hops below the SNR "
+                                      "threshold than this (§6.1)", lo=0)
+    bladerf_retries: int = _field(4, "most repeats of a sweep (§6.1)", lo=0)
+    sim_bank: str = _field("data/eval_nlos_one_pile.npz", "scene bank of the sim robot")
+    sim_scene: int = _field(0, "scene of `sim_bank` the sim robot runs", lo=0)
+    ggcnn: str = _field("checkpoints/ggcnn.msgpack", "GG-CNN weights of the grasp stage")
+
+    def check(self):
+        if self.speed > self.max_speed:
+            raise ConfigError("speed", self.speed, f"must not exceed max_speed {self.max_speed}")
+        if self.acceleration > self.max_acceleration:
+            raise ConfigError("acceleration", self.acceleration,
+                              f"must not exceed max_acceleration {self.max_acceleration}")
+        if self.epc and not all(c in "0123456789abcdefABCDEF" for c in self.epc):
+            raise ConfigError("epc", self.epc, "must be hexadecimal")
+
+
+@_frozen
 class Config(_Section):
     """The whole configuration."""
 
@@ -325,8 +497,11 @@ class Config(_Section):
     reward: RewardConfig = _field(RewardConfig, "reward weights")
     env: EnvConfig = _field(EnvConfig, "search environment")
     grasp: GraspConfig = _field(GraspConfig, "grasping")
+    grasp_train: GraspTrainConfig = _field(GraspTrainConfig, "GG-CNN training")
+    retrieval: RetrievalConfig = _field(RetrievalConfig, "retrieval loop")
     train: TrainConfig = _field(TrainConfig, "DQN training")
     scenes: ScenesConfig = _field(ScenesConfig, "pile generator and scene banks")
+    hardware: HardwareConfig = _field(HardwareConfig, "the robot, its sensors and safety")
 
 
 def _coerce(key: str, value: Any, hint: Any) -> Any:
@@ -449,7 +624,8 @@ def describe(cls: type = Config, prefix: str = "") -> list[tuple[str, Any, str]]
 
 __all__ = [
     "CameraConfig", "Config", "ConfigError", "EnvConfig", "FeaturesConfig", "FusionConfig",
-    "GraspConfig", "LocalizeConfig", "RFConfig", "RewardConfig", "ScenesConfig", "TrainConfig",
+    "HardwareConfig",
+    "GraspConfig", "GraspTrainConfig", "LocalizeConfig", "RFConfig", "RetrievalConfig", "RewardConfig", "ScenesConfig", "TrainConfig",
     "WorkspaceConfig", "WristConfig", "config_from_dict", "config_hash", "describe",
     "load_config", "to_dict",
 ]

@@ -1,0 +1,381 @@
+"""The evaluation report: the paper's §8-§9 figures and tables from per-episode results, each
+as JSON (the numbers) and PNG (the plot), and `report.md` beside the paper's numbers.
+
+Everything here is computed from the arrays `agents.evaluate.run_eval` collects; `report.md`
+is rendered from the JSON files alone (`render_report`), so it can be recomputed and checked.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from agents.evaluate import STOPPING_CRITERIA, TAG_ORIENTATIONS_DEG
+
+QUANTILES = np.linspace(0.0, 1.0, 101)
+BOOTSTRAP_RESAMPLES = 2000
+ABLATIONS = ("rfusion", "no_rl_vision", "rl_no_vision", "array")
+LABELS = {"rfusion": "RFusion", "array": "9-point array scan", "no_rl_vision":
+          "RFusion (No RL, Vision)", "rl_no_vision": "RFusion (RL, No Vision)",
+          "no_rotation": "RFusion w/o rotation", "random": "random moves"}
+
+# The paper's numbers (RFusion, SenSys 2021), metres; None where it reports a failure.
+PAPER = {
+    "fig8": {"median_error_m": {3: 0.010, 13: 0.0043}, "p90_error_m": {3: 0.035, 6: 0.020}},
+    "fig11": {"median_error_xyz_m": (0.001, 0.0026, 0.006),
+              "p90_error_xyz_m": (0.0307, 0.0285, 0.0216)},
+    "fig12": {"rfusion": {"median_travel_m": 1.18, "p90_travel_m": 1.8},
+              "array": {"median_travel_m": 2.31, "p90_travel_m": 2.45}},
+    "errors": {"rfusion": 0.0118, "array": 0.0102},  # §9.2a
+    "fig13": {"median_travel_m": {"rfusion": 1.18, "no_rl_vision": 1.63, "rl_no_vision": 1.76},
+              "median_error_m": {"rfusion": 0.011, "rl_no_vision": 0.0075},
+              "p90_error_m": {"no_rl_vision": 0.2622}},
+    "fig9": {"travel_ratio_1cm_over_4cm_2x": 1.20},
+    "table1": {"rfusion": (0.0109, 0.0135, 0.0162, 0.0141, 0.0272, 0.026),
+               "no_rotation": (0.0181, 0.0041, None, None, None, 0.011)},
+}
+
+
+def bootstrap_ci(stat: Callable[..., float], *samples: np.ndarray, seed: int = 0,
+                 resamples: int = BOOTSTRAP_RESAMPLES) -> tuple[float, float]:
+    """Percentile-bootstrap 95% interval of `stat(*samples)`, resampling episodes (the same
+    indices for every sample: paired trials stay paired)."""
+    n = len(samples[0])
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, n, size=(resamples, n))
+    values = np.array([stat(*(s[i] for s in samples)) for i in idx])
+    lo, hi = np.percentile(values, [2.5, 97.5])
+    return float(lo), float(hi)
+
+
+def _quantiles(x: np.ndarray) -> list[float]:
+    return np.quantile(x, QUANTILES).tolist()
+
+
+def _spread(x: np.ndarray) -> dict:
+    return {"median": float(np.median(x)), "p10": float(np.percentile(x, 10)),
+            "p90": float(np.percentile(x, 90))}
+
+
+def fig8(steps: dict) -> dict:
+    """Error and travel against the number of vantage points used (§8.1), from RFusion's
+    stopping-free rollouts."""
+    vps = steps["vantage_points"][0]
+    ns = [int(n) for n in vps if 3 <= n <= 13]
+    cols = [int(np.flatnonzero(vps == n)[0]) for n in ns]
+    err, travel = steps["error"][:, cols], steps["travelled"][:, cols]
+    return {"vantage_points": ns, "n": int(err.shape[0]),
+            "median_error_m": np.median(err, 0).tolist(),
+            "p90_error_m": np.percentile(err, 90, 0).tolist(),
+            "median_travel_m": np.median(travel, 0).tolist(),
+            "p90_travel_m": np.percentile(travel, 90, 0).tolist()}
+
+
+def fig9(stopped: dict) -> dict:
+    """Travel and error under each stopping criterion of §8.2 (`stopped[(tol, k)]`: the
+    per-episode record where that rule stops RFusion)."""
+    rows = []
+    for tol, k in STOPPING_CRITERIA:
+        r = stopped[(tol, k)]
+        rows.append({"criterion": f"({100 * tol:.0f} cm, {k}×)", "tol_m": tol,
+                     "consecutive": k, "travel_m": _spread(r["travelled"]),
+                     "median_error_m": float(np.median(r["error"])),
+                     "p90_error_m": float(np.percentile(r["error"], 90)),
+                     "median_vantage_points": float(np.median(r["vantage_points"]))})
+    return {"n": int(len(stopped[STOPPING_CRITERIA[0]]["error"])), "criteria": rows}
+
+
+def fig11(info: dict) -> dict:
+    """CDF of RFusion's error along x, y and z (§9.1)."""
+    xyz = info["error_xyz"]
+    return {"n": int(xyz.shape[0]), "quantiles": QUANTILES.tolist(),
+            "error_m": {a: _quantiles(xyz[:, i]) for i, a in enumerate("xyz")},
+            "median_error_xyz_m": np.median(xyz, 0).tolist(),
+            "p90_error_xyz_m": np.percentile(xyz, 90, 0).tolist()}
+
+
+def fig12(infos: dict) -> dict:
+    """CDF of the travelled distance, RFusion against the array scan (§9.2a)."""
+    return {"quantiles": QUANTILES.tolist(), "methods": {
+        m: {"n": int(len(infos[m]["travelled"])), "travel_m": _quantiles(infos[m]["travelled"]),
+            "median_travel_m": float(np.median(infos[m]["travelled"])),
+            "p90_travel_m": float(np.percentile(infos[m]["travelled"], 90))}
+        for m in ("rfusion", "array") if m in infos}}
+
+
+def fig13(infos: dict) -> dict:
+    """Medians with 10th and 90th percentiles of travel and error for RFusion, its partial
+    implementations and the array scan (§9.2b)."""
+    return {"methods": {m: {"n": int(len(infos[m]["error"])),
+                            "travel_m": _spread(infos[m]["travelled"]),
+                            "error_m": _spread(infos[m]["error"])}
+                        for m in ABLATIONS if m in infos}}
+
+
+def table1(oriented: dict) -> dict:
+    """Median error against the tag's orientation, with and without rotation (§9.4):
+    `oriented[method][degrees]` is the per-episode info. An episode fails when it ends with no
+    estimate (every reading below the SNR threshold)."""
+    out = {"orientations_deg": list(TAG_ORIENTATIONS_DEG), "methods": {}}
+    for m, by_deg in oriented.items():
+        rows = [by_deg[d] for d in TAG_ORIENTATIONS_DEG]
+        ok = [r["estimate_ok"] for r in rows]
+        out["methods"][m] = {
+            "n": [int(len(o)) for o in ok],
+            "failed_rate": [float(1 - np.mean(o)) for o in ok],
+            "median_error_m": [float(np.median(r["error"][o])) if np.mean(o) >= 0.5 else None
+                               for r, o in zip(rows, ok)]}
+    return out
+
+
+# --- report rows: ours beside the paper's, with bootstrap intervals ---------------------------
+
+def _row(quantity, section, ours, paper, n, ci, unit="cm"):
+    return {"quantity": quantity, "section": section, "ours": ours, "paper": paper,
+            "ratio": (ours / paper) if (paper and ours is not None) else None, "n": n,
+            "ci95": list(ci) if ci is not None else None, "unit": unit}
+
+
+def report_rows(infos: dict, steps: dict | None, stopped: dict | None) -> list[dict]:
+    """Every number of the paper we reproduce, with ours, the ratio and a 95% interval."""
+    rows = []
+    med = lambda x: float(np.median(x))  # noqa: E731
+    p90 = lambda x: float(np.percentile(x, 90))  # noqa: E731
+    if "rfusion" in infos:
+        xyz = infos["rfusion"]["error_xyz"]
+        for i, a in enumerate("xyz"):
+            for name, f, paper in (("median", med, PAPER["fig11"]["median_error_xyz_m"][i]),
+                                   ("p90", p90, PAPER["fig11"]["p90_error_xyz_m"][i])):
+                rows.append(_row(f"RFusion {name} error in {a}", "§9.1, Fig. 11", f(xyz[:, i]),
+                                 paper, len(xyz), bootstrap_ci(f, xyz[:, i])))
+    for m in ("rfusion", "array"):
+        if m in infos:
+            t, e = infos[m]["travelled"], infos[m]["error"]
+            rows.append(_row(f"{LABELS[m]} median travel", "§9.2a, Fig. 12", med(t),
+                             PAPER["fig12"][m]["median_travel_m"], len(t), bootstrap_ci(med, t),
+                             "m"))
+            rows.append(_row(f"{LABELS[m]} p90 travel", "§9.2a, Fig. 12", p90(t),
+                             PAPER["fig12"][m]["p90_travel_m"], len(t), bootstrap_ci(p90, t),
+                             "m"))
+            rows.append(_row(f"{LABELS[m]} median error", "§9.2a", med(e), PAPER["errors"][m],
+                             len(e), bootstrap_ci(med, e)))
+    if "rfusion" in infos and "array" in infos:
+        a, r = infos["array"], infos["rfusion"]
+        ratio = lambda x, y: med(x) / med(y)  # noqa: E731
+        rows.append(_row("travel ratio, array / RFusion (medians)", "§9.2a",
+                         ratio(a["travelled"], r["travelled"]), 2.31 / 1.18, len(r["error"]),
+                         bootstrap_ci(ratio, a["travelled"], r["travelled"]), "×"))
+        gap = lambda x, y: med(x) - med(y)  # noqa: E731
+        rows.append(_row("error gap, RFusion - array (medians)", "§9.2a",
+                         gap(r["error"], a["error"]), 0.0118 - 0.0102, len(r["error"]),
+                         bootstrap_ci(gap, r["error"], a["error"])))
+    for m in ("no_rl_vision", "rl_no_vision"):
+        if m in infos:
+            t, e = infos[m]["travelled"], infos[m]["error"]
+            rows.append(_row(f"{LABELS[m]} median travel", "§9.2b, Fig. 13", med(t),
+                             PAPER["fig13"]["median_travel_m"][m], len(t), bootstrap_ci(med, t),
+                             "m"))
+            rows.append(_row(f"{LABELS[m]} median error", "§9.2b, Fig. 13", med(e),
+                             PAPER["fig13"]["median_error_m"].get(m), len(e),
+                             bootstrap_ci(med, e)))
+            rows.append(_row(f"{LABELS[m]} p90 error", "§9.2b, Fig. 13", p90(e),
+                             PAPER["fig13"]["p90_error_m"].get(m), len(e), bootstrap_ci(p90, e)))
+    if steps is not None:
+        vps = steps["vantage_points"][0]
+        for n, stat_name, f in ((3, "median", med), (13, "median", med), (3, "p90", p90),
+                                (6, "p90", p90)):
+            if not np.any(vps == n):
+                continue
+            col = int(np.flatnonzero(vps == n)[0])
+            x = steps["error"][:, col]
+            rows.append(_row(f"{stat_name} error after {n} vantage points", "§8.1, Fig. 8",
+                             f(x), PAPER["fig8"][f"{stat_name}_error_m"][n], len(x),
+                             bootstrap_ci(f, x)))
+    if stopped is not None:
+        t1, t4 = stopped[(0.01, 2)]["travelled"], stopped[(0.04, 2)]["travelled"]
+        ratio = lambda x, y: med(x) / med(y)  # noqa: E731
+        rows.append(_row("travel ratio, (1 cm, 2×) / (4 cm, 2×)", "§8.2, Fig. 9",
+                         ratio(t1, t4), PAPER["fig9"]["travel_ratio_1cm_over_4cm_2x"], len(t1),
+                         bootstrap_ci(ratio, t1, t4), "×"))
+    return rows
+
+
+# --- rendering -----------------------------------------------------------------------------------
+
+def _fmt(v, unit):
+    if v is None:
+        return "failed" if unit == "cm" else "–"
+    return f"{100 * v:.2f} cm" if unit == "cm" else (f"{v:.2f} m" if unit == "m"
+                                                     else f"{v:.2f}×")
+
+
+def render_report(out_dir) -> str:
+    """`report.md` from the JSON files in `out_dir` (summary, report rows, Table 1)."""
+    out = Path(out_dir)
+    summary = json.loads((out / "summary.json").read_text())
+    rows = json.loads((out / "report.json").read_text())["rows"]
+    lines = ["# RFusion in simulation: our numbers beside the paper's", "",
+             f"Commit `{summary['commit'] or 'unknown'}`, config hash `{summary['config_hash']}`, "
+             f"seed {summary['seed']}; banks: "
+             + ", ".join(f"{b['category']} ({b['scenes']} scenes, generator v"
+                         f"{b['generator_version']})" for b in summary["bank"]) + ".", "",
+             "Every number is recomputed from the JSON files beside this one "
+             "(`agents/report.py: render_report`); intervals are percentile-bootstrap 95% "
+             f"intervals over episodes ({BOOTSTRAP_RESAMPLES} resamples, paired where two "
+             "methods are compared). Ratio = ours / paper.", "",
+             "## Methods", "",
+             "| method | n | median error | p90 error | median travel | p90 travel | "
+             "vantage points | success |", "|---|---|---|---|---|---|---|---|"]
+    for m, r in summary["methods"].items():
+        lines.append(f"| {LABELS.get(m, m)} | {r['n']} | {_fmt(r['median_error_m'], 'cm')} | "
+                     f"{_fmt(r['p90_error_m'], 'cm')} | {_fmt(r['median_travel_m'], 'm')} | "
+                     f"{_fmt(r['p90_travel_m'], 'm')} | {r['median_vantage_points']:.0f} | "
+                     f"{100 * r['success_rate']:.0f}% |")
+    lines += ["", "## Against the paper", "",
+              "| quantity | section | ours | 95% interval | paper | ratio | n |",
+              "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        ci = (f"{_fmt(r['ci95'][0], r['unit'])} – {_fmt(r['ci95'][1], r['unit'])}"
+              if r["ci95"] else "–")
+        ratio = f"{r['ratio']:.2f}" if r["ratio"] is not None else "–"
+        paper = _fmt(r["paper"], r["unit"]) if r["paper"] is not None else "–"
+        lines.append(f"| {r['quantity']} | {r['section']} | {_fmt(r['ours'], r['unit'])} | "
+                     f"{ci} | {paper} | {ratio} | {r['n']} |")
+    t1_path = out / "table1.json"
+    if t1_path.exists():
+        t1 = json.loads(t1_path.read_text())
+        degs = t1["orientations_deg"]
+        lines += ["", "## Table 1: median error against tag orientation (§9.4)", "",
+                  "| | " + " | ".join(f"{d}°" for d in degs) + " |",
+                  "|---" * (len(degs) + 1) + "|"]
+        for m, r in t1["methods"].items():
+            cells = [f"{_fmt(e, 'cm')} ({100 * f:.0f}% failed)"
+                     for e, f in zip(r["median_error_m"], r["failed_rate"])]
+            lines.append(f"| {LABELS.get(m, m)} (n = {r['n'][0]} each) | " + " | ".join(cells)
+                         + " |")
+            paper = PAPER["table1"].get(m)
+            if paper:
+                lines.append(f"| paper: {LABELS.get(m, m)} | "
+                             + " | ".join(_fmt(p, "cm") for p in paper) + " |")
+    figures = sorted(p.name for p in out.glob("*.png"))
+    if figures:
+        lines += ["", "## Figures", ""] + [f"![{f}]({f})" for f in figures]
+    return "\n".join(lines) + "\n"
+
+
+def plot_all(out_dir) -> list[Path]:
+    """One PNG per figure JSON present in `out_dir`."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out, written = Path(out_dir), []
+
+    def save(fig, name):
+        fig.tight_layout()
+        fig.savefig(out / name, dpi=120)
+        plt.close(fig)
+        written.append(out / name)
+
+    def load(name):
+        p = out / f"{name}.json"
+        return json.loads(p.read_text()) if p.exists() else None
+
+    if (d := load("fig8")) is not None:
+        fig, ax = plt.subplots(1, 2, figsize=(9, 3.5))
+        for a, key, unit, scale in ((ax[0], "error", "cm", 100), (ax[1], "travel", "m", 1)):
+            a.plot(d["vantage_points"], scale * np.array(d[f"median_{key}_m"]), "r-o",
+                   label="median")
+            a.plot(d["vantage_points"], scale * np.array(d[f"p90_{key}_m"]), "m:s",
+                   label="90th percentile")
+            a.set(xlabel="vantage points", ylabel=f"{key} ({unit})")
+            a.legend()
+        ax[0].set_title(f"Fig. 8a: localization error (n = {d['n']})")
+        ax[1].set_title("Fig. 8b: travelled distance")
+        save(fig, "fig8.png")
+    if (d := load("fig9")) is not None:
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+        c = d["criteria"]
+        med = np.array([r["travel_m"]["median"] for r in c])
+        lo = med - np.array([r["travel_m"]["p10"] for r in c])
+        hi = np.array([r["travel_m"]["p90"] for r in c]) - med
+        ax.bar([r["criterion"] for r in c], med, yerr=[lo, hi], capsize=4, color="tab:purple")
+        for i, r in enumerate(c):
+            ax.text(i, 0.05, f"{100 * r['median_error_m']:.1f} cm", ha="center", color="w",
+                    fontsize=8)
+        ax.set(ylabel="travelled distance (m)",
+               title=f"Fig. 9: stopping criteria (n = {d['n']}; labels: median error)")
+        save(fig, "fig9.png")
+    if (d := load("fig11")) is not None:
+        fig, ax = plt.subplots(figsize=(5, 3.5))
+        for a in "xyz":
+            ax.plot(100 * np.array(d["error_m"][a]), d["quantiles"], label=a)
+        ax.set(xlabel="error (cm)", ylabel="CDF", xlim=(0, None),
+               title=f"Fig. 11: RFusion error per axis (n = {d['n']})")
+        ax.legend()
+        save(fig, "fig11.png")
+    if (d := load("fig12")) is not None:
+        fig, ax = plt.subplots(figsize=(5, 3.5))
+        for m, r in d["methods"].items():
+            ax.plot(r["travel_m"], d["quantiles"], label=f"{LABELS[m]} (n = {r['n']})")
+        ax.set(xlabel="travelled distance (m)", ylabel="CDF", title="Fig. 12: travel")
+        ax.legend()
+        save(fig, "fig12.png")
+    if (d := load("fig13")) is not None:
+        fig, ax = plt.subplots(1, 2, figsize=(10, 3.8))
+        names = list(d["methods"])
+        for a, key, scale, unit in ((ax[0], "travel_m", 1, "m"), (ax[1], "error_m", 100, "cm")):
+            s = [d["methods"][m][key] for m in names]
+            med = scale * np.array([x["median"] for x in s])
+            err = [med - scale * np.array([x["p10"] for x in s]),
+                   scale * np.array([x["p90"] for x in s]) - med]
+            a.bar([LABELS[m].replace(" (", "\n(") for m in names], med, yerr=err, capsize=4,
+                  color="tab:purple")
+            a.set(ylabel=f"{key.split('_')[0]} ({unit})")
+            a.tick_params(axis="x", labelsize=7)
+        ax[0].set_title("Fig. 13a: travel (median, 10th-90th)")
+        ax[1].set_title("Fig. 13b: localization error")
+        save(fig, "fig13.png")
+    if (d := load("table1")) is not None:
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+        w = 10
+        for i, (m, r) in enumerate(d["methods"].items()):
+            e = [100 * v if v is not None else np.nan for v in r["median_error_m"]]
+            ax.bar(np.array(d["orientations_deg"]) + (i - 0.5) * w, e, width=w,
+                   label=LABELS.get(m, m))
+        ax.set(xlabel="tag orientation (°)", ylabel="median error (cm)",
+               xticks=d["orientations_deg"],
+               title="Table 1: error vs tag orientation (gaps: failed)")
+        ax.legend()
+        save(fig, "table1.png")
+    return written
+
+
+def write_report(out_dir, infos: dict, steps: dict | None, stopped: dict | None,
+                 oriented: dict | None) -> dict:
+    """Every figure's JSON and PNG, `report.json` and `report.md` under `out_dir`; returns
+    the figures' JSON by name."""
+    from agents.checkpoint import write_atomic
+    out = Path(out_dir)
+    figures = {}
+    if steps is not None:
+        figures["fig8"] = fig8(steps)
+    if stopped is not None:
+        figures["fig9"] = fig9(stopped)
+    if "rfusion" in infos:
+        figures["fig11"] = fig11(infos["rfusion"])
+    if "rfusion" in infos or "array" in infos:
+        figures["fig12"] = fig12(infos)
+    figures["fig13"] = fig13(infos)
+    if oriented:
+        figures["table1"] = table1(oriented)
+    for name, d in figures.items():
+        write_atomic(out / f"{name}.json", (json.dumps(d, indent=1) + "\n").encode())
+    write_atomic(out / "report.json", (json.dumps(
+        {"rows": report_rows(infos, steps, stopped)}, indent=1) + "\n").encode())
+    plot_all(out)
+    write_atomic(out / "report.md", render_report(out).encode())
+    return figures
