@@ -111,7 +111,7 @@ retrieval:  # retrieval loop
   closing_samples: 64  # points along the closing line that find the held item
   grip_compliance: 0.06  # an item this much wider than the opening still fits (m): the paper's occluders fold, ours are rigid
   lift_height: 0.2  # the gripper rises this far with what it holds (m), §5
-  verify_tolerance: 0.1  # a held target reads within this of the antenna-to-fingertip round trip (m), §5 Grasping Verification
+  verify_tolerance: 0.15  # a held target reads within this of the antenna-to-fingertip round trip (m), §5 Grasping Verification
   relocalize_tolerance: 0.07  # re-localize when the reading before a retry is this far from the estimate's round trip (m), §5
   max_empty_grasps: 3  # abort after this many consecutive grasps that lift nothing, §9.5
   max_picks: 12  # grasp attempts of one episode before it counts as failed

@@ -309,7 +309,7 @@ class RetrievalConfig(_Section):
                                     "fits (m): the paper's occluders fold, ours are rigid", lo=0.0)
     lift_height: float = _field(0.2, "the gripper rises this far with what it holds (m), §5",
                                 lo=0.0, lo_open=True)
-    verify_tolerance: float = _field(0.1, "a held target reads within this of the antenna-to-"
+    verify_tolerance: float = _field(0.15, "a held target reads within this of the antenna-to-"
                                      "fingertip round trip (m), §5 Grasping Verification",
                                      lo=0.0, lo_open=True)
     relocalize_tolerance: float = _field(0.07, "re-localize when the reading before a retry "

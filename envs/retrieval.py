@@ -1,0 +1,434 @@
+"""The retrieval loop of §5 in simulation: grasp, lift, verify by ranging, declutter, recover.
+
+    env = RetrievalEnv(cfg)
+    state = env.reset(task, items, target, estimate)     # after a localization round
+    state, events = run_retrieval(env, key, state, localize, view, plan)
+    metrics = episode_metrics(state)
+
+One grasp (`RetrievalEnv.execute`): the gripper moves above the estimate in x-y, the wrist
+camera captures depth (`capture`), the planner returns a `GraspPose`; the fingers descend to the
+grasp centre and close along the closing line (`held_object`: the top-most item over the line,
+held when the line at the grasp height crosses it and the open fingertips clear it, i.e. it
+fits the opening); a held item is lifted out and MuJoCo's C engine re-settles what remains
+(`resettle`; the target's tag moves with its body). Then (`run_retrieval`) the held item is
+ranged while lifted: a held target reads a round trip close to the antenna-to-fingertip one
+(`rfusion_jax.verify.hold_verified`) and ends the episode; a wrong item is set aside outside the
+workspace. Before every retry the robot ranges again from the pre-grasp pose; a reading far
+from the estimate's round trip (`rfusion_jax.verify.target_moved`) triggers another
+localization round. Three consecutive grasps that lift nothing abort the episode (§9.5).
+
+Physics choice: the re-settle runs host-side between jitted steps on MuJoCo's C engine
+(`envs.scenes.settle` with the 'rollout' backend), whatever the accelerator. It is one scene at
+a time between grasps, where the C engine is 50-100x faster than MJX on a CPU (DESIGN §5) and
+where MJX would recompile for every new set of remaining items. The geometry (which item the
+fingers hold, depth images, readings) is jitted once per environment.
+
+`run_mechanical_search` is the vision-only baseline on the same physics (§9.3, [5]): no RF;
+remove the top item of the largest pile until the target is visible from above, then grasp it.
+
+Layering: this module imports `rfusion_jax` and `envs` only; localization and grasp planning
+come in as callables (`agents/retrieve.py` builds them from the policy and GG-CNN).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from envs.scenes import LIBRARY, _top, build_model, in_workspace, settle, target_visibility
+from envs.search import Task, antennas, range_with_rotation, yaw_matrix
+from rfusion_jax.camera import intrinsics_from_config, ray_geom, render_depth
+from rfusion_jax.config import Config
+from rfusion_jax.rf import sample_range
+from rfusion_jax.types import GraspPose, Intrinsics, RangeReading, Scene, pytree_dataclass
+from rfusion_jax.verify import hold_verified, target_absent, target_moved
+
+_RAY_TOP, _RAY_BOTTOM = 2.0, -1.0  # vertical rays start above / below everything (m)
+NO_ITEM = -1
+
+
+# --- Which item the closing fingers hold (pure, jittable) ---------------------------------------
+
+def closing_line(grasp: GraspPose, samples: int, compliance: float = 0.0) -> jax.Array:
+    """(samples, 3) points from one open fingertip to the other: centre ± (width +
+    compliance)/2 along (cos yaw, sin yaw, 0), at the grasp height."""
+    s = jnp.linspace(-0.5, 0.5, samples) * (grasp.width + compliance)
+    u = jnp.stack([jnp.cos(grasp.yaw), jnp.sin(grasp.yaw), jnp.zeros_like(grasp.yaw)])
+    return grasp.centre + s[:, None] * u
+
+
+def vertical_extent(scene: Scene, xy: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Top and bottom z (M, P) of every slot along the vertical line through each of the
+    points xy (P, 2), and whether that line meets the slot (inactive slots never do)."""
+    def one_slot(geom_type, size, pos, rot, active):
+        def one_point(p):
+            o_top = jnp.array([p[0], p[1], _RAY_TOP])
+            o_bot = jnp.array([p[0], p[1], _RAY_BOTTOM])
+            down = ray_geom(geom_type, size, rot.T @ (o_top - pos), rot.T @ jnp.array(
+                [0.0, 0.0, -1.0]))
+            up = ray_geom(geom_type, size, rot.T @ (o_bot - pos), rot.T @ jnp.array(
+                [0.0, 0.0, 1.0]))
+            return _RAY_TOP - down, _RAY_BOTTOM + up, jnp.isfinite(down) & jnp.isfinite(up)
+        top, bottom, hit = jax.vmap(one_point)(xy)
+        return top, bottom, hit & active
+    return jax.vmap(one_slot)(scene.geom_type, scene.size, scene.pos, scene.rot, scene.active)
+
+
+def held_object(scene: Scene, grasp: GraspPose, samples: int,
+                compliance: float = 0.0) -> jax.Array:
+    """() int32 slot the closing fingers hold, or NO_ITEM (-1).
+
+    The fingers descend on both sides of the closing line (`closing_line`) to the grasp height
+    and close. The first item they meet is the top-most one over the line (the highest surface
+    above the grasp height along it). It is held when it spans the closing line, i.e. the line
+    at the grasp height passes through it (else the fingers stopped on it, or closed under
+    nothing), and fits the opening: neither open fingertip lies inside it, the fingertips
+    standing `compliance` further apart than `grasp.width` (`retrieval.grip_compliance`). An
+    invalid grasp holds nothing.
+    """
+    line = closing_line(grasp, samples, compliance)
+    top, bottom, hit = vertical_extent(scene, line[:, :2])            # (M, P)
+    z = grasp.centre[2]
+    over = hit & (top > z)                                            # in the fingers' way
+    inside = hit & (top >= z) & (bottom <= z)                         # on the closing line
+    height = jnp.max(jnp.where(over, top, -jnp.inf), axis=1)          # (M,)
+    first = jnp.argmax(height)
+    spans = jnp.any(inside[first])
+    fits = ~inside[first, 0] & ~inside[first, -1]
+    ok = grasp.valid & jnp.isfinite(height[first]) & spans & fits
+    return jnp.where(ok, first, NO_ITEM).astype(jnp.int32)
+
+
+# --- Physics: lift an item out, re-settle the rest (host-side, MuJoCo C) -----------------------
+
+def _quat(rot: np.ndarray) -> np.ndarray:
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.asarray(rot, np.float64).reshape(-1))
+    return q
+
+
+def resettle(scene: Scene, items: np.ndarray, cfg: Config, steps: int) -> Scene:
+    """The scene after its active items, released at rest from their poses, settle for
+    `steps` physics steps (MuJoCo's C engine); items that leave the workspace turn inactive.
+
+    `items` (M,) holds each slot's LIBRARY index (mass, friction; the slot's geom type and size
+    must be that item's). Inactive slots are left as they are.
+    """
+    active = np.flatnonzero(np.asarray(scene.active))
+    pos, rot = np.array(scene.pos, np.float32), np.array(scene.rot, np.float32)
+    if len(active) == 0:
+        return scene
+    for j in active:
+        want = LIBRARY[int(items[j])]
+        if int(scene.geom_type[j]) != want.geom_type:
+            raise ValueError(f"slot {j}: geom type {int(scene.geom_type[j])} is not item "
+                             f"{want.name!r}'s {want.geom_type}")
+    model = build_model([int(items[j]) for j in active], cfg)
+    qpos = np.concatenate([np.concatenate([pos[j], _quat(rot[j])]) for j in active])
+    q, _ = settle([model], qpos[None], steps, backend="rollout")
+    data = mujoco.MjData(model)
+    data.qpos[:] = q[0]
+    mujoco.mj_kinematics(model, data)
+    pos[active] = data.geom_xpos[1:]                                  # geom 0 is the table
+    rot[active] = data.geom_xmat[1:].reshape(-1, 3, 3)
+    still = np.asarray(scene.active).copy()
+    still[active] = in_workspace(pos[active].astype(float), cfg)
+    return scene.replace(pos=pos, rot=rot, active=still)
+
+
+def carry_tag(tag: np.ndarray, tag_axis: np.ndarray, pos0, rot0, pos1, rot1):
+    """The tag's position and dipole axis after its body moved from (pos0, rot0) to
+    (pos1, rot1): rigid motion p1 + R1 R0ᵀ (tag − p0)."""
+    rel = np.asarray(rot1, float) @ np.asarray(rot0, float).T
+    return (np.asarray(pos1, float) + rel @ (np.asarray(tag, float) - np.asarray(pos0, float)),
+            rel @ np.asarray(tag_axis, float))
+
+
+# --- The episode state and its bookkeeping -----------------------------------------------------
+
+@pytree_dataclass
+class RetrievalState:
+    """One retrieval episode between grasps (host-side: numpy arrays and Python scalars)."""
+
+    task: Task               # the scene now (poses after every lift) and the target's tag
+    items: np.ndarray        # (M,) int32 LIBRARY index of each slot, -1 unused
+    target: int              # the target's slot
+    estimate: np.ndarray     # (3,) current estimate of the tag's position
+    yaw: float               # gripper yaw at the pre-grasp pose
+    picks: int               # grasps that lifted an item (§8.3's denominator)
+    attempts: int            # every grasp
+    empty_streak: int        # consecutive grasps that lifted nothing (§9.5)
+    localizations: int       # localization rounds so far
+    set_aside: np.ndarray    # (M,) bool: items lifted out and put aside
+    done: bool
+    success: bool            # the target was lifted (and, with RF, verified)
+    aborted: bool            # three consecutive empty grasps (§9.5)
+
+
+def episode_metrics(state: RetrievalState) -> dict:
+    """Per-episode numbers: picks until success (grasps that lifted an item), every grasp
+    attempt, success, retrieval efficiency (§8.3: 1 / picks that lifted an item, 0 on failure),
+    abort (§9.5), localization rounds, whether the target was set aside or left the table."""
+    return {"picks": state.picks, "attempts": state.attempts, "success": state.success,
+            "efficiency": 1.0 / state.picks if state.success else 0.0,
+            "aborted": state.aborted, "localizations": state.localizations,
+            "target_lost": target_lost(state)}
+
+
+def target_lost(state: RetrievalState) -> bool:
+    """The target is out of reach without success: set aside as a wrong item, or gone from
+    the table in a re-settle."""
+    return not state.success and bool(state.set_aside[state.target] or not np.asarray(
+        state.task.scene.active)[state.target])
+
+
+class RetrievalEnv:
+    """The retrieval loop's physical steps for one static `Config` (module docstring)."""
+
+    def __init__(self, cfg: Config, intrinsics: Intrinsics | None = None):
+        """`intrinsics`: the grasp camera's (default: the configured wrist camera's)."""
+        self.cfg = cfg
+        self.intrinsics = intrinsics or intrinsics_from_config(cfg.camera)
+        r = cfg.retrieval
+        self._held = jax.jit(lambda scene, grasp: held_object(
+            scene, grasp.replace(width=jnp.minimum(grasp.width, cfg.grasp.stroke)),
+            r.closing_samples, r.grip_compliance))
+        c = cfg.camera
+        self._render = jax.jit(lambda scene, key, cam_pos, cam_rot: render_depth(
+            scene, cam_pos, cam_rot, self.intrinsics, c.max_range, key, c.noise_coeff,
+            c.dropout))
+
+        def verify(key, tag, tag_axis, grasp):
+            wrist = self.lifted_wrist(grasp)
+            tx, rx, axis = antennas(cfg, wrist, grasp.yaw)
+            reading = sample_range(key, tag, tx, rx, tag_axis, axis, cfg.rf)
+            fingertip = grasp.centre + jnp.array([0.0, 0.0, r.lift_height])
+            return reading, hold_verified(reading, fingertip, tx, rx, r.verify_tolerance)
+
+        def rerange(key, tag, tag_axis, estimate, yaw, test):
+            wrist = estimate + jnp.array([0.0, 0.0, cfg.env.pregrasp_height])
+            reading, yaw = range_with_rotation(key, cfg, tag, tag_axis, wrist, yaw)
+            tx, rx, _ = antennas(cfg, wrist, yaw)
+            return reading, test(reading, estimate, tx, rx, r.relocalize_tolerance)
+
+        self._verify = jax.jit(verify)
+        self._rerange = jax.jit(lambda *a: rerange(*a, target_moved))
+        self._absent = jax.jit(lambda *a: rerange(*a, target_absent))
+
+    def reset(self, task: Task, items: np.ndarray, target: int, estimate, yaw: float = 0.0
+              ) -> RetrievalState:
+        """The episode after the first localization round, with the gripper empty."""
+        m = int(np.asarray(task.scene.active).shape[0])
+        host = jax.tree.map(np.asarray, task)
+        return RetrievalState(task=host, items=np.asarray(items, np.int32), target=int(target),
+                              estimate=np.asarray(estimate, np.float32), yaw=float(yaw), picks=0,
+                              attempts=0, empty_streak=0, localizations=1,
+                              set_aside=np.zeros(m, bool), done=False, success=False,
+                              aborted=False)
+
+    def capture(self, key: jax.Array, state: RetrievalState, cam_pos, cam_rot) -> np.ndarray:
+        """The grasp camera's depth image of the scene now (camera noise from config)."""
+        return np.asarray(self._render(state.task.scene, key, jnp.asarray(cam_pos),
+                                       jnp.asarray(cam_rot)))
+
+    def execute(self, state: RetrievalState, grasp: GraspPose) -> tuple[RetrievalState, int]:
+        """Close the fingers at `grasp`; a held item is lifted out of the scene and the rest
+        re-settles. Returns the state (grasp counted, not yet verified) and the held slot or
+        NO_ITEM. A held target's tag rises with the gripper by `retrieval.lift_height`."""
+        cfg = self.cfg.retrieval
+        held = int(self._held(state.task.scene, jax.tree.map(jnp.asarray, grasp)))
+        state = state.replace(attempts=state.attempts + 1)
+        if held == NO_ITEM:
+            streak = state.empty_streak + 1
+            aborted = streak >= cfg.max_empty_grasps
+            return state.replace(empty_streak=streak, aborted=aborted,
+                                 done=aborted or state.attempts >= cfg.max_picks), held
+        scene = state.task.scene
+        t = state.target
+        pos0, rot0 = np.asarray(scene.pos)[t], np.asarray(scene.rot)[t]
+        active = np.asarray(scene.active).copy()
+        active[held] = False
+        scene = resettle(scene.replace(active=active), state.items, self.cfg, cfg.settle_steps)
+        tag, axis = np.asarray(state.task.tag), np.asarray(state.task.tag_axis)
+        if held == t:
+            tag = tag + np.array([0.0, 0.0, cfg.lift_height])
+        else:
+            tag, axis = carry_tag(tag, axis, pos0, rot0, np.asarray(scene.pos)[t],
+                                  np.asarray(scene.rot)[t])
+        task = Task(scene=scene, tag=tag.astype(np.float32), tag_axis=axis.astype(np.float32))
+        return state.replace(task=task, picks=state.picks + 1, empty_streak=0), held
+
+    def lifted_wrist(self, grasp: GraspPose) -> jax.Array:
+        """Wrist position holding an item: fingertips at the grasp centre, then lifted by
+        `retrieval.lift_height` (the wrist's yaw is the grasp's closing direction)."""
+        r = self.cfg.retrieval
+        wrist = grasp.centre - yaw_matrix(grasp.yaw) @ jnp.asarray(r.fingertip_offset)
+        return wrist + jnp.array([0.0, 0.0, r.lift_height])
+
+    def verify(self, key: jax.Array, state: RetrievalState, grasp: GraspPose
+               ) -> tuple[RangeReading, bool]:
+        """A reading of the target's tag from the lifted wrist, and whether it says the target
+        is in the gripper (§5 Grasping Verification)."""
+        reading, ok = self._verify(key, state.task.tag, state.task.tag_axis,
+                                   jax.tree.map(jnp.asarray, grasp))
+        return jax.tree.map(np.asarray, reading), bool(ok)
+
+    def rerange(self, key: jax.Array, state: RetrievalState) -> tuple[RangeReading, bool]:
+        """A reading from the pre-grasp pose before a retry (rotating while it is invalid,
+        §4.3), and whether it says the target moved away from the estimate (§5 Recovering
+        from Errors)."""
+        reading, moved = self._rerange(key, state.task.tag, state.task.tag_axis,
+                                       state.estimate, jnp.float32(state.yaw))
+        return jax.tree.map(np.asarray, reading), bool(moved)
+
+    def absent(self, key: jax.Array, state: RetrievalState) -> tuple[RangeReading, bool]:
+        """The same reading, and whether the target no longer answers at its estimate
+        (`rfusion_jax.verify.target_absent`): the hold check when the held tag is unreadable."""
+        reading, gone = self._absent(key, state.task.tag, state.task.tag_axis,
+                                     state.estimate, jnp.float32(state.yaw))
+        return jax.tree.map(np.asarray, reading), bool(gone)
+
+
+# --- The loops ---------------------------------------------------------------------------------
+
+Localize = Callable[[jax.Array, Task], np.ndarray]           # (key, task) -> estimate (3,)
+View = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]  # estimate -> (cam_pos, cam_rot)
+Plan = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], GraspPose]
+#          (depth, cam_pos, cam_rot, estimate) -> grasp
+
+
+def grasp_once(env: RetrievalEnv, key: jax.Array, state: RetrievalState, view: View,
+               plan: Plan, aim: np.ndarray) -> tuple[RetrievalState, int, GraspPose, dict]:
+    """Move above `aim` in x-y, capture depth, plan a grasp there and execute it."""
+    cam_pos, cam_rot = (np.asarray(a) for a in view(aim))
+    depth = env.capture(key, state, cam_pos, cam_rot)
+    grasp = jax.tree.map(np.asarray, plan(depth, cam_pos, cam_rot, aim))
+    state, held = env.execute(state, grasp)
+    return state, held, grasp, {"depth": depth, "cam_pos": cam_pos, "cam_rot": cam_rot}
+
+
+def run_retrieval(env: RetrievalEnv, key: jax.Array, state: RetrievalState,
+                  localize: Localize | None, view: View, plan: Plan
+                  ) -> tuple[RetrievalState, list[dict]]:
+    """The §5 loop from a localized state until success, abort or `max_picks` grasps.
+
+    Each round: grasp at the estimate; a lifted item is ranged (verification): the target ends
+    the episode, a wrong item is set aside. Before the next grasp the robot ranges from the
+    pre-grasp pose and, unless `localize` is None (§8.3 keeps its injected estimate), calls
+    `localize` on the scene as it is now when the target moved (at most
+    `retrieval.max_localizations` rounds in all). Returns the final state and one event dict
+    per step (for printing and drawing).
+    """
+    cfg = env.cfg.retrieval
+    events = []
+    while not state.done:
+        key, k_view, k_verify, k_range, k_loc = jax.random.split(key, 5)
+        state, held, grasp, seen = grasp_once(env, k_view, state, view, plan, state.estimate)
+        event = {"kind": "grasp", "grasp": grasp, "held": held, "estimate": state.estimate,
+                 "scene": state.task.scene, **seen}
+        if held != NO_ITEM:
+            reading, verified = env.verify(k_verify, state, grasp)
+            if not reading.valid:  # the held tag is unreadable: is the target still there?
+                k_verify, k_absent = jax.random.split(k_verify)
+                absent_reading, verified = env.absent(k_absent, state)
+                event["absent_reading"] = absent_reading
+            event.update(reading=reading, verified=verified, is_target=held == state.target)
+            if verified:
+                state = state.replace(done=True, success=held == state.target)
+            else:
+                aside = state.set_aside.copy()
+                aside[held] = True
+                state = state.replace(set_aside=aside, done=held == state.target or (
+                    state.attempts >= cfg.max_picks))
+        events.append(event)
+        state = state.replace(done=state.done or target_lost(state))
+        if state.done:
+            break
+        reading, moved = env.rerange(k_range, state)
+        events.append({"kind": "rerange", "reading": reading, "moved": moved,
+                       "estimate": state.estimate})
+        if moved and localize is not None and state.localizations < cfg.max_localizations:
+            estimate = np.asarray(localize(k_loc, jax.tree.map(jnp.asarray, state.task)))
+            state = state.replace(estimate=estimate.astype(np.float32),
+                                  localizations=state.localizations + 1)
+            events.append({"kind": "localize", "estimate": state.estimate})
+    return state, events
+
+
+def piles(scene: Scene, items: np.ndarray, gap: float = 0.01) -> np.ndarray:
+    """(M,) int32 pile label of each active slot (-1 inactive): items whose bounding circles
+    in x-y come within `gap` of each other share a pile (connected components)."""
+    active = np.flatnonzero(np.asarray(scene.active))
+    label = np.full(len(items), -1, np.int32)
+    xy = np.asarray(scene.pos, float)[:, :2]
+    r = np.array([LIBRARY[int(k)].rbound if k >= 0 else 0.0 for k in items])
+    parent = {int(j): int(j) for j in active}
+
+    def root(j):
+        while parent[j] != j:
+            parent[j] = parent[parent[j]]
+            j = parent[j]
+        return j
+
+    for a in active:
+        for b in active:
+            if a < b and np.linalg.norm(xy[a] - xy[b]) <= r[a] + r[b] + gap:
+                parent[root(int(a))] = root(int(b))
+    roots = sorted({root(int(j)) for j in active})
+    for j in active:
+        label[j] = roots.index(root(int(j)))
+    return label
+
+
+def top_of_largest_pile(scene: Scene, items: np.ndarray) -> int:
+    """The slot whose top is highest in the pile with the most items (ties: the first)."""
+    label = piles(scene, items)
+    counts = np.bincount(label[label >= 0])
+    members = np.flatnonzero(label == int(np.argmax(counts)))
+    tops = [_top(int(scene.geom_type[j]), np.asarray(scene.size[j], float),
+                 np.asarray(scene.pos[j], float), np.asarray(scene.rot[j], float))
+            for j in members]
+    return int(members[int(np.argmax(tops))])
+
+
+def target_visible(scene: Scene, target: int, cfg: Config, seed: int = 0) -> bool:
+    """A camera straight above the target, at the top of the reach box, sees at least
+    `scenes.los_visible` of the target's interior points (the LOS test of envs/scenes.py)."""
+    p = np.asarray(scene.pos)[target]
+    above = np.array([[p[0], p[1], cfg.workspace.reach_upper[2]]], np.float32)
+    seen = target_visibility(scene, target, above, np.random.default_rng(seed), cfg)
+    return float(seen.mean()) >= cfg.scenes.los_visible
+
+
+def run_mechanical_search(env: RetrievalEnv, key: jax.Array, state: RetrievalState,
+                          view: View, plan: Plan) -> tuple[RetrievalState, list[dict]]:
+    """The vision-only baseline (§9.3, [5]): no RF. While the target is hidden, grasp the top
+    item of the largest pile (aiming at its top) and set it aside; once it is visible, grasp
+    the target itself. Success is lifting the target (seen, not ranged); the abort rule and
+    the pick cap are the loop's (§9.5)."""
+    cfg = env.cfg.retrieval
+    events = []
+    while not state.done:
+        key, k_view = jax.random.split(key)
+        scene = state.task.scene
+        t = state.target
+        visible = target_visible(scene, t, env.cfg)
+        slot = t if visible else top_of_largest_pile(scene, state.items)
+        aim = np.asarray(scene.pos)[slot].copy()
+        aim[2] = _top(int(scene.geom_type[slot]), np.asarray(scene.size[slot], float),
+                      np.asarray(scene.pos[slot], float), np.asarray(scene.rot[slot], float))
+        state, held, grasp, seen = grasp_once(env, k_view, state, view, plan, aim)
+        events.append({"kind": "grasp", "grasp": grasp, "held": held, "estimate": aim,
+                       "scene": state.task.scene, "visible": visible, **seen})
+        if held == t:
+            state = state.replace(done=True, success=True)
+        elif held != NO_ITEM:
+            aside = state.set_aside.copy()
+            aside[held] = True
+            state = state.replace(set_aside=aside, done=state.attempts >= cfg.max_picks)
+        state = state.replace(done=state.done or target_lost(state))
+    return state, events
