@@ -1,0 +1,541 @@
+"""The device drivers against fakes: a Robotiq URCap socket server and a UR controller on
+loopback (behind fake ur-rtde modules), fake sllurp reports, a pyrealsense2 software-device
+recording, synthetic BladeRF captures, and hand-eye poses; plus the phase-slope ranging."""
+
+import json
+import math
+import socket
+import sys
+import threading
+import time
+import types
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from hardware.interfaces import (
+    DeviceUnreachable,
+    HardwareError,
+    ProtectiveStop,
+    StaleData,
+    wrist_rotation,
+)
+from hardware.ranging import C, phase_slope_round_trip
+from rfusion_jax.config import config_from_dict
+
+
+def _cfg(**hardware):
+    return config_from_dict({"hardware": hardware})
+
+
+def _closed_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class _LineServer:
+    """A loopback TCP server answering each request line with `handle(line)`."""
+
+    def __init__(self, handle):
+        self.handle = handle
+        self.sock = socket.socket()
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.listen(8)
+        self.port = self.sock.getsockname()[1]
+        self.lock = threading.Lock()
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self):
+        while True:
+            try:
+                conn, _ = self.sock.accept()
+            except OSError:
+                return
+            threading.Thread(target=self._serve, args=(conn,), daemon=True).start()
+
+    def _serve(self, conn):
+        with conn, conn.makefile("rwb") as f:
+            for raw in f:
+                with self.lock:
+                    reply = self.handle(raw.decode().strip())
+                if reply is None:  # a stalled device: never answers
+                    continue
+                f.write((reply + "\n").encode())
+                f.flush()
+
+    def close(self):
+        self.sock.close()
+
+
+# --- Robotiq 2F-85 URCap socket --------------------------------------------------------------
+
+class FakeRobotiq:
+    """The URCap's ASCII protocol: SET/GET of ACT GTO POS PRE SPE FOR OBJ STA FLT, fingers
+    that move 255 counts per 0.05 s and stop at `object_at` when closing over an object."""
+
+    def __init__(self, object_at=None, fault=0):
+        self.v = {"ACT": 0, "GTO": 0, "POS": 0, "PRE": 0, "SPE": 0, "FOR": 0, "OBJ": 3,
+                  "STA": 0, "FLT": fault}
+        self.object_at, self.t0, self.start, self.log = object_at, 0.0, 0, []
+        self.server = _LineServer(self.handle)
+
+    def _update(self):
+        if self.v["STA"] == 1 and time.monotonic() - self.t0 > 0.02:
+            self.v["STA"] = 3
+        if self.v["OBJ"] == 0:
+            goal = self.v["PRE"]
+            stop = goal
+            if self.object_at is not None and goal > self.start and goal > self.object_at:
+                stop = self.object_at
+            step = int((time.monotonic() - self.t0) / 0.05 * 255)
+            pos = self.start + np.sign(stop - self.start) * min(step, abs(stop - self.start))
+            self.v["POS"] = int(pos)
+            if pos == stop:
+                self.v["OBJ"] = 2 if stop != goal else 3
+
+    def handle(self, line):
+        self.log.append(line)
+        self._update()
+        words = line.split()
+        if words[0] == "GET" and len(words) == 2 and words[1] in self.v:
+            return f"{words[1]} {self.v[words[1]]}"
+        if words[0] == "SET" and len(words) % 2 == 1:
+            pairs = dict(zip(words[1::2], map(int, words[2::2])))
+            if pairs.get("ACT") == 0:
+                self.v.update(ACT=0, STA=0)
+            if pairs.get("ACT") == 1:
+                self.v.update(ACT=1, STA=1)
+                self.t0 = time.monotonic()
+            if "POS" in pairs:
+                self.v["PRE"] = pairs["POS"]
+            for k in ("SPE", "FOR"):
+                self.v[k] = pairs.get(k, self.v[k])
+            if pairs.get("GTO") == 1:
+                self.v.update(GTO=1, OBJ=0)
+                self.start, self.t0 = self.v["POS"], time.monotonic()
+            return "ack"
+        return "?"
+
+
+@pytest.mark.parametrize("object_at", [None, 120, 200])
+def test_robotiq_activates_opens_and_closes_on_an_object(object_at):
+    from hardware.robotiq import RobotiqGripper
+    fake = FakeRobotiq(object_at)
+    g = RobotiqGripper(_cfg(gripper_host="127.0.0.1", gripper_port=fake.server.port,
+                            gripper_speed=200, gripper_force=30))
+    g.activate()
+    assert fake.v["STA"] == 3 and "SET ACT 1" in fake.log
+    g.open(0.05)
+    want = round(255 * (1 - 0.05 / 0.085))
+    assert fake.v["POS"] == want and g.width() == pytest.approx(0.085 * (255 - want) / 255)
+    assert not g.object_detected()
+    g.close()
+    assert g.object_detected() == (object_at is not None and object_at > want)
+    assert "SET POS 255 SPE 200 FOR 30 GTO 1" in fake.log
+    g.shutdown()
+    fake.server.close()
+
+
+def test_robotiq_fault_and_refused_connection_name_the_gripper():
+    from hardware.robotiq import RobotiqGripper
+    fake = FakeRobotiq(fault=7)
+    g = RobotiqGripper(_cfg(gripper_host="127.0.0.1", gripper_port=fake.server.port))
+    with pytest.raises(HardwareError, match=r"Robotiq 2F-85 at 127\.0\.0\.1:\d+: fault FLT 7"):
+        g.close()
+    fake.server.close()
+    port = _closed_port()
+    t0 = time.monotonic()
+    with pytest.raises(DeviceUnreachable, match=f"Robotiq 2F-85 at 127.0.0.1:{port}"):
+        RobotiqGripper(_cfg(gripper_host="127.0.0.1", gripper_port=port))
+    assert time.monotonic() - t0 < 3.0
+
+
+# --- UR5e behind fake ur-rtde modules talking to a fake controller on loopback ----------------
+
+class FakeController:
+    """A UR controller on loopback: a 500 Hz state clock, linear moves at the commanded speed,
+    and on request a protective stop, or a stalled stream, once a move is `at` done."""
+
+    def __init__(self, base_pose, failure=None, at=0.3):
+        self.pose = np.array(base_pose, float)
+        self.mode, self.failure, self.at = 1, failure, at
+        self.move, self.stalled_ts, self.commands = None, None, []
+        self.t0 = time.monotonic()
+        self.server = _LineServer(self.handle)
+
+    def _tick(self):
+        now = time.monotonic()
+        if self.move is not None:
+            start, goal, speed, t_start = self.move
+            dist = np.linalg.norm(goal[:3] - start[:3])
+            frac = min(1.0, speed * (now - t_start) / max(dist, 1e-9))
+            if self.failure and frac >= self.at:
+                frac = self.at
+                if self.failure == "protective_stop":
+                    self.mode, self.move = 3, None
+                elif self.stalled_ts is None:
+                    self.stalled_ts = self._ts(now)
+            self.pose = np.concatenate([start[:3] + frac * (goal[:3] - start[:3]), goal[3:]])
+            if frac >= 1.0:
+                self.move = None
+        return now
+
+    def _ts(self, now):
+        return round((now - self.t0) * 500) / 500
+
+    def handle(self, line):
+        op, *args = json.loads(line)
+        now = self._tick()
+        self.commands.append(op)
+        if op == "pose":
+            return json.dumps(self.pose.tolist())
+        if op == "mode":
+            return json.dumps(self.mode)
+        if op == "timestamp":
+            return json.dumps(self.stalled_ts if self.stalled_ts is not None else self._ts(now))
+        if op == "moveL":
+            self.move = (self.pose.copy(), np.array(args[0], float), args[1], now)
+            return "true"
+        if op == "stopL":
+            self.move = None
+            return "true"
+        if op == "running":
+            return json.dumps(self.move is not None)
+        return "true"  # setTcp, setWatchdog, kickWatchdog, limits, stopScript, disconnect
+
+
+def _fake_rtde(monkeypatch, port):
+    class Client:
+        def __init__(self, host, *a, **k):
+            self.sock = socket.create_connection((host, port), timeout=2.0)
+            self.f = self.sock.makefile("rwb")
+            self.lock = threading.Lock()
+
+        def rpc(self, *call):
+            with self.lock:
+                self.f.write((json.dumps(call) + "\n").encode())
+                self.f.flush()
+                return json.loads(self.f.readline())
+
+    class Receive(Client):
+        def getActualTCPPose(self):
+            return self.rpc("pose")
+
+        def getSafetyMode(self):
+            return self.rpc("mode")
+
+        def getTimestamp(self):
+            return self.rpc("timestamp")
+
+        def disconnect(self):
+            self.sock.close()
+
+    class Status:
+        def __init__(self, running):
+            self.running = running
+
+        def isAsyncOperationRunning(self):
+            return self.running
+
+    class Control(Client):
+        def moveL(self, pose, speed=0.25, acceleration=1.2, asynchronous=False):
+            return self.rpc("moveL", list(pose), speed, acceleration)
+
+        def stopL(self, a=10.0, asynchronous=False):
+            return self.rpc("stopL", a)
+
+        def getAsyncOperationProgressEx(self):
+            return Status(self.rpc("running"))
+
+        def __getattr__(self, name):  # setTcp, setWatchdog, kickWatchdog, ...
+            return lambda *a: self.rpc(name, *a)
+
+    monkeypatch.setitem(sys.modules, "rtde_receive",
+                        types.SimpleNamespace(RTDEReceiveInterface=Receive))
+    monkeypatch.setitem(sys.modules, "rtde_control",
+                        types.SimpleNamespace(RTDEControlInterface=Control))
+
+
+def _ur_cfg(port, **more):
+    return _cfg(host="127.0.0.1", rtde_port=port, speed=0.25, max_speed=0.25,
+                max_staleness_s=0.2, **more)
+
+
+BASE_START = [0.5, 0.0, 0.4, math.pi, 0.0, 0.0]  # world (0, 0, 0.4), yaw 0, looking down
+
+
+def test_ur5e_moves_in_world_coordinates_and_reports_the_pose(monkeypatch):
+    from hardware.ur5e import UR5eArm
+    fake = FakeController(BASE_START)
+    _fake_rtde(monkeypatch, fake.server.port)
+    arm = UR5eArm(_ur_cfg(fake.server.port, world_yaw_deg=30.0))
+    target, yaw = np.array([0.05, -0.03, 0.35]), 0.4
+    arm.move_linear(target, wrist_rotation(yaw), 0.25, 0.5)
+    pose = arm.tool_pose()
+    np.testing.assert_allclose(pose.position, target, atol=1e-3)
+    np.testing.assert_allclose(pose.rotation, wrist_rotation(yaw), atol=1e-9)
+    # the base pose sent: world turned by 30° about z and shifted, flange z down
+    sent = fake.pose
+    r30 = Rotation.from_euler("z", 30, degrees=True)
+    np.testing.assert_allclose(sent[:3], r30.apply(target) + [0.5, 0.0, 0.0], atol=1e-3)
+    want = r30 * Rotation.from_euler("z", yaw) * Rotation.from_euler("x", 180, degrees=True)
+    assert (Rotation.from_rotvec(sent[3:]) * want.inv()).magnitude() < 1e-9
+    assert arm.safety_state().ok and "kickWatchdog" in fake.commands
+    arm.close()
+    fake.server.close()
+
+
+@pytest.mark.parametrize("failure,error,message", [
+    ("protective_stop", ProtectiveStop, "safety mode PROTECTIVE_STOP during the move"),
+    ("stall", StaleData, "RTDE stream stalled")])
+def test_ur5e_stops_the_move_on_a_protective_stop_or_a_stalled_stream(monkeypatch, failure,
+                                                                      error, message):
+    from hardware.ur5e import UR5eArm
+    fake = FakeController(BASE_START, failure=failure)
+    _fake_rtde(monkeypatch, fake.server.port)
+    arm = UR5eArm(_ur_cfg(fake.server.port))
+    with pytest.raises(error, match=f"UR5e arm at 127.0.0.1:{fake.server.port}: .*{message}"):
+        arm.move_linear(np.array([0.1, 0.05, 0.35]), wrist_rotation(0.0), 0.25, 0.5)
+    assert "stopL" in fake.commands
+    arm.close()
+    fake.server.close()
+
+
+def test_ur5e_unreachable_fails_within_the_connect_timeout():
+    from hardware.ur5e import UR5eArm
+    port = _closed_port()
+    t0 = time.monotonic()
+    with pytest.raises(DeviceUnreachable, match=f"UR5e arm at 127.0.0.1:{port}: unreachable"):
+        UR5eArm(_cfg(host="127.0.0.1", rtde_port=port, connect_timeout_s=1.0))
+    assert time.monotonic() - t0 < 2.0
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_rotvec_conversions_match_scipy(seed):
+    from hardware.ur5e import matrix_to_rotvec, rotvec_to_matrix
+    rng = np.random.default_rng(seed)
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    for angle in (rng.uniform(0, math.pi), math.pi, 1e-13):
+        r = angle * axis
+        np.testing.assert_allclose(rotvec_to_matrix(r), Rotation.from_rotvec(r).as_matrix(),
+                                   atol=1e-12)
+        back = Rotation.from_rotvec(matrix_to_rotvec(Rotation.from_rotvec(r).as_matrix()))
+        assert (back * Rotation.from_rotvec(r).inv()).magnitude() < 1e-6
+
+
+# --- Phase-slope ranging (LLRP, BladeRF) --------------------------------------------------------
+
+def _phases(rng, freqs, round_trip, noise, pi_flips):
+    """Wrapped phases 2π f d / c + φ₀ + noise (+ random π flips), and the unwrapped truth."""
+    phi0 = rng.uniform(0, 2 * np.pi)
+    n = noise * rng.normal(size=freqs.shape)
+    clean = 2 * np.pi * freqs * round_trip / C + phi0 + n
+    flips = np.pi * rng.integers(0, 2, freqs.shape) if pi_flips else 0.0
+    return np.mod(clean + flips, 2 * np.pi), clean
+
+
+@pytest.mark.parametrize("seed", range(5))
+@pytest.mark.parametrize("pi_ambiguous", [True, False])
+def test_phase_slope_matches_a_line_fit_of_the_unwrapped_phases(seed, pi_ambiguous):
+    rng = np.random.default_rng(seed)
+    if pi_ambiguous:  # an FCC reader: 50 channels of 500 kHz, each read a few times
+        freqs = 902.75e6 + 0.5e6 * rng.integers(0, 50, 400)
+    else:  # the BladeRF hops of §6.1
+        freqs = np.arange(950e6, 1200e6 + 1, 27e6)
+    d = rng.uniform(0.3, 2.5)
+    wrapped, clean = _phases(rng, freqs, d, 0.05, pi_ambiguous)
+    got, rms, used = phase_slope_round_trip(freqs, wrapped, pi_ambiguous)
+    # reference: float64 line fit of the true unwrapped phases (per-frequency circular means
+    # of the same noisy reads, as the estimator averages repeats)
+    u = np.unique(freqs)
+    m = 2.0 if pi_ambiguous else 1.0
+    means = np.array([np.angle(np.mean(np.exp(1j * m * (clean[freqs == f] - clean[0]))))
+                      for f in u])
+    ref = np.polyfit(u, np.unwrap(means), 1)[0] * C / (2 * np.pi * m)
+    assert used == len(u)
+    assert got == pytest.approx(ref, rel=1e-9, abs=1e-9)
+    noiseless, rms0, _ = phase_slope_round_trip(freqs, _phases(rng, freqs, d, 0.0,
+                                                               pi_ambiguous)[0], pi_ambiguous)
+    assert noiseless == pytest.approx(d, abs=1e-6) and rms0 < 1e-6
+
+
+def test_phase_slope_removes_the_system_delay_and_needs_two_frequencies():
+    rng = np.random.default_rng(0)
+    freqs = np.arange(950e6, 1200e6 + 1, 27e6)
+    wrapped, _ = _phases(rng, freqs, 0.8 + 4.0, 0.0, False)  # 4 m of cable: beyond one hop
+    assert phase_slope_round_trip(freqs, wrapped, False, offset=4.0)[0] == pytest.approx(0.8,
+                                                                                        abs=1e-6)
+    assert math.isnan(phase_slope_round_trip(freqs[:1], wrapped[:1], False)[0])
+
+
+def _fake_sllurp(monkeypatch, reports):
+    seen = {}
+
+    class LLRPReaderConfig:
+        def __init__(self, d):
+            seen["config"] = d
+
+    class LLRPReaderClient:
+        def __init__(self, host, port, config, timeout=5.0):
+            self.callbacks, self.stop = [], threading.Event()
+
+        def add_tag_report_callback(self, cb):
+            self.callbacks.append(cb)
+
+        def connect(self):
+            def loop():
+                while not self.stop.wait(0.002):
+                    for cb in self.callbacks:
+                        cb(self, reports())
+            threading.Thread(target=loop, daemon=True).start()
+
+        def disconnect(self, timeout=0):
+            self.stop.set()
+
+    llrp = types.SimpleNamespace(LLRPReaderClient=LLRPReaderClient,
+                                 LLRPReaderConfig=LLRPReaderConfig)
+    monkeypatch.setitem(sys.modules, "sllurp", types.SimpleNamespace(llrp=llrp))
+    monkeypatch.setitem(sys.modules, "sllurp.llrp", llrp)
+    return seen
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_llrp_ranger_ranges_one_epc_from_impinj_phase_reports(monkeypatch, seed):
+    from hardware.llrp_ranger import LLRPRanger
+    rng = np.random.default_rng(seed)
+    target, other = "e2801160600002084a3f1a2b", "e28011606000020800000000"
+    d_true, noise = rng.uniform(0.4, 1.5), 0.05
+
+    def report(epc, d):
+        ch = int(rng.integers(1, 51))
+        f = 902.75e6 + 0.5e6 * (ch - 1)
+        phi = (2 * np.pi * f * d / C + 1.0 + np.pi * rng.integers(0, 2)
+               + noise * rng.normal()) % (2 * np.pi)
+        return {"EPC": epc.encode(), "ChannelIndex": ch,
+                "ImpinjRFPhaseAngle": int(phi / (2 * np.pi) * 4096) % 4096,
+                "ImpinjPeakRSSI": -5500}
+
+    seen = _fake_sllurp(monkeypatch, lambda: [report(target, d_true), report(other, 3.0)])
+    with socket.socket() as listener:  # the reader's LLRP port, for the reachability probe
+        listener.bind(("127.0.0.1", 0))
+        listener.listen(1)
+        ranger = LLRPRanger(_cfg(reader_host="127.0.0.1", reader_port=listener.getsockname()[1],
+                                 epc=target.upper(), llrp_dwell_s=0.3, noise_floor_dbm=-80.0))
+        reading = ranger.read(target.upper())
+        ranger.close()
+    assert seen["config"]["tag_filter_mask"] == [target]
+    assert reading.valid and reading.snr_db == pytest.approx(25.0)
+    assert len(reading.frequencies) == len(reading.channel) >= 8
+    # the slope's σ for 2φ noise 2σ over the channels seen, doubled phases (module docstring)
+    sigma = C / (4 * np.pi) * 2 * noise / (np.sqrt(len(reading.frequencies))
+                                           * np.std(reading.frequencies))
+    assert abs(reading.round_trip - d_true) < 6 * sigma
+
+
+def test_bladerf_hops_and_two_state_channel_estimate():
+    from hardware.bladerf_ranger import hop_frequencies, sweep_reading, tag_channel
+    hops = hop_frequencies()
+    assert hops[0] == 950e6 and hops[-1] <= 1200e6 and np.allclose(np.diff(hops), 27e6)
+    assert len(hops) == 10
+    rng = np.random.default_rng(1)
+    d, leak, sigma = 1.1, 0.8 + 0.3j, 0.02
+    channels, snrs = [], []
+    for f in hops:
+        h = 0.1 * np.exp(-2j * np.pi * f * d / C)
+        states = rng.integers(0, 2, 4000)
+        x = leak + states * h + sigma * (rng.normal(size=4000) + 1j * rng.normal(size=4000))
+        est, snr = tag_channel(x)
+        assert min(abs(est - h), abs(est + h)) < 6 * sigma / np.sqrt(1000)  # up to sign
+        assert snr == pytest.approx(10 * np.log10(abs(h) ** 2 / (2 * sigma**2)), abs=0.5)
+        channels.append(est)
+        snrs.append(snr)
+    r = sweep_reading(_cfg().hardware, "e2", hops, np.array(channels), np.array(snrs), 3.0, 0.0)
+    assert r.valid and r.round_trip == pytest.approx(d, abs=0.01)
+
+
+# --- RealSense: a software-device recording played back through the driver ----------------------
+
+def test_realsense_plays_back_a_software_device_recording(tmp_path):
+    try:
+        import pyrealsense2 as rs
+    except ImportError as e:
+        pytest.skip(f"pyrealsense2 does not import here ({e}); install the [realsense] extra")
+    from hardware.realsense import RealSenseCamera
+    w, h, units = 64, 48, 0.001
+    path = tmp_path / "depth.db3"
+    dev = rs.software_device()
+    sensor = dev.add_sensor("Depth")
+    intr = rs.intrinsics()
+    intr.width, intr.height, intr.fx, intr.fy, intr.ppx, intr.ppy = w, h, 52.0, 51.0, 31.2, 23.9
+    intr.model, intr.coeffs = rs.distortion.brown_conrady, [0.0] * 5
+    vs = rs.video_stream()
+    vs.type, vs.index, vs.uid, vs.width, vs.height, vs.fps, vs.bpp = \
+        rs.stream.depth, 0, 0, w, h, 30, 2
+    vs.fmt, vs.intrinsics = rs.format.z16, intr
+    profile = sensor.add_video_stream(vs)
+    sensor.add_read_only_option(rs.option.depth_units, units)
+    recorder = rs.recorder(str(path), dev)
+    sensor.open(profile)
+    sensor.start(rs.frame_queue(10))
+    rng = np.random.default_rng(0)
+    images = [rng.integers(0, 3000, (h, w)).astype(np.uint16) for _ in range(3)]
+    for i, z in enumerate(images):
+        f = rs.software_video_frame()
+        f.pixels, f.stride, f.bpp, f.timestamp, f.frame_number = z.tobytes(), 2 * w, 2, 33.0 * i, i
+        f.domain, f.profile = rs.timestamp_domain.hardware_clock, profile.as_video_stream_profile()
+        sensor.on_video_frame(f)
+        time.sleep(0.05)
+    sensor.stop()
+    sensor.close()
+    del recorder
+    cam = RealSenseCamera(_cfg(depth_filters=False), playback=str(path))
+    i = cam.intrinsics()
+    assert (i.width, i.height) == (w, h)
+    assert (i.fx, i.fy, i.cx, i.cy) == pytest.approx((52.0, 51.0, 31.2, 23.9))
+    for z in images:
+        frame = cam.frame()
+        np.testing.assert_allclose(frame.depth, z.astype(np.float64) * cam.scale, rtol=1e-6)
+    assert cam.scale == pytest.approx(units)
+    cam.close()
+
+
+# --- Hand-eye calibration -----------------------------------------------------------------------
+
+@pytest.mark.parametrize("seed", range(3))
+def test_calibrate_recovers_the_camera_offset_from_synthetic_poses(tmp_path, seed):
+    pytest.importorskip("cv2", reason="rfusion calibrate needs the [calibrate] extra")
+    import yaml
+
+    from hardware.calibrate import run_calibration
+    rng = np.random.default_rng(seed)
+    x_rot = Rotation.from_rotvec(rng.normal(scale=0.03, size=3))   # camera in flange, ~2°
+    x_t = rng.uniform(-0.08, 0.08, 3)
+    board = (Rotation.from_rotvec(rng.normal(scale=0.2, size=3)), np.array([0.5, 0.1, 0.0]))
+    poses = []
+    for _ in range(12):
+        g_rot = Rotation.from_rotvec(rng.normal(scale=0.4, size=3)) * Rotation.from_euler(
+            "x", 180, degrees=True)
+        g_t = np.array([0.5, 0.1, 0.45]) + rng.normal(scale=0.05, size=3)
+        # board in camera = X⁻¹ · G⁻¹ · board-in-base
+        cam_rot = x_rot.inv() * g_rot.inv() * board[0]
+        cam_t = x_rot.inv().apply(g_rot.inv().apply(board[1] - g_t) - x_t)
+        poses.append({"flange_in_base": {"position": g_t.tolist(),
+                                         "rotation": g_rot.as_matrix().tolist()},
+                      "target_in_camera": {"position": cam_t.tolist(),
+                                           "rotation": cam_rot.as_matrix().tolist()}})
+    src = tmp_path / "poses.json"
+    src.write_text(json.dumps({"poses": poses}))
+    cal, out = run_calibration(src, tmp_path / "wrist.yaml")
+    # the wrist frame is the flange turned half a turn about x
+    np.testing.assert_allclose(cal.camera_offset, x_t * [1, -1, -1], atol=1e-6)
+    assert cal.tilt_deg == pytest.approx(np.degrees(x_rot.magnitude()), abs=1e-4)
+    written = yaml.safe_load(out.read_text())["wrist"]["camera_offset"]
+    np.testing.assert_allclose(written, cal.camera_offset, atol=1e-5)
+    with pytest.raises(ValueError, match=r"poses\[0\]\.flange_in_base"):
+        bad = tmp_path / "bad.json"
+        bad.write_text(json.dumps({"poses": [{"flange_in_base": {"position": [0, 0]}}] * 3}))
+        run_calibration(bad, tmp_path / "x.yaml")
