@@ -282,7 +282,9 @@ class SearchEnv:
         return {"error_xyz": jnp.abs(err), "error": error, "travelled": total,
                 "vantage_points": s.t, "success": s.estimate_ok & (error
                                                                   <= self.cfg.env.success_radius),
-                "estimate_ok": s.estimate_ok}
+                "estimate_ok": s.estimate_ok,
+                # the trial's initial conditions, which paired methods share (§9.2a)
+                "start_wrist": s.wrists[0], "first_round_trip": s.round_trip[0]}
 
     # --- the API --------------------------------------------------------------------------------
 

@@ -1,0 +1,191 @@
+"""The evaluation: every method on one bank, paired trials, post-hoc stopping rules, the
+figures' JSON and `report.md` recomputed from the files, and refusal of mismatched inputs."""
+
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from agents.baselines import SQUARE_SIDE, square_points
+from agents.checkpoint import CheckpointError, save
+from agents.dqn import QNetwork, save_policy
+from agents.evaluate import METHODS, STOPPING_CRITERIA, run_eval, stop_index
+from agents.report import bootstrap_ci, render_report
+from envs.scenes import BankError, load_bank
+from envs.search import OBS_SIZE, SearchEnv
+from rfusion_jax.config import load_config
+
+ROOT = Path(__file__).resolve().parents[1]
+BANK = ROOT / "data/eval_los_scattered.npz"
+SMOKE = ["env.max_vantage_points=10", "train.hidden=[32, 32]"]
+NO_VISION = SMOKE + ["env.use_vision=false", "env.start_points=3"]
+
+
+def _policy(path, overrides, seed=0):
+    cfg = load_config(ROOT / "configs/smoke.yaml", overrides)
+    net = QNetwork(75, (32, 32))
+    params = net.init(jax.random.PRNGKey(seed), jnp.zeros((1, OBS_SIZE)))
+    return save_policy(path, net, params, cfg, 0)
+
+
+@pytest.fixture(scope="module")
+def evaluation(tmp_path_factory):
+    d = tmp_path_factory.mktemp("eval")
+    policy, nv = _policy(d / "p.msgpack", SMOKE), _policy(d / "nv.msgpack", NO_VISION, 1)
+    result = run_eval(policy, [BANK], list(METHODS), 3, d / "out", no_vision_policy=nv,
+                      orientation_scenes=3)
+    return d / "out", result, dict(np.load(d / "out" / "episodes.npz"))
+
+
+@pytest.mark.slow
+def test_every_method_runs_and_the_summary_matches_the_episodes(evaluation):
+    out, result, ep = evaluation
+    n = load_bank(BANK).num_scenes
+    assert list(result["methods"]) == list(METHODS)
+    for m, r in result["methods"].items():
+        assert r["n"] == n
+        assert r["median_error_m"] == pytest.approx(np.median(ep[f"{m}.error"]))
+        assert r["p90_travel_m"] == pytest.approx(np.percentile(ep[f"{m}.travelled"], 90))
+        assert np.all(np.isfinite(ep[f"{m}.error"]))
+    assert result["bank"][0]["generator_version"] == load_bank(BANK).header["generator_version"]
+    assert np.all(ep["array.vantage_points"] == 10)
+    assert np.all(ep["no_rl_vision.vantage_points"] == 5)  # §9.2b: stop after the fifth
+    assert np.all(ep["rl_no_vision.vantage_points"] >= 3)
+
+
+@pytest.mark.slow
+def test_paired_trials_share_scenes_starts_and_noise(evaluation):
+    _, _, ep = evaluation
+    for m in METHODS:  # the same random start pose for every method, a different one per trial
+        np.testing.assert_array_equal(ep[f"{m}.start_wrist"], ep["rfusion.start_wrist"])
+    assert len(np.unique(ep["rfusion.start_wrist"][:, 0])) == len(ep["rfusion.start_wrist"])
+    for m in ("array", "no_rl_vision", "random"):  # the same first reading: the same noise
+        np.testing.assert_array_equal(ep[f"{m}.first_round_trip"],
+                                      ep["rfusion.first_round_trip"])
+
+
+@pytest.mark.slow
+def test_post_hoc_stopping_reproduces_the_environments_own_rule(evaluation):
+    out, result, ep = evaluation
+    cfg = load_config(ROOT / "configs/smoke.yaml", SMOKE)
+    rule = (cfg.localize.stop_tol, cfg.localize.stop_consecutive)
+    assert rule in STOPPING_CRITERIA
+    i = jax.vmap(lambda e, f: stop_index(e, f, *rule))(ep["rfusion_steps.estimate"],
+                                                       ep["rfusion_steps.fresh"])
+    rows = np.arange(len(i))
+    same = np.isclose(ep["rfusion_steps.error"][rows, np.asarray(i)], ep["rfusion.error"],
+                      atol=1e-5)
+    assert np.mean(same) >= 0.95  # stop decisions equal, bar float differences between graphs
+    fig9 = json.loads((out / "fig9.json").read_text())
+    row = next(r for r in fig9["criteria"] if (r["tol_m"], r["consecutive"]) == rule)
+    assert row["travel_m"]["median"] == pytest.approx(
+        result["methods"]["rfusion"]["median_travel_m"], rel=0.05)
+
+
+@pytest.mark.slow
+def test_report_is_recomputed_from_the_json_files(evaluation):
+    out, result, ep = evaluation
+    assert (out / "report.md").read_text() == render_report(out)
+    rows = {r["quantity"]: r for r in json.loads((out / "report.json").read_text())["rows"]}
+    med = np.median
+    assert rows["RFusion median travel"]["ours"] == pytest.approx(med(ep["rfusion.travelled"]))
+    assert rows["travel ratio, array / RFusion (medians)"]["ours"] == pytest.approx(
+        med(ep["array.travelled"]) / med(ep["rfusion.travelled"]))
+    assert rows["RFusion (No RL, Vision) p90 error"]["ours"] == pytest.approx(
+        np.percentile(ep["no_rl_vision.error"], 90))
+    for r in rows.values():
+        lo, hi = r["ci95"]
+        assert lo <= r["ours"] + 1e-12 and r["ours"] <= hi + 1e-12, r["quantity"]
+    fig8 = json.loads((out / "fig8.json").read_text())
+    col = fig8["vantage_points"].index(3)
+    assert fig8["median_error_m"][col] == pytest.approx(med(ep["rfusion_steps.error"][:, 2]))
+    for name in ("fig8", "fig9", "fig11", "fig12", "fig13", "table1"):
+        assert (out / f"{name}.json").exists() and (out / f"{name}.png").stat().st_size > 1000
+        assert f"{name}.png" in (out / "report.md").read_text()
+
+
+@pytest.mark.slow
+def test_without_rotation_a_crossed_tag_is_never_read(evaluation):
+    out, _, _ = evaluation
+    t1 = json.loads((out / "table1.json").read_text())
+    at = t1["orientations_deg"].index(90)
+    assert t1["methods"]["no_rotation"]["failed_rate"][at] == 1.0  # §9.4: "Failed"
+    assert t1["methods"]["no_rotation"]["median_error_m"][at] is None
+    assert t1["methods"]["rfusion"]["failed_rate"][at] < 1.0
+
+
+@pytest.mark.slow
+def test_square_points_are_the_papers_square_around_the_candidates():
+    cfg = load_config(ROOT / "configs/smoke.yaml", SMOKE)
+    env = SearchEnv(cfg)
+    bank = load_bank(BANK)
+    for i in range(2):
+        state, _ = jax.jit(env.reset)(jax.random.PRNGKey(i), bank.task(i))
+        pts = np.asarray(square_points(env, state))
+        centre = np.asarray(env.candidate_region(env.candidates(state))[0])
+        np.testing.assert_allclose(pts[:, :2].mean(0), centre[:2], atol=1e-6)
+        sides = np.linalg.norm(np.diff(np.vstack([pts, pts[:1]])[:, :2], axis=0), axis=1)
+        np.testing.assert_allclose(sides, SQUARE_SIDE, atol=1e-6)  # a tour of the square
+        np.testing.assert_allclose(pts[:, 2], float(state.wrist[2]))
+        d = np.linalg.norm(pts[:, :2] - np.asarray(state.wrist[:2]), axis=1)
+        assert np.argmin(d) == 0
+
+
+def _stop_reference(est, fresh, tol, k):
+    for t in range(len(est)):
+        if t + 1 >= k and all(fresh[t - k + 1:t + 1]) and all(
+                np.linalg.norm(est[j] - est[j - 1]) < tol for j in range(t - k + 2, t + 1)):
+            return t
+    return len(est) - 1
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_stop_index_matches_a_python_loop(seed):
+    rng = np.random.default_rng(seed)
+    est = np.cumsum(rng.normal(0, 0.03, (10, 3)), axis=0).astype(np.float32)
+    fresh = rng.random(10) > 0.2
+    for tol, k in STOPPING_CRITERIA:
+        got = int(stop_index(jnp.asarray(est), jnp.asarray(fresh), tol, k))
+        assert got == _stop_reference(est, fresh, tol, k), (tol, k)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_bootstrap_interval_agrees_with_scipy(seed):
+    from scipy.stats import bootstrap
+    x = np.random.default_rng(seed).lognormal(0, 0.5, 400)
+    ours = bootstrap_ci(np.median, x, seed=seed)
+    ref = bootstrap((x,), np.median, method="percentile", n_resamples=4000,
+                    random_state=seed).confidence_interval
+    width = ref.high - ref.low
+    assert abs(ours[0] - ref.low) < 0.25 * width and abs(ours[1] - ref.high) < 0.25 * width
+
+
+def test_mismatched_inputs_are_refused(tmp_path):
+    policy = _policy(tmp_path / "p.msgpack", SMOKE)
+    with pytest.raises(ValueError, match="teleport"):
+        run_eval(policy, [BANK], ["rfusion", "teleport"], 0, tmp_path / "o")
+    with pytest.raises(ValueError, match="no-vision-policy"):
+        run_eval(policy, [BANK], ["rl_no_vision"], 0, tmp_path / "o")
+    with pytest.raises(ValueError, match="use_vision"):  # a vision policy as the RF-only one
+        run_eval(policy, [BANK], ["rl_no_vision"], 0, tmp_path / "o", no_vision_policy=policy)
+    cfg = load_config(ROOT / "configs/smoke.yaml", SMOKE)
+    net = QNetwork(75, (32, 32))
+    params = net.init(jax.random.PRNGKey(0), jnp.zeros((1, OBS_SIZE + 2)))
+    header = json.loads(json.dumps({"kind": "dqn-policy", "obs_size": OBS_SIZE + 2,
+                                    "num_actions": 75, "hidden": [32, 32]}))
+    from rfusion_jax.config import config_hash, to_dict
+    header.update(config=to_dict(cfg), config_hash=config_hash(cfg), iteration=0)
+    other = save(tmp_path / "other.msgpack", {"params": params}, header)
+    with pytest.raises(CheckpointError, match="obs_size"):
+        run_eval(other, [BANK], ["rfusion"], 0, tmp_path / "o")
+    with np.load(BANK) as z:
+        arrays = dict(z)
+    h = json.loads(bytes(arrays["header"]).decode())
+    h["generator_version"] += 1
+    arrays["header"] = np.frombuffer(json.dumps(h).encode(), np.uint8)
+    np.savez(tmp_path / "old.npz", **arrays)
+    with pytest.raises(BankError, match="generator_version"):
+        run_eval(policy, [tmp_path / "old.npz"], ["rfusion"], 0, tmp_path / "o")
