@@ -1,0 +1,191 @@
+"""`rfusion train-grasp`: GG-CNN trained with optax on simulated crops (agents/grasp_data.py).
+
+Training crops come from the training bank (each drawn (scene, object) gives a crop above its
+tag with the augmentations of `render_crop`); validation crops are the grasping view above the
+tag of every designated target of the held-out evaluation banks. The loss is GG-CNN's: the sum
+of the mean squared errors of the four maps (the angle maps weighted 0 where any angle works).
+Every `checkpoint_interval` steps: validation (loss, and the rectangle criterion: IoU > 0.25
+and angle within 30°, for the best grasp of the whole crop and for the best grasp inside the RF
+attention mask), a line of `metrics.jsonl`, `checkpoint.msgpack` (parameters, optimizer state,
+step: `resume` continues exactly) and `ggcnn.msgpack` (the weights, `save_ggcnn`).
+"""
+
+from __future__ import annotations
+
+import functools
+import glob
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from agents.checkpoint import CheckpointError, load, save
+from agents.ggcnn import GGCNN, MAPS, init_ggcnn, post_process, save_ggcnn, select_peak
+from agents.grasp import attention_mask, grasp_intrinsics
+from agents.grasp_data import CropSet, grasp_correct, render_crops
+from agents.trainer import bank_path
+from envs.scenes import load_bank
+from rfusion_jax.config import Config, config_hash, to_dict
+
+CHECKPOINT = "checkpoint.msgpack"
+WEIGHTS = "ggcnn.msgpack"
+
+
+def training_crops(cfg: Config, progress=None) -> CropSet:
+    """`grasp_train.train_crops` augmented crops of (scene, object) pairs drawn uniformly from
+    the training bank."""
+    t = cfg.grasp_train
+    bank = load_bank(bank_path(t.bank), expect_category="train")
+    scenes, targets = bank.episodes()
+    pick = np.random.default_rng(t.seed).integers(0, len(scenes), t.train_crops)
+    return render_crops(jax.random.PRNGKey(t.seed), bank.tasks(scenes[pick], targets[pick]),
+                        cfg, augment=True, progress=progress)
+
+
+def validation_crops(cfg: Config, progress=None) -> CropSet:
+    """The grasping view above every designated target of the validation banks."""
+    paths = sorted(glob.glob(str(bank_path(cfg.grasp_train.val_banks))))
+    if not paths:
+        raise FileNotFoundError(f"grasp_train.val_banks = {cfg.grasp_train.val_banks!r} "
+                                f"matches no file")
+    banks = [load_bank(path) for path in paths]
+    tasks = jax.tree.map(lambda *xs: jnp.concatenate(xs),
+                         *(bank.tasks(*bank.episodes()) for bank in banks))
+    return render_crops(jax.random.PRNGKey(cfg.grasp_train.seed + 2), tasks, cfg,
+                        augment=False, progress=progress)
+
+
+def ggcnn_loss(params, network: GGCNN, depth: jax.Array, maps: dict) -> jax.Array:
+    """GG-CNN's loss: Σ over the four maps of the mean squared error (angle maps weighted)."""
+    out = network.apply(params, depth[..., None])
+    weight = {"quality": 1.0, "cos": maps["angle_weight"], "sin": maps["angle_weight"],
+              "width": 1.0}
+    return sum(jnp.mean(weight[k] * (out[k] - maps[k]) ** 2) for k in MAPS)
+
+
+def make_step(network: GGCNN, optimizer: optax.GradientTransformation, batch_size: int):
+    """One Adam step on a batch drawn (with fold_in(key, step)) from the training arrays."""
+    def step(params, opt_state, i, key, depth, maps):
+        idx = jax.random.randint(jax.random.fold_in(key, i), (batch_size,), 0, depth.shape[0])
+        loss, grads = jax.value_and_grad(ggcnn_loss)(
+            params, network, depth[idx], jax.tree.map(lambda m: m[idx], maps))
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, loss
+    return jax.jit(step)
+
+
+@functools.lru_cache(maxsize=4)
+def _predictor(network: GGCNN, cfg: Config):
+    """Jitted, vmapped over crops: the loss and the best grasp (u, v, angle, opening px, found)
+    of the whole crop and inside the RF attention mask (post-processed maps, `select_peak`)."""
+    intr = grasp_intrinsics(cfg)
+    g = cfg.grasp
+
+    def one(params, depth, maps, estimate, cam_pos, cam_rot):
+        loss = ggcnn_loss(params, network, depth[None], jax.tree.map(lambda m: m[None], maps))
+        out = network.apply(params, depth[None, :, :, None])
+        pp = post_process({k: v[0] for k, v in out.items()}, g.sigma)
+        mask = attention_mask(intr, cam_pos, cam_rot, depth, estimate, g.attention_radius)
+        rows = []
+        for m in (jnp.ones_like(mask), mask):
+            index, found = select_peak(pp["quality"], m)
+            v, u = jnp.divmod(index, intr.width)
+            rows.append(jnp.stack([u, v, pp["angle"].reshape(-1)[index],
+                                   pp["width"].reshape(-1)[index] * g.max_width_px,
+                                   found.astype(jnp.float32)]))
+        return loss, rows[0], rows[1]
+
+    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0, 0, 0)))
+
+
+def predict(network: GGCNN, params, cfg: Config, crops: CropSet, chunk: int = 64) -> dict:
+    """`_predictor` over all crops in chunks: {"loss", "best", "in_mask"} (numpy)."""
+    run = _predictor(network, cfg)
+    parts = []
+    for s in range(0, len(crops), chunk):
+        sl = slice(s, s + chunk)
+        parts.append(jax.device_get(run(params, crops.depth[sl], jax.tree.map(
+            lambda m: m[sl], crops.maps), crops.estimate[sl], crops.cam_pos[sl],
+            crops.cam_rot[sl])))
+    loss, best, in_mask = (np.concatenate(x) for x in zip(*parts))
+    return {"loss": loss, "best": best, "in_mask": in_mask}
+
+
+def score(pred: dict, crops: CropSet) -> dict:
+    """The rectangle criterion over crops that hold a ground-truth grasp."""
+    truth = [jax.tree.map(lambda x: x[i], crops.truth) for i in range(len(crops))]
+    has = np.array([t["present"].any() for t in truth])
+    out = {"val_loss": float(pred["loss"].mean()), "val_crops": int(has.sum())}
+    for name in ("best", "in_mask"):
+        ok = [bool(p[4]) and grasp_correct(*p[:4], t) for p, t, h in
+              zip(pred[name], truth, has) if h]
+        out[f"val_{name}_correct"] = float(np.mean(ok)) if ok else float("nan")
+    return out
+
+
+def validate(network: GGCNN, params, cfg: Config, crops: CropSet) -> dict:
+    return score(predict(network, params, cfg, crops), crops)
+
+
+def run_grasp_training(cfg: Config, out_dir: Path, resume: bool = False,
+                       on_progress: Callable[[dict], None] | None = None,
+                       on_status: Callable[[str], None] | None = None) -> dict:
+    """Trains (or resumes) GG-CNN into `out_dir`; returns the last validation record."""
+    t = cfg.grasp_train
+    out_dir = Path(out_dir)
+    ckpt = out_dir / CHECKPOINT
+    if not resume and ckpt.exists():
+        raise FileExistsError(f"{out_dir} already holds a run; pass --resume to continue it or "
+                              f"choose another --out")
+    status = on_status or (lambda msg: None)
+    status("rendering training crops")
+    train = training_crops(cfg, lambda i, n: status(f"rendering training crops {i}/{n}"))
+    status("rendering validation crops")
+    val = validation_crops(cfg)
+    network, params = init_ggcnn(jax.random.PRNGKey(t.seed), cfg.grasp.crop_size)
+    schedule = optax.cosine_decay_schedule(t.learning_rate, t.steps, alpha=0.1)
+    optimizer = optax.adam(schedule)
+    carry = {"params": params, "opt_state": optimizer.init(params), "step": jnp.int32(0)}
+    header = {"kind": "ggcnn-train-state", "config_hash": config_hash(cfg)}
+    if resume:
+        carry, _ = load(ckpt, carry, expect=header)
+        if int(carry["step"]) > t.steps:
+            raise CheckpointError(f"{ckpt}: at step {int(carry['step'])}, beyond "
+                                  f"grasp_train.steps={t.steps}")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "config.json").write_text(json.dumps(to_dict(cfg), indent=2) + "\n")
+    step = make_step(network, optimizer, t.batch_size)
+    key = jax.random.PRNGKey(t.seed + 1)
+    depth, maps = jnp.asarray(train.depth), jax.tree.map(jnp.asarray, train.maps)
+    params, opt_state, done = carry["params"], carry["opt_state"], int(carry["step"])
+    record, losses, t0, start = {}, [], time.perf_counter(), done
+    status("training")
+    while done < t.steps:
+        params, opt_state, loss = step(params, opt_state, done, key, depth, maps)
+        done += 1
+        losses.append(loss)
+        if done % t.log_interval == 0 or done == t.steps:
+            rate = (done - start) / max(time.perf_counter() - t0, 1e-9)
+            record = {"step": done, "loss": float(np.mean(jax.device_get(losses))),
+                      "steps_per_second": rate}
+            losses = []
+            if on_progress is not None:
+                on_progress(record)
+        if done % t.checkpoint_interval == 0 or done == t.steps:
+            record = {**record, **validate(network, params, cfg, val),
+                      "wall_s": time.perf_counter() - t0}
+            with open(out_dir / "metrics.jsonl", "a") as f:
+                f.write(json.dumps(record) + "\n")
+            save(ckpt, {"params": params, "opt_state": opt_state, "step": jnp.int32(done)},
+                 {**header, "step": done})
+            save_ggcnn(out_dir / WEIGHTS, params, cfg,
+                       {"step": done, "validation": {k: v for k, v in record.items()
+                                                     if k.startswith("val_")}})
+            if on_progress is not None:
+                on_progress(record)
+    return record
