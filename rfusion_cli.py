@@ -3,6 +3,7 @@
     rfusion demo   [--policy PATH] [--set KEY=VALUE ...] [--episodes N] [--seed S] [--out DIR]
     rfusion config [--config PATH] [--set KEY=VALUE ...]
     rfusion train  [--config PATH] [--set KEY=VALUE ...] (--out RUN_DIR | --resume RUN_DIR)
+    rfusion train-grasp [--config PATH] [--set KEY=VALUE ...] (--out RUN_DIR | --resume RUN_DIR)
     rfusion eval   [--policy PATH] [--no-vision-policy PATH] [--bank PATH ...]
                    [--methods rfusion,array,no_rl_vision,rl_no_vision,no_rotation,random]
                    [--orientation-scenes N] [--seed S] --out DIR
@@ -183,6 +184,38 @@ def cmd_train(args) -> int:
     return 0
 
 
+def cmd_train_grasp(args) -> int:
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from agents.grasp_train import WEIGHTS, run_grasp_training
+    cfg = _load(args)
+    out = args.resume or args.out
+    if out is None:
+        raise ValueError("give --out RUN_DIR for a new run, or --resume RUN_DIR")
+    columns = [TextColumn("[bold]train-grasp"), BarColumn(), TextColumn("{task.description}"),
+               TextColumn("{task.fields[stats]}"), TimeRemainingColumn()]
+    t0 = time.perf_counter()
+    with Progress(*columns) as bar:
+        task = bar.add_task("", total=cfg.grasp_train.steps, stats="")
+
+        def on_progress(r):
+            stats = f"{r['steps_per_second']:.1f} steps/s, loss {r['loss']:.4f}"
+            if "val_best_correct" in r:
+                stats += (f", val correct {100 * r['val_best_correct']:.0f}% (in mask "
+                          f"{100 * r['val_in_mask_correct']:.0f}%)")
+            bar.update(task, completed=r["step"], description=f"step {r['step']}", stats=stats)
+
+        result = run_grasp_training(cfg, out, resume=args.resume is not None,
+                                    on_progress=on_progress,
+                                    on_status=lambda m: bar.update(task, description=m))
+    print(f"validation ({result.get('val_crops', 0)} crops with a grasp): best grasp correct "
+          f"{100 * result.get('val_best_correct', float('nan')):.1f}%, inside the attention "
+          f"mask {100 * result.get('val_in_mask_correct', float('nan')):.1f}% (IoU > 0.25, "
+          f"angle within 30°); {time.perf_counter() - t0:.0f} s")
+    print(f"weights: {Path(out) / WEIGHTS}")
+    return 0
+
+
 def cmd_eval(args) -> int:
     from agents.evaluate import run_eval
     banks = args.bank or sorted((ROOT / "data").glob("eval_*.npz"))
@@ -247,6 +280,14 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--init-policy", type=Path, metavar="POLICY",
                        help="start from this policy's network (a second training stage)")
     train.set_defaults(func=cmd_train)
+
+    grasp = sub.add_parser("train-grasp", help="train GG-CNN on simulated grasp crops "
+                           "(checkpoints, logs, weights)")
+    _add_config_args(grasp)
+    grasp.add_argument("--out", type=Path, help="new run directory")
+    grasp.add_argument("--resume", type=Path, metavar="RUN_DIR",
+                       help="continue the run in RUN_DIR from its last checkpoint")
+    grasp.set_defaults(func=cmd_train_grasp)
 
     ev = sub.add_parser("eval", help="evaluate the policy and baselines on scene banks")
     ev.add_argument("--policy", type=Path, default=ROOT / "checkpoints" / "policy.msgpack",
