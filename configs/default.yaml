@@ -91,9 +91,9 @@ grasp_train:  # GG-CNN training
   seed: 0  # PRNG seed
   bank: data/train.npz  # scenes of the training crops, relative to the repository
   val_banks: data/eval_*.npz  # glob of the held-out validation banks (every designated target)
-  train_crops: 4000  # training crops rendered before training
+  train_crops: 3000  # training crops rendered before training
   crop_slots: 16  # a training crop renders this many objects nearest its centre
-  steps: 4000  # Adam steps
+  steps: 2000  # Adam steps
   batch_size: 16  # crops per step
   learning_rate: 0.001  # Adam learning rate, cosine-decayed to 10%
   estimate_noise: 0.02  # σ of the crop centre's error about the tag (m)

@@ -271,10 +271,10 @@ class GraspTrainConfig(_Section):
                        "repository")
     val_banks: str = _field("data/eval_*.npz", "glob of the held-out validation banks (every "
                             "designated target)")
-    train_crops: int = _field(4000, "training crops rendered before training", lo=1)
+    train_crops: int = _field(3000, "training crops rendered before training", lo=1)
     crop_slots: int = _field(16, "a training crop renders this many objects nearest its centre",
                              lo=1)
-    steps: int = _field(4000, "Adam steps", lo=1)
+    steps: int = _field(2000, "Adam steps", lo=1)
     batch_size: int = _field(16, "crops per step", lo=1)
     learning_rate: float = _field(1e-3, "Adam learning rate, cosine-decayed to 10%",
                                   lo=0.0, lo_open=True)
