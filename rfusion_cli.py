@@ -8,6 +8,9 @@
                    [--methods rfusion,array,no_rl_vision,rl_no_vision,no_rotation,random]
                    [--orientation-scenes N] [--seed S] --out DIR
     rfusion scenes --category CATEGORY|train --count N --seed S --out PATH.npz [--backend B]
+    rfusion run    --robot sim|ur5e [--config PATH] [--set hardware.host=ADDRESS] [--dry-run]
+    rfusion replay SESSION
+    rfusion calibrate --poses POSES.json --out WRIST.yaml
 
 Errors print one line; `--debug` shows the traceback.
 """
@@ -312,6 +315,9 @@ def build_parser() -> argparse.ArgumentParser:
     config = sub.add_parser("config", help="print the resolved config and its hash")
     _add_config_args(config)
     config.set_defaults(func=cmd_config)
+
+    from hardware.cli import add_commands  # run, replay, calibrate (hardware/cli.py)
+    add_commands(sub, ROOT)
     return ap
 
 

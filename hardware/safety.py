@@ -64,9 +64,10 @@ def check_fresh(device: str, address: str, what: str, stamp: float, now: float,
                         f"hardware.max_staleness_s = {limit:g} s)")
 
 
-def with_watchdog(device: str, address: str, timeout: float, fn: Callable[..., Any],
+def with_watchdog(device: str, address: str, what: str, timeout: float, fn: Callable[..., Any],
                   *args: Any) -> Any:
-    """`fn(*args)`, or DeviceTimeout naming the device if it has not returned in `timeout` s.
+    """`fn(*args)`, or DeviceTimeout naming the device and `what` was asked of it if it has not
+    returned in `timeout` s.
 
     The call runs on a daemon thread, so a device that hangs for ever cannot hang the runner
     (or its exit); its exception, if any, is re-raised here.
@@ -83,8 +84,7 @@ def with_watchdog(device: str, address: str, timeout: float, fn: Callable[..., A
     thread.start()
     thread.join(timeout)
     if thread.is_alive():
-        raise DeviceTimeout(device, address, f"{getattr(fn, '__name__', 'call')} gave no answer "
-                            f"within {timeout:g} s")
+        raise DeviceTimeout(device, address, f"{what} gave no answer within {timeout:g} s")
     if "error" in out:
         raise out["error"]
     return out["value"]

@@ -1,0 +1,89 @@
+"""The bodies of `rfusion run`, `rfusion replay` and `rfusion calibrate` (rfusion_cli.py only
+registers them)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+MAX_CAMERA_TILT_DEG = 3.0  # beyond this the top-down camera model of training no longer holds
+
+
+def add_commands(sub, root: Path) -> None:
+    """Adds the three sub-commands to the `rfusion` parser's `sub`."""
+    run = sub.add_parser("run", help="search for and retrieve the tagged target with the robot "
+                         "(or its simulation), recording the session")
+    run.add_argument("--robot", required=True, choices=["sim", "ur5e"],
+                     help="'sim': the simulated stand-ins; 'ur5e': the real robot of §6.1")
+    run.add_argument("--config", type=Path, default=root / "configs" / "default.yaml",
+                     help="the robot's config: its workspace, wrist, retrieval and hardware "
+                          "sections are used, the rest comes from the policy (default: "
+                          "%(default)s)")
+    run.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                     help="override one config value, e.g. --set hardware.host=192.168.1.10 "
+                          "(repeatable)")
+    run.add_argument("--policy", type=Path, default=root / "checkpoints" / "policy.msgpack",
+                     help="policy file (default: the shipped one)")
+    run.add_argument("--seed", type=int, default=0,
+                     help="PRNG seed of the pipeline and the sim (default: %(default)s)")
+    run.add_argument("--out", type=Path, default=Path("runs/sessions"),
+                     help="directory of the session recording (default: %(default)s)")
+    run.add_argument("--dry-run", action="store_true",
+                     help="connect and read the devices, print the planned moves, send none")
+    run.add_argument("--no-grasp", dest="grasp", action="store_false",
+                     help="stop after localization (no GG-CNN needed)")
+    run.set_defaults(func=cmd_run)
+
+    rep = sub.add_parser("replay", help="re-run a recorded session offline and check that it "
+                         "reproduces the same decisions")
+    rep.add_argument("session", type=Path, help="a session .jsonl written by 'rfusion run'")
+    rep.set_defaults(func=cmd_replay)
+
+    cal = sub.add_parser("calibrate", help="hand-eye calibration of the wrist camera (OpenCV)")
+    cal.add_argument("--poses", type=Path, required=True,
+                     help="JSON of flange-in-base and board-in-camera pose pairs")
+    cal.add_argument("--out", type=Path, required=True, help="YAML fragment to write")
+    cal.add_argument("--method", default="tsai",
+                     choices=["tsai", "park", "horaud", "andreff", "daniilidis"],
+                     help="OpenCV hand-eye method (default: %(default)s)")
+    cal.set_defaults(func=cmd_calibrate)
+
+
+def cmd_run(args) -> int:
+    from hardware.runner import run_robot
+    print(f"rfusion run --robot {args.robot}{' (dry run)' if args.dry_run else ''}: "
+          f"policy {args.policy}, seed {args.seed}", flush=True)
+    out = run_robot(args.robot, args.config, args.overrides, args.policy, args.seed, args.out,
+                    dry_run=args.dry_run, grasp=args.grasp,
+                    log=lambda m: print(m, flush=True))
+    print(f"{out.status}: {out.vantage_points} vantage points, estimate "
+          f"({', '.join(f'{x:+.3f}' for x in out.estimate)}) m, travelled "
+          f"{out.travelled:.2f} m")
+    print(f"session: {out.session}")
+    return 0
+
+
+def cmd_replay(args) -> int:
+    from hardware.runner import replay_session
+    r = replay_session(args.session, log=lambda m: None)
+    if r["identical"]:
+        print(f"replay of {r['session']}: all {r['decisions']} decisions reproduced exactly")
+        return 0
+    i = r["first_difference"]
+    rec = r["recorded"][i] if i < len(r["recorded"]) else None
+    got = r["replayed"][i] if i < len(r["replayed"]) else None
+    print(f"replay of {r['session']}: decision {i + 1} differs: recorded "
+          f"{(rec or {}).get('kind')}, replayed {(got or {}).get('kind')}")
+    return 1
+
+
+def cmd_calibrate(args) -> int:
+    from hardware.calibrate import run_calibration
+    cal, out = run_calibration(args.poses, args.out, args.method)
+    print(f"camera_offset ({', '.join(f'{x:+.4f}' for x in cal.camera_offset)}) m in the wrist "
+          f"frame; optical axes {cal.tilt_deg:.2f}° from the flange's")
+    if cal.tilt_deg > MAX_CAMERA_TILT_DEG:
+        print(f"warning: more than {MAX_CAMERA_TILT_DEG:g}° of tilt: re-mount the camera "
+              "square to the flange (the pipeline assumes it looks straight down)")
+    print(f"wrote {out} (pass it with --config, or --set wrist.camera_offset=[...])")
+    return 0
+

@@ -1,0 +1,307 @@
+"""The robot loop end to end on the simulated robot, its safety stops, session recordings and
+offline replay, and `rfusion run` / `rfusion replay` through the command line."""
+
+import json
+import math
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs.retrieval import held_object
+from envs.scenes import load_bank
+from hardware.interfaces import DepthFrame, SafetyLimit, wrist_rotation
+from hardware.recording import MemoryRecorder, Recorder, decode, encode, read_session
+from hardware.runner import (
+    Live,
+    ReplayMismatch,
+    RunAborted,
+    Runner,
+    load_pipeline,
+    make_devices,
+    replay_session,
+    resample_depth,
+    robot_config,
+)
+from hardware.safety import check_move, wrist_box
+from rfusion_jax.config import Config, load_config
+from rfusion_jax.types import GraspPose, Intrinsics
+
+ROOT = Path(__file__).resolve().parents[1]
+POLICY = ROOT / "checkpoints" / "policy.msgpack"
+# small enough for tests: coarse voxels, tiny images; the observation keeps its 16 features
+TINY = ["fusion.voxel_size=0.05", "camera.width=16", "camera.height=10", "grasp.crop_size=24",
+        "fusion.ransac_hypotheses=8", "fusion.kmeans_iters=3", "fusion.cluster_sample=64",
+        "localize.iterations=8", "hardware.sim_bank=data/eval_los_scattered.npz"]
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    from agents.dqn import load_policy
+    policy_cfg, *_ = load_policy(POLICY)
+    return robot_config(policy_cfg, load_config(ROOT / "configs" / "default.yaml"), TINY)
+
+
+@pytest.fixture(scope="module")
+def pipeline(cfg):
+    p = load_pipeline(cfg, POLICY)
+    p.warm_up()
+    return p
+
+
+def _header(cfg, seed=0, grasp=True):
+    from hardware.runner import file_hash
+    from rfusion_jax.config import to_dict
+    return {"config": to_dict(cfg), "policy": str(POLICY), "policy_sha256": file_hash(POLICY),
+            "seed": seed, "robot": "sim", "dry_run": False, "grasp": grasp}
+
+
+def oracle_planner(cfg):
+    """A planner that knows the scene: the target's centre, at the first yaw whose closing line
+    `envs.retrieval.held_object` says holds it (stands in for GG-CNN in these tests)."""
+    bank = load_bank(ROOT / cfg.hardware.sim_bank)
+    scenes, targets = bank.episodes()
+    i, target = int(scenes[cfg.hardware.sim_scene]), int(targets[cfg.hardware.sim_scene])
+    scene = jax.tree.map(jnp.asarray, bank.scene(i))
+    centre = jnp.asarray(bank.pos[i, target])
+    for yaw in np.linspace(0, np.pi, 12, endpoint=False):
+        g = GraspPose(centre=centre, yaw=jnp.float32(yaw), width=jnp.float32(cfg.grasp.stroke),
+                      quality=jnp.float32(1.0), valid=jnp.asarray(True))
+        if int(held_object(scene, g, cfg.retrieval.closing_samples,
+                           cfg.retrieval.grip_compliance)) == target:
+            return lambda depth, cam_pos, cam_rot, estimate: g
+    raise AssertionError("no yaw grasps the target")
+
+
+# --- pieces -------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("src,dst", [
+    (Intrinsics.from_fov(64, 40, 65, 40), Intrinsics.from_fov(16, 10, 65, 40)),
+    (Intrinsics(848, 480, 600.0, 598.0, 421.3, 239.1), Intrinsics.from_fov(64, 40, 65, 40)),
+    (Intrinsics(848, 480, 600.0, 598.0, 421.3, 239.1), Intrinsics.from_fov(24, 24, 40, 40)),
+    (Intrinsics.from_fov(16, 10, 65, 40), Intrinsics.from_fov(40, 40, 90, 90))])
+def test_resample_depth_matches_a_per_pixel_reference(src, dst):
+    depth = np.random.default_rng(0).uniform(0.2, 2.0, (src.height, src.width)).astype(np.float32)
+    got = resample_depth(depth, src, dst)
+    want = np.zeros((dst.height, dst.width))
+    for v in range(dst.height):
+        for u in range(dst.width):  # the ray of (u, v), projected into the source image
+            x, y = (u - dst.cx) / dst.fx, (v - dst.cy) / dst.fy
+            us, vs = round(src.fx * x + src.cx), round(src.fy * y + src.cy)
+            if 0 <= us < src.width and 0 <= vs < src.height:
+                want[v, u] = depth[vs, us]
+    np.testing.assert_array_equal(got, want.astype(np.float32))
+    assert np.array_equal(resample_depth(depth, src, src), depth)
+
+
+@pytest.mark.parametrize("change,field", [
+    ({"speed": 0.3}, "speed"), ({"acceleration": 5.0}, "acceleration"),
+    ({"z": -0.5}, "target z"), ({"x": 0.36}, "target x"), ({"y": float("nan")}, "finite"),
+    ({"tilt": 0.01}, "tilts")])
+def test_unsafe_moves_are_refused_before_sending(cfg, change, field):
+    lo, hi = wrist_box(cfg)
+    p = 0.5 * (lo + hi)
+    p[2] = lo[2] + change["z"] if "z" in change else p[2]
+    p[0] = change.get("x", p[0])
+    p[1] = change.get("y", p[1])
+    c, s = math.cos(change.get("tilt", 0.0)), math.sin(change.get("tilt", 0.0))
+    rot = np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+    check_move(cfg, "arm", "a", 0.5 * (lo + hi), np.eye(3), cfg.hardware.speed,
+               cfg.hardware.acceleration)  # the nominal move passes
+    with pytest.raises(SafetyLimit, match=f"arm at a: .*{field}"):
+        check_move(cfg, "arm", "a", p, rot, change.get("speed", cfg.hardware.speed),
+                   change.get("acceleration", cfg.hardware.acceleration))
+    # the grasp floor keeps the fingertips min_fingertip_z above the table
+    assert lo[2] + cfg.retrieval.fingertip_offset[2] == pytest.approx(
+        cfg.hardware.min_fingertip_z)
+
+
+def test_recording_reads_back_exactly_and_survives_a_torn_last_line(tmp_path):
+    rng = np.random.default_rng(0)
+    frame = DepthFrame(rng.random((5, 7)).astype(np.float32), Intrinsics.d415(7, 5), 12.5)
+    rec = Recorder(tmp_path / "s.jsonl", {"seed": 3})
+    rec.write("call", result=frame, args=[np.arange(3.0), 0.1 + 0.2])
+    rec.write("outcome", status="retrieved")
+    rec.close()
+    with open(tmp_path / "s.jsonl", "a") as f:
+        f.write('{"kind": "call", "res')  # the run died while writing
+    header, events = read_session(tmp_path / "s.jsonl")
+    assert header["seed"] == 3 and [e["kind"] for e in events] == ["call", "outcome"]
+    back = decode(events[0]["result"], {"DepthFrame": DepthFrame, "Intrinsics": Intrinsics})
+    assert back.intrinsics == frame.intrinsics and back.stamp == frame.stamp
+    assert np.array_equal(back.depth, frame.depth) and back.depth.dtype == np.float32
+    assert decode(events[0]["args"])[1] == 0.1 + 0.2
+    with pytest.raises(FileExistsError):  # one file per run, never appended to by another
+        Recorder(tmp_path / "s.jsonl", {})
+    assert json.loads(json.dumps(encode({"a": np.float32(2.5)}))) == {"a": 2.5}
+
+
+# --- the loop on the sim robot ------------------------------------------------------------------
+
+def test_sim_robot_localizes_and_retrieves_and_replay_reproduces_it(cfg, pipeline, tmp_path):
+    planner = oracle_planner(cfg)
+    devices = make_devices(cfg, "sim", seed=0)
+    world = devices["arm"].world
+    tag0 = world.tag.copy()
+    path = tmp_path / "session.jsonl"
+    rec = Recorder(path, _header(cfg))
+    out = Runner(cfg, Live(cfg, devices, rec), pipeline, rec, 0, planner=planner,
+                 log=lambda m: None).run(str(path))
+    rec.close()
+    assert out.status == "retrieved" and world.held == world.target
+    assert 2 <= out.vantage_points <= cfg.env.max_vantage_points
+    # the estimate from the real loop lies within the candidates' resolution of the tag
+    assert np.linalg.norm(np.asarray(out.estimate) - tag0) < 2 * cfg.rf.delta + \
+        cfg.fusion.voxel_size
+    _, events = read_session(path)
+    moves = [e for e in events if e["kind"] == "call" and e["method"] == "move_linear"]
+    assert len(moves) >= out.vantage_points - 1 + 4  # vantage points, view, above, down, lift
+    r = replay_session(path, planner=planner, log=lambda m: None)
+    assert r["identical"] and r["decisions"] == len(r["replayed"]) >= out.vantage_points + 2
+    # a tampered reading is caught: the loop then asks for other moves than were recorded
+    lines = path.read_text().splitlines()
+    k = next(i for i, line in enumerate(lines) if '"method": "read"' in line)
+    e = json.loads(lines[k])
+    e["result"]["round_trip"] += 0.2
+    lines[k] = json.dumps(e)
+    path.write_text("\n".join(lines) + "\n")
+    try:
+        caught = not replay_session(path, planner=planner, log=lambda m: None)["identical"]
+    except ReplayMismatch:
+        caught = True
+    assert caught, "a changed reading must change a decision or a command"
+
+
+def _fail(device, kind):
+    """Patches a sim device so that its first reading goes wrong in the way `kind` says."""
+    orig = device.frame if hasattr(device, "frame") else device.read
+
+    def stale(*a):
+        r = orig(*a)
+        return type(r)(**{**r.__dict__, "stamp": r.stamp - 10.0})
+
+    def hang(*a):
+        time.sleep(2.0)
+
+    def crash(*a):
+        raise OSError("USB transfer failed")
+
+    fn = {"stale": stale, "hang": hang, "crash": crash}[kind]
+    setattr(device, "frame" if hasattr(device, "frame") else "read", fn)
+
+
+@pytest.mark.parametrize("device,kind,message", [
+    ("camera", "stale", r"sim camera at sim: frame result is 10\.\d\d s old"),
+    ("ranger", "hang", r"sim ranger at sim: read gave no answer within 0\.5 s"),
+    ("camera", "crash", r"sim camera at sim: frame failed: OSError: USB transfer failed")])
+def test_runner_stops_the_arm_and_names_the_device_on_any_fault(cfg, pipeline, tmp_path,
+                                                                 device, kind, message):
+    cfg = robot_config(cfg, cfg, ["hardware.call_timeout_s=0.5"])
+    devices = make_devices(cfg, "sim", seed=1)
+    _fail(devices[device], kind)
+    rec = Recorder(tmp_path / "s.jsonl", _header(cfg, 1))
+    with pytest.raises(RunAborted, match=message) as e:
+        Runner(cfg, Live(cfg, devices, rec), pipeline, rec, 1, log=lambda m: None).run()
+    assert "the arm was stopped" in str(e.value) and devices["arm"].stops == 1
+    _, events = read_session(tmp_path / "s.jsonl")
+    assert events[-1]["kind"] == "error" and events[-1]["stop"] == "the arm was stopped"
+    assert not any(e.get("method") == "move_linear" for e in events)
+
+
+def test_runner_stops_a_ur5e_that_enters_a_protective_stop_mid_move(cfg, pipeline, tmp_path,
+                                                                     monkeypatch):
+    from test_hardware_drivers import BASE_START, FakeController, _fake_rtde
+
+    from hardware.ur5e import UR5eArm
+    fake = FakeController(BASE_START, failure="protective_stop", at=0.2)
+    _fake_rtde(monkeypatch, fake.server.port)
+    cfg = robot_config(cfg, cfg, ["hardware.host=127.0.0.1",
+                                  f"hardware.rtde_port={fake.server.port}",
+                                  "hardware.speed=0.25", "hardware.max_speed=0.25"])
+    devices = make_devices(cfg, "sim", seed=2)
+    devices["arm"] = UR5eArm(cfg)
+    rec = MemoryRecorder()
+    with pytest.raises(RunAborted, match=f"UR5e arm at 127.0.0.1:{fake.server.port}: safety mode "
+                       "PROTECTIVE_STOP during the move .*; the arm was stopped"):
+        Runner(cfg, Live(cfg, devices, rec), pipeline, rec, 2, log=lambda m: None).run()
+    assert fake.commands.count("stopL") >= 2  # the driver's halt, then the runner's stop
+    devices["arm"].close()
+    fake.server.close()
+
+
+def test_an_unreachable_robot_fails_within_seconds_naming_it_and_its_address(cfg):
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    bad = robot_config(cfg, cfg, ["hardware.host=127.0.0.1", f"hardware.rtde_port={port}",
+                                  "hardware.epc=E280", "hardware.connect_timeout_s=1.0"])
+    t0 = time.monotonic()
+    with pytest.raises(Exception, match=f"UR5e arm at 127.0.0.1:{port}: unreachable"):
+        make_devices(bad, "ur5e", seed=0)
+    assert time.monotonic() - t0 < 2.0
+    with pytest.raises(ValueError, match="hardware.epc is empty"):
+        make_devices(cfg, "ur5e", seed=0)
+
+
+def test_dry_run_reads_the_devices_prints_the_move_and_sends_none(cfg, pipeline, tmp_path):
+    logged = []
+    devices = make_devices(cfg, "sim", seed=0)
+    start = devices["arm"].world.position.copy()
+    rec = Recorder(tmp_path / "dry.jsonl", {**_header(cfg), "dry_run": True})
+    out = Runner(cfg, Live(cfg, devices, rec), pipeline, rec, 0, dry_run=True,
+                 log=logged.append).run()
+    assert out.status == "dry run" and np.array_equal(devices["arm"].world.position, start)
+    assert any("dry run: would move to" in m and "nothing sent" in m for m in logged)
+    _, events = read_session(tmp_path / "dry.jsonl")
+    calls = {(e["device"], e["method"]) for e in events if e["kind"] == "call"}
+    assert ("arm", "move_linear") not in calls and ("gripper", "activate") not in calls
+    assert [e["sent"] for e in events if e["kind"] == "command"] == [False]
+
+
+# --- the command line ---------------------------------------------------------------------------
+
+def test_rfusion_run_sim_and_replay_through_the_command_line(cfg, pipeline, tmp_path, capsys):
+    from rfusion_cli import main
+    args = ["run", "--robot", "sim", "--no-grasp", "--out", str(tmp_path)]
+    for o in TINY:
+        args += ["--set", o]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "localized:" in out and "vp  1" in out
+    session = next(tmp_path.glob("session-*-sim-seed0.jsonl"))
+    assert f"session: {session}" in out
+    assert main(["replay", str(session)]) == 0
+    assert "decisions reproduced exactly" in capsys.readouterr().out
+    assert main(["run", "--robot", "sim", "--out", str(tmp_path), "--set",
+                 "hardware.max_speed=0.01"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "hardware.speed" in err[0]
+
+
+def test_sim_world_matches_the_search_environments_sensing(cfg):
+    """The sim camera and ranger give what SearchEnv's step would render and sample."""
+    from envs.search import antennas, camera_pose
+    from rfusion_jax.camera import render_depth
+    from rfusion_jax.rf import sample_range
+    devices = make_devices(cfg, "sim", seed=4)
+    world = devices["arm"].world
+    ws = cfg.workspace
+    assert np.all(world.position >= ws.reach_lower) and np.all(world.position <= ws.reach_upper)
+    wrist, yaw = jnp.asarray(world.position, jnp.float32), jnp.float32(world.yaw)
+    frame = devices["camera"].frame()
+    cam_pos, cam_rot = camera_pose(cfg, wrist, yaw)
+    want = render_depth(world.scene, cam_pos, cam_rot, frame.intrinsics, cfg.camera.max_range)
+    np.testing.assert_allclose(frame.depth, np.asarray(want), atol=1e-5)
+    key = jax.random.fold_in(world._key, world._draws + 1)
+    tx, rx, axis = antennas(cfg, wrist, yaw)
+    r = sample_range(key, jnp.asarray(world.tag, jnp.float32), tx, rx, jnp.asarray(
+        world.tag_axis), axis, cfg.rf)
+    got = devices["ranger"].read("")
+    assert got.round_trip == pytest.approx(float(r.round_trip), abs=1e-6)
+    assert got.valid == bool(r.valid)
+    assert isinstance(Config().hardware.max_speed, float)
+    np.testing.assert_allclose(devices["arm"].tool_pose().rotation, wrist_rotation(world.yaw))
