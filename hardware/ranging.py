@@ -26,8 +26,8 @@ def phase_slope_round_trip(frequencies: np.ndarray, phases: np.ndarray, pi_ambig
       frequencies: (N,) Hz of each read (repeats allowed).
       phases: (N,) rad, growing with path length, any wrapping.
       pi_ambiguous: the phases are known only modulo π (LLRP readers).
-      offset: system delay as a path length (m), removed before the fit and added to nothing:
-        the result is the air path only.
+      offset: system delay as a path length (m), removed before the fit: the result is the
+        air path only.
 
     Fewer than two distinct frequencies give (nan, nan, n).
     """

@@ -61,7 +61,7 @@ from hardware.interfaces import (
 )
 from hardware.recording import MemoryRecorder, Recorder, decode, encode, read_session
 from hardware.safety import MAX_TILT, check_fresh, check_move, with_watchdog, wrist_box
-from rfusion_jax.config import Config
+from rfusion_jax.config import Config, HardwareConfig
 from rfusion_jax.types import GraspPose, Intrinsics, RangeReading, Scene
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -166,8 +166,10 @@ def _pipeline(cfg: Config, policy: str, sha256: str) -> Pipeline:
 
 def load_pipeline(cfg: Config, policy) -> Pipeline:
     """The pipeline of `cfg` with the policy file `policy`, compiled once per process (replays
-    and repeated runs reuse it)."""
-    return _pipeline(cfg, str(policy), file_hash(policy))
+    and repeated runs reuse it; the `hardware` section, which it never reads, is left out of
+    the key)."""
+    return _pipeline(dataclasses.replace(cfg, hardware=HardwareConfig()), str(policy),
+                     file_hash(policy))
 
 
 @functools.lru_cache(maxsize=4)

@@ -78,6 +78,14 @@ class SimWorld:
         self._draws = 0
         self._render, self._range, self._held = _kernels(cfg.camera, cfg.rf, cfg.retrieval,
                                                          self.intrinsics)
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Compiles the kernels now rather than inside a device call's watchdog."""
+        SimCamera(self).frame()
+        SimRanger(self).read("")
+        self.grasp()
+        self.held, self.opening, self._draws = None, self.cfg.hardware.gripper_stroke, 0
 
     def key(self) -> jax.Array:
         """A fresh key for the next noisy reading."""

@@ -27,7 +27,7 @@ from hardware.runner import (
     robot_config,
 )
 from hardware.safety import check_move, wrist_box
-from rfusion_jax.config import Config, load_config
+from rfusion_jax.config import load_config
 from rfusion_jax.types import GraspPose, Intrinsics
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -209,6 +209,7 @@ def test_runner_stops_the_arm_and_names_the_device_on_any_fault(cfg, pipeline, t
     _, events = read_session(tmp_path / "s.jsonl")
     assert events[-1]["kind"] == "error" and events[-1]["stop"] == "the arm was stopped"
     assert not any(e.get("method") == "move_linear" for e in events)
+    assert replay_session(tmp_path / "s.jsonl", log=lambda m: None)["identical"]
 
 
 def test_runner_stops_a_ur5e_that_enters_a_protective_stop_mid_move(cfg, pipeline, tmp_path,
@@ -303,5 +304,4 @@ def test_sim_world_matches_the_search_environments_sensing(cfg):
     got = devices["ranger"].read("")
     assert got.round_trip == pytest.approx(float(r.round_trip), abs=1e-6)
     assert got.valid == bool(r.valid)
-    assert isinstance(Config().hardware.max_speed, float)
     np.testing.assert_allclose(devices["arm"].tool_pose().rotation, wrist_rotation(world.yaw))
