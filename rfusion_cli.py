@@ -1,6 +1,7 @@
 """The `rfusion` command line: the one entry point above every package.
 
-    rfusion demo   [--policy PATH] [--set KEY=VALUE ...] [--episodes N] [--seed S] [--out DIR]
+    rfusion demo   [--policy PATH] [--ggcnn PATH] [--set KEY=VALUE ...] [--episodes N]
+                   [--scene N] [--seed S] [--out DIR]
     rfusion config [--config PATH] [--set KEY=VALUE ...]
     rfusion train  [--config PATH] [--set KEY=VALUE ...] (--out RUN_DIR | --resume RUN_DIR)
     rfusion train-grasp [--config PATH] [--set KEY=VALUE ...] (--out RUN_DIR | --resume RUN_DIR)
@@ -48,10 +49,6 @@ def cmd_config(args) -> int:
     return 0
 
 
-def _fmt_xyz(v) -> str:
-    return "(" + ", ".join(f"{x:+.3f}" for x in v) + ")"
-
-
 def cmd_demo(args) -> int:
     import jax
     import numpy as np
@@ -59,6 +56,7 @@ def cmd_demo(args) -> int:
     from agents.baselines import array_scan
     from agents.dqn import greedy_policy, load_policy
     from agents.evaluate import run_policy
+    from agents.retrieve import demo_retrieval
     from envs.scenes import CATEGORIES, load_bank
     from envs.search import SearchEnv
     from rfusion_jax.config import config_from_dict, to_dict
@@ -85,7 +83,6 @@ def cmd_demo(args) -> int:
     print(f"   {'category':<20} {'method':<11} {'median error':>12} {'median travel':>14} "
           f"{'vantage points':>15}")
     totals = {m: {"error": [], "travelled": []} for m in methods}
-    shown = None
     for c, category in enumerate(CATEGORIES):
         bank = load_bank(ROOT / "data" / f"eval_{category}.npz", expect_category=category)
         scenes, targets = bank.episodes()
@@ -99,23 +96,21 @@ def cmd_demo(args) -> int:
             totals[name]["travelled"] += list(r["travelled"])
             print(f"   {category:<20} {name:<11} {100 * np.median(r['error']):>10.1f} cm "
                   f"{np.median(r['travelled']):>12.2f} m {np.median(r['vantage_points']):>15.0f}")
-            if name == "rfusion" and category.startswith("nlos") and shown is None:
-                shown = (category, jax.tree.map(lambda x: np.asarray(x[0]), states))
     ours, scan = (np.median(totals[m]["travelled"]) for m in methods)
     print(f"   all: rfusion travels {ours:.2f} m against the scan's {scan:.2f} m "
           f"({scan / ours:.1f}x less), median error "
           f"{100 * np.median(totals['rfusion']['error']):.1f} cm against "
           f"{100 * np.median(totals['array scan']['error']):.1f} cm")
 
-    category, s = shown
-    print(f"3. One rfusion episode ({category}, scene 0): tag hidden at {_fmt_xyz(s.task.tag)} m")
-    print("   vp  wrist (m)                  round trip (m)")
-    for t in range(int(s.t)):
-        rt = f"{s.round_trip[t]:.3f}" if s.valid[t] else "no read"
-        print(f"   {t + 1:2d}  {_fmt_xyz(s.wrists[t])}  {rt:>14}")
-    err = float(np.linalg.norm(s.estimate - s.task.tag))
-    print(f"   -> stopped by the (4 cm, 2x) rule; estimate {_fmt_xyz(s.estimate)} m, error "
-          f"{100 * err:.1f} cm; the gripper moves above it to grasp")
+    bank = load_bank(ROOT / "data" / "eval_nlos_one_pile.npz", expect_category="nlos_one_pile")
+    print(f"3. Localize, declutter and retrieve (§5) on NLOS one-pile scene {args.scene}, with "
+          f"the policy and GG-CNN ({args.ggcnn}) (compiling ...)", flush=True)
+    result = demo_retrieval(cfg, network, params, args.ggcnn, bank, args.scene,
+                            jax.random.PRNGKey(args.seed), Path(args.out) / "retrieval.gif",
+                            lambda line: print(line, flush=True))
+    print(f"   {'retrieved' if result['success'] else 'did not retrieve'} the target after "
+          f"{result['picks']} picks (retrieval efficiency {result['efficiency']:.2f}, §8.3); "
+          f"animation: {result['gif']}")
     return 0
 
 
@@ -247,14 +242,18 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     sub = ap.add_subparsers(dest="command", required=True)
 
-    demo = sub.add_parser("demo", help="the fusion figure, then the shipped policy searching "
-                          "the built-in scenes beside the array scan")
+    demo = sub.add_parser("demo", help="the fusion figure, the shipped policy searching the "
+                          "built-in scenes beside the array scan, then one NLOS retrieval")
     demo.add_argument("--policy", type=Path, default=ROOT / "checkpoints" / "policy.msgpack",
                       help="policy file (default: the shipped one)")
     demo.add_argument("--set", dest="overrides", action="append", default=[],
                       metavar="KEY=VALUE", help="override a value of the policy's config")
     demo.add_argument("--episodes", type=int, default=4,
                       help="scenes per category (default: %(default)s)")
+    demo.add_argument("--ggcnn", type=Path, default=ROOT / "checkpoints" / "ggcnn.msgpack",
+                      help="GG-CNN weights (default: the shipped ones)")
+    demo.add_argument("--scene", type=int, default=0,
+                      help="NLOS one-pile scene retrieved in step 3 (default: %(default)s)")
     demo.add_argument("--seed", type=int, default=0, help="PRNG seed (default: %(default)s)")
     demo.add_argument("--out", type=Path, default=Path("runs/demo"),
                       help="where the figure goes (default: %(default)s)")

@@ -112,6 +112,7 @@ retrieval:  # retrieval loop
   grip_compliance: 0.06  # an item this much wider than the opening still fits (m): the paper's occluders fold, ours are rigid
   lift_height: 0.2  # the gripper rises this far with what it holds (m), §5
   verify_tolerance: 0.15  # a held target reads within this of the antenna-to-fingertip round trip (m), §5 Grasping Verification
+  absent_offset: 0.25  # an unreadable hold is checked from this far beside the pre-grasp pose (m), where a vertical dipole reads
   relocalize_tolerance: 0.07  # re-localize when the reading before a retry is this far from the estimate's round trip (m), §5
   max_empty_grasps: 3  # abort after this many consecutive grasps that lift nothing, §9.5
   max_picks: 12  # grasp attempts of one episode before it counts as failed

@@ -215,9 +215,25 @@ class RetrievalEnv:
             tx, rx, _ = antennas(cfg, wrist, yaw)
             return reading, test(reading, estimate, tx, rx, r.relocalize_tolerance)
 
-        self._verify = jax.jit(verify)
+        def absent(key, tag, tag_axis, estimate, grasp, held_target):
+            k_held, k_pile = jax.random.split(key)
+            toward = -estimate[:2] / jnp.maximum(jnp.linalg.norm(estimate[:2]), 1e-6)
+            toward = jnp.where(jnp.linalg.norm(estimate[:2]) > 1e-6, toward, jnp.array([1.0, 0]))
+            wrist = jnp.clip(estimate + jnp.concatenate([r.absent_offset * toward, jnp.array(
+                [cfg.env.pregrasp_height])]), jnp.asarray(cfg.workspace.reach_lower),
+                jnp.asarray(cfg.workspace.reach_upper))
+            # A held target moves with the gripper and turns with it, so §4.3's rotation
+            # cannot change its coupling; a target left in the pile is ranged as usual.
+            tx, rx, axis = antennas(cfg, wrist, grasp.yaw)
+            held = sample_range(k_held, tag + wrist - self.lifted_wrist(grasp), tx, rx,
+                                tag_axis, axis, cfg.rf)
+            pile, yaw = range_with_rotation(k_pile, cfg, tag, tag_axis, wrist, grasp.yaw)
+            reading = jax.tree.map(lambda a, b: jnp.where(held_target, a, b), held, pile)
+            tx, rx, _ = antennas(cfg, wrist, jnp.where(held_target, grasp.yaw, yaw))
+            return reading, target_absent(reading, estimate, tx, rx, r.relocalize_tolerance)
+
+        self._verify, self._absent = jax.jit(verify), jax.jit(absent)
         self._rerange = jax.jit(lambda *a: rerange(*a, target_moved))
-        self._absent = jax.jit(lambda *a: rerange(*a, target_absent))
 
     def reset(self, task: Task, items: np.ndarray, target: int, estimate, yaw: float = 0.0
               ) -> RetrievalState:
@@ -285,11 +301,15 @@ class RetrievalEnv:
                                        state.estimate, jnp.float32(state.yaw))
         return jax.tree.map(np.asarray, reading), bool(moved)
 
-    def absent(self, key: jax.Array, state: RetrievalState) -> tuple[RangeReading, bool]:
-        """The same reading, and whether the target no longer answers at its estimate
-        (`rfusion_jax.verify.target_absent`): the hold check when the held tag is unreadable."""
-        reading, gone = self._absent(key, state.task.tag, state.task.tag_axis,
-                                     state.estimate, jnp.float32(state.yaw))
+    def absent(self, key: jax.Array, state: RetrievalState, grasp: GraspPose, held: int
+               ) -> tuple[RangeReading, bool]:
+        """The hold check when the held tag is unreadable (§5): a reading from beside the
+        pre-grasp pose (`retrieval.absent_offset` towards the workspace centre, where a dipole
+        unreadable from straight above reads), rotating while invalid, with the gripper still
+        holding slot `held`; and whether the target no longer answers at its estimate
+        (`rfusion_jax.verify.target_absent`)."""
+        reading, gone = self._absent(key, state.task.tag, state.task.tag_axis, state.estimate,
+                                     jax.tree.map(jnp.asarray, grasp), held == state.target)
         return jax.tree.map(np.asarray, reading), bool(gone)
 
 
@@ -334,7 +354,7 @@ def run_retrieval(env: RetrievalEnv, key: jax.Array, state: RetrievalState,
             reading, verified = env.verify(k_verify, state, grasp)
             if not reading.valid:  # the held tag is unreadable: is the target still there?
                 k_verify, k_absent = jax.random.split(k_verify)
-                absent_reading, verified = env.absent(k_absent, state)
+                absent_reading, verified = env.absent(k_absent, state, grasp, held)
                 event["absent_reading"] = absent_reading
             event.update(reading=reading, verified=verified, is_target=held == state.target)
             if verified:

@@ -312,6 +312,8 @@ class RetrievalConfig(_Section):
     verify_tolerance: float = _field(0.15, "a held target reads within this of the antenna-to-"
                                      "fingertip round trip (m), §5 Grasping Verification",
                                      lo=0.0, lo_open=True)
+    absent_offset: float = _field(0.25, "an unreadable hold is checked from this far beside the "
+                                  "pre-grasp pose (m), where a vertical dipole reads", lo=0.0)
     relocalize_tolerance: float = _field(0.07, "re-localize when the reading before a retry "
                                          "is this far from the estimate's round trip (m), §5",
                                          lo=0.0, lo_open=True)
