@@ -4,8 +4,9 @@
 Input: N ≥ 3 pairs of poses recorded while a calibration board stays fixed on the table: the
 flange in the robot base (from the arm) and the board in the camera (from a board detector).
 Output: the camera's optical centre in the wrist frame (`wrist.camera_offset`, DESIGN §2) and
-how far its axes are from the flange's (training assumes it looks straight down), written as a
-YAML fragment for `--config` or the `--set` overrides.
+how far its axes are from the flange's (training assumes it looks straight down); the `wrist`
+section (with the antenna offsets of `--config`) is written as a YAML fragment to merge into
+the robot's config.
 
     {"poses": [{"flange_in_base": {"position": [x, y, z], "rotation": [[...], [...], [...]]},
                 "target_in_camera": {"position": [...], "rotation": [...]}}, ...]}
@@ -20,7 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hardware.interfaces import FLANGE_FROM_WRIST
+from hardware.interfaces import FLANGE_FROM_WRIST, HandEye
+from rfusion_jax.config import WristConfig
 
 METHODS = ("tsai", "park", "horaud", "andreff", "daniilidis")
 
@@ -81,8 +83,10 @@ def _pose(entry: dict, key: str, i: int) -> tuple[np.ndarray, np.ndarray]:
     return r, t
 
 
-def run_calibration(poses_path, out_path, method: str = "tsai") -> tuple[CameraCalibration, Path]:
-    """`rfusion calibrate`: reads the poses, calibrates, writes the YAML fragment atomically."""
+def run_calibration(poses_path, out_path, method: str = "tsai",
+                    wrist: WristConfig | None = None) -> tuple[CameraCalibration, Path]:
+    """`rfusion calibrate`: reads the poses, calibrates, and atomically writes the `wrist`
+    section: the calibrated camera with the antennas of `wrist` (default: the defaults)."""
     import yaml
 
     from agents.checkpoint import write_atomic
@@ -95,10 +99,11 @@ def run_calibration(poses_path, out_path, method: str = "tsai") -> tuple[CameraC
     flange = [_pose(e, "flange_in_base", i) for i, e in enumerate(entries)]
     board = [_pose(e, "target_in_camera", i) for i, e in enumerate(entries)]
     cal = calibrate_camera(flange, board, method)
+    hand_eye = dataclasses.replace(HandEye.from_config(wrist or WristConfig()),
+                                   camera=cal.camera_offset)
     text = (f"# rfusion calibrate ({method}, {len(entries)} poses from {poses_path}); camera "
             f"axes {cal.tilt_deg:.2f} deg from the flange's\n"
-            + yaml.safe_dump({"wrist": {"camera_offset": [round(x, 5) for x in
-                                                          cal.camera_offset]}}))
+            + yaml.safe_dump({"wrist": hand_eye.section()}, sort_keys=False))
     out = Path(out_path)
     write_atomic(out, text.encode())
     return cal, out

@@ -42,6 +42,9 @@ def add_commands(sub, root: Path) -> None:
     cal.add_argument("--poses", type=Path, required=True,
                      help="JSON of flange-in-base and board-in-camera pose pairs")
     cal.add_argument("--out", type=Path, required=True, help="YAML fragment to write")
+    cal.add_argument("--config", type=Path, default=root / "configs" / "default.yaml",
+                     help="config whose wrist antenna offsets go into the output (default: "
+                          "%(default)s)")
     cal.add_argument("--method", default="tsai",
                      choices=["tsai", "park", "horaud", "andreff", "daniilidis"],
                      help="OpenCV hand-eye method (default: %(default)s)")
@@ -78,12 +81,13 @@ def cmd_replay(args) -> int:
 
 def cmd_calibrate(args) -> int:
     from hardware.calibrate import run_calibration
-    cal, out = run_calibration(args.poses, args.out, args.method)
+    from rfusion_jax.config import load_config
+    cal, out = run_calibration(args.poses, args.out, args.method, load_config(args.config).wrist)
     print(f"camera_offset ({', '.join(f'{x:+.4f}' for x in cal.camera_offset)}) m in the wrist "
           f"frame; optical axes {cal.tilt_deg:.2f}° from the flange's")
     if cal.tilt_deg > MAX_CAMERA_TILT_DEG:
         print(f"warning: more than {MAX_CAMERA_TILT_DEG:g}° of tilt: re-mount the camera "
               "square to the flange (the pipeline assumes it looks straight down)")
-    print(f"wrote {out} (pass it with --config, or --set wrist.camera_offset=[...])")
+    print(f"wrote {out}: its wrist section goes into the robot's --config file")
     return 0
 

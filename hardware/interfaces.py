@@ -186,12 +186,12 @@ class HandEye:
     def from_config(cls, wrist: WristConfig) -> HandEye:
         return cls(wrist.camera_offset, wrist.tx_offset, wrist.rx_offset, wrist.antenna_axis)
 
-    def overrides(self) -> list[str]:
-        """Dotted config overrides that set this calibration (`--set` or a YAML section)."""
+    def section(self) -> dict:
+        """The config's `wrist` section holding this calibration (YAML-ready, 0.01 mm)."""
         def fmt(v):
-            return "[" + ", ".join(f"{x:.5f}" for x in v) + "]"
-        return [f"wrist.camera_offset={fmt(self.camera)}", f"wrist.tx_offset={fmt(self.tx)}",
-                f"wrist.rx_offset={fmt(self.rx)}", f"wrist.antenna_axis={fmt(self.antenna_axis)}"]
+            return [round(float(x), 5) for x in v]
+        return {"tx_offset": fmt(self.tx), "rx_offset": fmt(self.rx),
+                "camera_offset": fmt(self.camera), "antenna_axis": fmt(self.antenna_axis)}
 
 
 def wrist_rotation(yaw: float) -> np.ndarray:

@@ -95,11 +95,16 @@ class UR5eArm:
         self._r = np.array([[math.cos(yaw), -math.sin(yaw), 0.0],
                             [math.sin(yaw), math.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
         self._t = np.asarray(hw.world_in_base, np.float64)
-        self._ctrl.setTcp([0.0] * 6)
-        self._ctrl.setWatchdog(hw.rtde_watchdog_hz)
+        self._lock = threading.Lock()  # the control interface is shared with the kicker
+        self._control("setTcp", [0.0] * 6)
+        self._control("setWatchdog", hw.rtde_watchdog_hz)
         self._closed = threading.Event()
         self._kicker = threading.Thread(target=self._kick, daemon=True, name="ur5e-watchdog")
         self._kicker.start()
+
+    def _control(self, method: str, *args):
+        with self._lock:
+            return getattr(self._ctrl, method)(*args)
 
     def _kick(self) -> None:
         """Kicks the controller's watchdog while the receive stream advances."""
@@ -111,7 +116,7 @@ class UR5eArm:
                 if ts != last:
                     last, seen = ts, now
                 if now - seen <= self.hw.max_staleness_s:
-                    self._ctrl.kickWatchdog()
+                    self._control("kickWatchdog")
             except Exception:  # a dead connection: stop kicking, the controller halts
                 return
 
@@ -141,7 +146,7 @@ class UR5eArm:
 
     def _halt(self) -> None:
         try:
-            self._ctrl.stopL(STOP_DECELERATION)
+            self._control("stopL", STOP_DECELERATION)
         except Exception:  # reported by the caller's error; the controller stops on its own
             pass
 
@@ -152,10 +157,10 @@ class UR5eArm:
             raise ProtectiveStop(self.name, self.address, f"safety mode {state.mode}; clear it "
                                  "on the teach pendant before moving")
         target = self._to_base(position, rotation)
-        if not self._ctrl.isPoseWithinSafetyLimits(target):
+        if not self._control("isPoseWithinSafetyLimits", target):
             raise SafetyLimit(self.name, self.address, f"base pose {np.round(target, 4).tolist()}"
                               " is outside the controller's safety limits")
-        if not self._ctrl.moveL(target, float(speed), float(acceleration), True):
+        if not self._control("moveL", target, float(speed), float(acceleration), True):
             raise HardwareError(self.name, self.address, "moveL was refused (is the RTDE "
                                 "control script running?)")
         start = time.monotonic()
@@ -180,7 +185,8 @@ class UR5eArm:
                                 f"hardware.max_staleness_s = {hw.max_staleness_s:g} s)")
             arrived = np.linalg.norm(np.asarray(self._recv.getActualTCPPose())[:3] - goal) <= \
                 hw.arrive_tolerance
-            if arrived and not self._ctrl.getAsyncOperationProgressEx().isAsyncOperationRunning():
+            if arrived and not self._control("getAsyncOperationProgressEx"
+                                             ).isAsyncOperationRunning():
                 return
             if now - start > hw.move_timeout_s:
                 self._halt()
@@ -188,7 +194,7 @@ class UR5eArm:
                                     f"hardware.move_timeout_s = {hw.move_timeout_s:g} s")
 
     def stop(self) -> None:
-        self._ctrl.stopL(STOP_DECELERATION)
+        self._control("stopL", STOP_DECELERATION)
 
     def close(self) -> None:
         self._closed.set()

@@ -22,7 +22,7 @@ from hardware.interfaces import (
     wrist_rotation,
 )
 from hardware.ranging import C, phase_slope_round_trip
-from rfusion_jax.config import config_from_dict
+from rfusion_jax.config import WristConfig, config_from_dict
 
 
 def _cfg(**hardware):
@@ -529,12 +529,13 @@ def test_calibrate_recovers_the_camera_offset_from_synthetic_poses(tmp_path, see
                                            "rotation": cam_rot.as_matrix().tolist()}})
     src = tmp_path / "poses.json"
     src.write_text(json.dumps({"poses": poses}))
-    cal, out = run_calibration(src, tmp_path / "wrist.yaml")
+    cal, out = run_calibration(src, tmp_path / "wrist.yaml", wrist=WristConfig())
     # the wrist frame is the flange turned half a turn about x
     np.testing.assert_allclose(cal.camera_offset, x_t * [1, -1, -1], atol=1e-6)
     assert cal.tilt_deg == pytest.approx(np.degrees(x_rot.magnitude()), abs=1e-4)
-    written = yaml.safe_load(out.read_text())["wrist"]["camera_offset"]
-    np.testing.assert_allclose(written, cal.camera_offset, atol=1e-5)
+    written = config_from_dict(yaml.safe_load(out.read_text())).wrist  # a valid config section
+    np.testing.assert_allclose(written.camera_offset, cal.camera_offset, atol=1e-5)
+    assert written.tx_offset == WristConfig().tx_offset
     with pytest.raises(ValueError, match=r"poses\[0\]\.flange_in_base"):
         bad = tmp_path / "bad.json"
         bad.write_text(json.dumps({"poses": [{"flange_in_base": {"position": [0, 0]}}] * 3}))
