@@ -69,7 +69,8 @@ def cmd_replay(args) -> int:
     from hardware.runner import replay_session
     r = replay_session(args.session, log=lambda m: None)
     if r["identical"]:
-        print(f"replay of {r['session']}: all {r['decisions']} decisions reproduced exactly")
+        print(f"replay of {r['session']}: all {r['decisions']} decisions and commands "
+              "reproduced exactly")
         return 0
     i = r["first_difference"]
     rec = r["recorded"][i] if i < len(r["recorded"]) else None

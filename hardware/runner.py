@@ -69,7 +69,7 @@ DEVICES = ("arm", "gripper", "camera", "ranger")
 RECORDED_TYPES = {c.__name__: c for c in (Pose, SafetyState, DepthFrame, TagReading, Intrinsics)}
 ERRORS = {c.__name__: c for c in (HardwareError, DeviceUnreachable, DeviceTimeout, StaleData,
                                   ProtectiveStop, SafetyLimit)}
-DECISION_KINDS = ("decision", "grasp", "outcome")
+DECISION_KINDS = ("decision", "command", "grasp", "verify", "outcome")
 
 
 class RunAborted(RuntimeError):
@@ -248,7 +248,8 @@ def _brief(args: Any) -> str:
 
 @dataclasses.dataclass(frozen=True)
 class Outcome:
-    status: str              # retrieved | wrong item | empty grasp | no grasp | localized | dry run
+    status: str  # retrieved, wrong item, empty grasp, no grasp, grasp out of reach, localized,
+    #              dry run
     vantage_points: int
     estimate: list[float]
     travelled: float         # m the wrist moved in straight lines, every move included
@@ -352,8 +353,9 @@ class Runner:
                            estimate_ok=np.asarray(s.estimate_ok), done=np.asarray(s.done),
                            obs=np.asarray(obs), action=np.asarray(action))
             rt = f"{float(reading.round_trip):.3f} m" if bool(reading.valid) else "no read"
+            est = _xyz(np.asarray(s.estimate)) if bool(s.estimate_ok) else "none yet"
             self.log(f"  vp {t + 1:2d}  wrist {_xyz(wrist)}  round trip {rt:>9}  estimate "
-                     f"{_xyz(np.asarray(s.estimate))}{'  (stop)' if bool(s.done) else ''}")
+                     f"{est}{'  (stop)' if bool(s.done) else ''}")
             if bool(s.done):
                 break
             wrist, yaw = self.move(np.asarray(pipe.target(s, action)), yaw,
@@ -386,6 +388,10 @@ class Runner:
             r.fingertip_offset)
         above = at + np.array([0.0, 0.0, r.lift_height])
         above[2] = min(above[2], cfg.workspace.reach_upper[2])
+        lo, hi = wrist_box(cfg)
+        if np.any(at < lo) or np.any(at > hi):  # e.g. a pixel past the table's edge
+            self.log(f"  the grasp needs the wrist at {_xyz(at)} m, outside the reach box")
+            return "grasp out of reach"
         self.backend.call("gripper", "open", float(g.width))
         self.move(above, g_yaw, "above the grasp")
         self.move(at, g_yaw, "descend to the grasp (§5)")

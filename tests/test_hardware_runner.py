@@ -276,7 +276,7 @@ def test_rfusion_run_sim_and_replay_through_the_command_line(cfg, pipeline, tmp_
     session = next(tmp_path.glob("session-*-sim-seed0.jsonl"))
     assert f"session: {session}" in out
     assert main(["replay", str(session)]) == 0
-    assert "decisions reproduced exactly" in capsys.readouterr().out
+    assert "decisions and commands reproduced exactly" in capsys.readouterr().out
     assert main(["run", "--robot", "sim", "--out", str(tmp_path), "--set",
                  "hardware.max_speed=0.01"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -305,3 +305,16 @@ def test_sim_world_matches_the_search_environments_sensing(cfg):
     assert got.round_trip == pytest.approx(float(r.round_trip), abs=1e-6)
     assert got.valid == bool(r.valid)
     np.testing.assert_allclose(devices["arm"].tool_pose().rotation, wrist_rotation(world.yaw))
+
+
+def test_a_grasp_beyond_the_reach_box_is_not_attempted(cfg, pipeline):
+    far = GraspPose(centre=jnp.array([cfg.workspace.reach_upper[0] + 0.05, 0.0, 0.02]),
+                    yaw=jnp.float32(0.0), width=jnp.float32(0.05), quality=jnp.float32(0.9),
+                    valid=jnp.asarray(True))
+    devices = make_devices(cfg, "sim", seed=3)
+    rec = MemoryRecorder()
+    out = Runner(cfg, Live(cfg, devices, rec), pipeline, rec, 3,
+                 planner=lambda *a: far, log=lambda m: None).run()
+    assert out.status == "grasp out of reach"
+    opened = [e["args"] for e in rec.events if e["kind"] == "call" and e["method"] == "open"]
+    assert opened == [[None]]  # only the opening at the start; the grasp sent nothing
