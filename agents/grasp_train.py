@@ -30,7 +30,7 @@ from agents.grasp import attention_mask, grasp_intrinsics
 from agents.grasp_data import CropSet, grasp_correct, render_crops
 from agents.trainer import bank_path
 from envs.scenes import load_bank
-from rfusion_jax.config import Config, config_hash, to_dict
+from rfusion_jax.config import Config, ConfigError, config_hash, to_dict
 
 CHECKPOINT = "checkpoint.msgpack"
 WEIGHTS = "ggcnn.msgpack"
@@ -68,12 +68,21 @@ def ggcnn_loss(params, network: GGCNN, depth: jax.Array, maps: dict) -> jax.Arra
     return sum(jnp.mean(weight[k] * (out[k] - maps[k]) ** 2) for k in MAPS)
 
 
-def make_step(network: GGCNN, optimizer: optax.GradientTransformation, batch_size: int):
-    """One Adam step on a batch drawn (with fold_in(key, step)) from the training arrays."""
+def make_step(network: GGCNN, optimizer: optax.GradientTransformation, batch_size: int,
+              patch: int):
+    """One Adam step on a batch drawn (with fold_in(key, step)) from the training arrays: a
+    random `patch` x `patch` cut of each drawn crop (the whole crop when `patch` is its size;
+    the network is fully convolutional, so smaller patches buy more steps per second)."""
+    def cut(x, corner):
+        return jax.lax.dynamic_slice(x, (corner[0], corner[1]), (patch, patch))
+
     def step(params, opt_state, i, key, depth, maps):
-        idx = jax.random.randint(jax.random.fold_in(key, i), (batch_size,), 0, depth.shape[0])
-        loss, grads = jax.value_and_grad(ggcnn_loss)(
-            params, network, depth[idx], jax.tree.map(lambda m: m[idx], maps))
+        k_idx, k_cut = jax.random.split(jax.random.fold_in(key, i))
+        idx = jax.random.randint(k_idx, (batch_size,), 0, depth.shape[0])
+        corner = jax.random.randint(k_cut, (batch_size, 2), 0, depth.shape[1] - patch + 1)
+        d = jax.vmap(cut)(depth[idx], corner)
+        m = jax.tree.map(lambda x: jax.vmap(cut)(x[idx], corner), maps)
+        loss, grads = jax.value_and_grad(ggcnn_loss)(params, network, d, m)
         updates, opt_state = optimizer.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), opt_state, loss
     return jax.jit(step)
@@ -139,6 +148,9 @@ def run_grasp_training(cfg: Config, out_dir: Path, resume: bool = False,
     t = cfg.grasp_train
     out_dir = Path(out_dir)
     ckpt = out_dir / CHECKPOINT
+    if t.patch_size > cfg.grasp.crop_size:
+        raise ConfigError("grasp_train.patch_size", t.patch_size,
+                          f"must not exceed grasp.crop_size {cfg.grasp.crop_size}")
     if not resume and ckpt.exists():
         raise FileExistsError(f"{out_dir} already holds a run; pass --resume to continue it or "
                               f"choose another --out")
@@ -159,7 +171,7 @@ def run_grasp_training(cfg: Config, out_dir: Path, resume: bool = False,
                                   f"grasp_train.steps={t.steps}")
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "config.json").write_text(json.dumps(to_dict(cfg), indent=2) + "\n")
-    step = make_step(network, optimizer, t.batch_size)
+    step = make_step(network, optimizer, t.batch_size, t.patch_size)
     key = jax.random.PRNGKey(t.seed + 1)
     depth, maps = jnp.asarray(train.depth), jax.tree.map(jnp.asarray, train.maps)
     params, opt_state, done = carry["params"], carry["opt_state"], int(carry["step"])

@@ -95,6 +95,7 @@ grasp_train:  # GG-CNN training
   crop_slots: 16  # a training crop renders this many objects nearest its centre
   steps: 2000  # Adam steps
   batch_size: 16  # crops per step
+  patch_size: 96  # a step trains on random square cuts of this size (px) of its crops, a multiple of 12, at most grasp.crop_size
   learning_rate: 0.001  # Adam learning rate, cosine-decayed to 10%
   estimate_noise: 0.02  # σ of the crop centre's error about the tag (m)
   zoom_min: 0.8  # zoom: camera height scaled by U(zoom_min, zoom_max)

@@ -276,6 +276,8 @@ class GraspTrainConfig(_Section):
                              lo=1)
     steps: int = _field(2000, "Adam steps", lo=1)
     batch_size: int = _field(16, "crops per step", lo=1)
+    patch_size: int = _field(96, "a step trains on random square cuts of this size (px) of its "
+                             "crops, a multiple of 12, at most grasp.crop_size", lo=12)
     learning_rate: float = _field(1e-3, "Adam learning rate, cosine-decayed to 10%",
                                   lo=0.0, lo_open=True)
     estimate_noise: float = _field(0.02, "σ of the crop centre's error about the tag (m)", lo=0.0)
@@ -295,6 +297,8 @@ class GraspTrainConfig(_Section):
         if self.zoom_max < self.zoom_min:
             raise ConfigError("zoom_max", self.zoom_max, f"must be at least zoom_min "
                               f"{self.zoom_min}")
+        if self.patch_size % 12:
+            raise ConfigError("patch_size", self.patch_size, "must be a multiple of 12")
 
 
 @_frozen
