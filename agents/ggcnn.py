@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rfusion_jax.config import Config, to_dict
+from rfusion_jax.config import Config, config_hash, to_dict
 
 GGCNN_KIND = "ggcnn"
 MAPS = ("quality", "cos", "sin", "width")
@@ -174,7 +174,6 @@ def save_ggcnn(path, params, cfg: Config, extra: dict | None = None) -> Path:
     """GG-CNN weights with a JSON header (architecture, image fields, the training config),
     written atomically by agents/checkpoint.py."""
     from agents.checkpoint import save
-    from rfusion_jax.config import config_hash
     net = GGCNN()
     header = {"kind": GGCNN_KIND, "filters": list(net.filters), "kernels": list(net.kernels),
               "strides": list(net.strides), **_image_fields(cfg), "config": to_dict(cfg),

@@ -1,0 +1,340 @@
+"""The grasp stage: labels from geometry against float64 ray casts of hand-placed primitives,
+the rectangle metric against hand-computed IoUs, the RF attention mask against numpy, the
+planner on synthetic maps (in-mask peak, pixel -> world through deproject, invalid inputs,
+jit = no-jit = vmap), and the shipped weights on fixed validation crops."""
+
+import math
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from agents.ggcnn import SHIPPED, load_ggcnn
+from agents.grasp import (
+    attention_mask,
+    attention_radius,
+    grasp_camera_pose,
+    grasp_intrinsics,
+    plan_grasp,
+)
+from agents.grasp_data import (
+    grasp_correct,
+    grasp_labels,
+    grasp_rectangle,
+    polygon_iou,
+    render_crops,
+    render_with_slots,
+)
+from envs.scenes import load_bank
+from rfusion_jax.camera import deproject, render_depth
+from rfusion_jax.config import config_from_dict
+from rfusion_jax.types import GEOM_BOX, GEOM_CAPSULE, GEOM_SPHERE, Scene
+
+CFG = config_from_dict({})
+INTR = grasp_intrinsics(CFG)
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _yaw(a):
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+
+
+def _scene(objects):
+    """A Scene of (geom_type, size, pos, rot) slots on the unbounded table."""
+    t, size, pos, rot = zip(*objects)
+    return Scene(geom_type=jnp.asarray(t, jnp.int32), size=jnp.asarray(size, jnp.float32),
+                 pos=jnp.asarray(pos, jnp.float32), rot=jnp.asarray(np.stack(rot), jnp.float32),
+                 active=jnp.ones(len(t), bool), table_active=jnp.asarray(True),
+                 table_half=jnp.zeros(2, jnp.float32))
+
+
+def _rays_world(cam_rot):
+    """float64 world rays of every pixel (row-major), from the pinhole model of DESIGN §2."""
+    v, u = np.mgrid[0:INTR.height, 0:INTR.width]
+    d = np.stack([(u - INTR.cx) / INTR.fx, (v - INTR.cy) / INTR.fy, np.ones(u.shape)], -1)
+    return d.reshape(-1, 3) @ np.asarray(cam_rot, np.float64).T
+
+
+@jax.jit
+def _label_fn(scene, target):
+    cam_pos, cam_rot = grasp_camera_pose(CFG, target)
+    depth, slot = render_with_slots(scene, cam_pos, cam_rot, INTR, CFG.camera.max_range)
+    maps, truth = grasp_labels(scene, depth, slot, INTR, cam_pos, cam_rot, CFG)
+    return maps, truth, cam_pos, cam_rot
+
+
+def _labels(scene, target):
+    """Label maps, ground truth and the grasping view above `target` (one compile per size)."""
+    maps, truth, cam_pos, cam_rot = _label_fn(scene, jnp.asarray(target, jnp.float32))
+    return (jax.tree.map(np.asarray, maps), jax.tree.map(np.asarray, truth),
+            np.asarray(cam_pos, np.float64), np.asarray(cam_rot, np.float64))
+
+
+def _image_theta(cam_rot, world_dir):
+    d = np.asarray(cam_rot).T @ np.asarray(world_dir, np.float64)
+    return math.atan2(d[1], d[0])
+
+
+def _check(maps, want, theta, opening_m, depth_z, any_angle=False):
+    """Labels agree with the reference region `want` (up to pixels on its boundary)."""
+    got = maps["quality"].reshape(-1) > 0
+    assert want.sum() > 20
+    assert (got ^ want).sum() <= 0.08 * want.sum()
+    both = got & want
+    if any_angle:
+        assert np.all(maps["angle_weight"].reshape(-1)[both] == 0)
+    else:
+        np.testing.assert_allclose(maps["cos"].reshape(-1)[both], math.cos(2 * theta), atol=1e-4)
+        np.testing.assert_allclose(maps["sin"].reshape(-1)[both], math.sin(2 * theta), atol=1e-4)
+    width = opening_m * INTR.fx / depth_z[both] / CFG.grasp.max_width_px
+    np.testing.assert_allclose(maps["width"].reshape(-1)[both], width, rtol=1e-4)
+
+
+@pytest.mark.parametrize("yaw,size", [(0.0, (0.045, 0.03, 0.02)), (0.7, (0.045, 0.03, 0.02)),
+                                      (2.1, (0.025, 0.05, 0.015))])
+def test_box_labels_close_across_its_shorter_side(yaw, size):
+    pos = np.array([0.01, -0.02, size[2]])
+    maps, truth, cam_pos, cam_rot = _labels(_scene([(GEOM_BOX, size, pos, _yaw(yaw))]), pos)
+    rays = _rays_world(cam_rot)
+    t = (cam_pos[2] - 2 * size[2]) / -rays[:, 2]              # the top face z = 2 hz
+    p = cam_pos + t[:, None] * rays
+    local = (p - pos) @ _yaw(yaw)                              # box frame
+    short, long_ = (0, 1) if size[0] <= size[1] else (1, 0)
+    want = (np.abs(local[:, short]) <= size[short] / 3) & (np.abs(local[:, long_]) <= size[long_])
+    closing = _yaw(yaw)[:, short]
+    _check(maps, want, _image_theta(cam_rot, closing), 2 * size[short], t)
+    assert truth["present"][0] and not truth["any_angle"][0]
+
+
+@pytest.mark.parametrize("yaw", [0.3, 1.9])
+def test_lying_capsule_labels_close_across_its_diameter(yaw):
+    r, h = 0.03, 0.06
+    lying = _yaw(yaw) @ np.array([[0, 0, 1], [0, 1, 0], [-1, 0, 0.0]])   # axis z -> world yaw
+    pos = np.array([0.0, 0.01, r])
+    maps, _, cam_pos, cam_rot = _labels(_scene([(GEOM_CAPSULE, (r, h, 0), pos, lying)]), pos)
+    rays = _rays_world(cam_rot)
+    axis = lying[:, 2]
+    # Ray against the infinite cylinder |(p - pos) x axis| = r, nearest root.
+    o, d = cam_pos - pos, rays
+    op, dp = o - (o @ axis) * axis, d - (d @ axis)[:, None] * axis
+    a, b, c = np.sum(dp * dp, 1), np.sum(dp * op, 1), op @ op - r * r
+    t = (-b - np.sqrt(np.maximum(b * b - a * c, 0))) / a
+    p = cam_pos + t[:, None] * rays - pos
+    closing = np.cross([0, 0, 1.0], axis)
+    want = (b * b - a * c > 0) & (np.abs(p @ closing) <= r / 3) & (np.abs(p @ axis) <= h)
+    _check(maps, want, _image_theta(cam_rot, closing), 2 * r, t)
+
+
+def test_sphere_and_standing_capsule_take_any_angle():
+    r = 0.03
+    for geom, size, pos, cap in [(GEOM_SPHERE, (r, 0, 0), np.array([0.02, 0.0, r]), 0.0),
+                                 (GEOM_CAPSULE, (r, 0.02, 0), np.array([0.0, 0.0, 0.05]), 0.02)]:
+        maps, truth, cam_pos, cam_rot = _labels(_scene([(geom, size, pos, np.eye(3))]), pos)
+        rays = _rays_world(cam_rot)
+        o = cam_pos - (pos + [0, 0, cap])             # the sphere (or top cap) seen from above
+        a, b, c = np.sum(rays * rays, 1), rays @ o, o @ o - r * r
+        t = (-b - np.sqrt(np.maximum(b * b - a * c, 0))) / a
+        p = cam_pos + t[:, None] * rays
+        want = (b * b - a * c > 0) & (np.hypot(p[:, 0] - pos[0], p[:, 1] - pos[1]) <= r / 3)
+        _check(maps, want, 0.0, 2 * r, t, any_angle=True)
+        assert truth["any_angle"][0]
+
+
+def test_objects_wider_than_the_stroke_or_tilted_boxes_get_no_grasp():
+    tissue = (GEOM_BOX, (0.12, 0.06, 0.05), np.array([0.0, 0.0, 0.05]), _yaw(0.4))
+    tilt = np.array([[1, 0, 0], [0, math.cos(0.7), -math.sin(0.7)],
+                     [0, math.sin(0.7), math.cos(0.7)]])
+    tilted = (GEOM_BOX, (0.04, 0.02, 0.02), np.array([0.0, 0.0, 0.04]), tilt)
+    for obj in (tissue, tilted):
+        maps, truth, _, _ = _labels(_scene([obj]), obj[2])
+        assert maps["quality"].sum() == 0 and not truth["present"].any()
+
+
+def test_an_occluded_part_gets_no_label():
+    low = (GEOM_BOX, (0.045, 0.02, 0.02), np.array([0.0, 0.0, 0.02]), np.eye(3))
+    cover = (GEOM_BOX, (0.05, 0.06, 0.01), np.array([0.03, 0.0, 0.05]), np.eye(3))  # 10 cm
+    alone, *_ = _labels(_scene([low]), low[2])
+    covered, _, cam_pos, cam_rot = _labels(_scene([low, cover]), low[2])
+    rays = _rays_world(cam_rot)
+    t = (cam_pos[2] - 0.06) / -rays[:, 2]
+    under = np.abs((cam_pos + t[:, None] * rays)[:, 0] - 0.03) <= 0.05     # below the cover
+    q_alone, q_cov = alone["quality"].reshape(-1), covered["quality"].reshape(-1)
+    assert q_alone[under].sum() > 20 and q_cov[under].sum() == 0
+    assert np.array_equal(q_cov[~under] > 0, q_alone[~under] > 0)
+
+
+def test_render_with_slots_is_render_depth():
+    bank = load_bank(ROOT / "data" / "eval_los_one_pile.npz")
+    task = bank.task(0)
+    cam_pos, cam_rot = grasp_camera_pose(CFG, task.tag)
+    depth, slot = jax.jit(lambda s: render_with_slots(s, cam_pos, cam_rot, INTR, 2.0))(task.scene)
+    want = jax.jit(lambda s: render_depth(s, cam_pos, cam_rot, INTR))(task.scene)
+    np.testing.assert_array_equal(depth, want)
+    assert (np.asarray(slot) >= 0).any() and (np.asarray(slot) == -1).any()
+
+
+# --- The rectangle metric ----------------------------------------------------------------
+
+@pytest.mark.parametrize("a,b,iou", [
+    (((0, 0), 0.0, 2, 2), ((0, 0), 0.0, 2, 2), 1.0),
+    (((0, 0), 0.0, 2, 2), ((1, 0), 0.0, 2, 2), 2 / 6),                   # half overlap
+    (((0, 0), 0.0, 4, 2), ((0, 0), math.pi / 2, 4, 2), 4 / 12),          # crossed
+    (((0, 0), 0.0, 2, 2), ((0, 0), math.pi / 4, 2, 2), math.sqrt(0.5)),  # octagon 8(√2-1)
+    (((0, 0), 0.0, 2, 2), ((5, 0), 0.3, 2, 2), 0.0),
+    (((0, 0), 0.0, 4, 4), ((0.5, 0.5), 0.0, 1, 1), 1 / 16),              # inside
+])
+def test_rectangle_iou_matches_hand_computed_cases(a, b, iou):
+    assert polygon_iou(grasp_rectangle(*a), grasp_rectangle(*b)) == pytest.approx(iou, abs=1e-9)
+
+
+def _truth(seg, angle, opening, any_angle=False):
+    return {"present": np.array([True]), "seg": np.asarray([seg], np.float64),
+            "angle": np.array([angle]), "opening_px": np.array([opening]),
+            "any_angle": np.array([any_angle])}
+
+
+def test_grasp_correct_applies_the_iou_and_angle_criterion():
+    truth = _truth([[40, 50], [60, 50]], 1.2, 30.0)
+    assert grasp_correct(47, 50, 1.2, 30.0, truth)                 # on the family's segment
+    assert grasp_correct(50, 50, 1.2 + math.radians(25), 30.0, truth)
+    assert grasp_correct(50, 50, 1.2 + math.pi, 30.0, truth)        # θ and θ + π: one grasp
+    assert not grasp_correct(50, 50, 1.2 + math.radians(35), 30.0, truth)
+    assert not grasp_correct(50, 80, 1.2, 30.0, truth)              # far off the object
+    assert not grasp_correct(50, 50, 1.2, 3.0, truth)               # far too narrow: IoU 0.01
+    assert grasp_correct(50, 50, -0.4, 30.0, _truth([[50, 50], [50, 50]], 0.0, 30.0, True))
+    assert not grasp_correct(50, 50, 1.2, 30.0, {**truth, "present": np.array([False])})
+
+
+# --- The attention mask and the planner --------------------------------------------------
+
+@pytest.mark.parametrize("seed", range(4))
+def test_attention_mask_matches_a_numpy_reference(seed):
+    rng = np.random.default_rng(seed)
+    estimate = np.array([rng.uniform(-0.2, 0.2), rng.uniform(-0.3, 0.3), rng.uniform(0, 0.1)])
+    cam_pos, cam_rot = grasp_camera_pose(CFG, jnp.asarray(estimate, jnp.float32))
+    depth = rng.uniform(0.2, 0.4, (INTR.height, INTR.width)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.1] = 0.0
+    radius = rng.uniform(0.02, 0.08)
+    got = attention_mask(INTR, cam_pos, cam_rot, jnp.asarray(depth), jnp.asarray(estimate,
+                         jnp.float32), radius)
+    p = np.asarray(cam_pos, np.float64) + depth.reshape(-1, 1).astype(np.float64) * \
+        _rays_world(cam_rot)
+    dist = np.hypot(p[:, 0] - estimate[0], p[:, 1] - estimate[1])
+    want = ((depth.reshape(-1) > 0) & (dist <= radius)).reshape(depth.shape)
+    close = np.abs(dist - radius).reshape(depth.shape) < 1e-5     # float32 vs float64 ties
+    assert np.array_equal(np.asarray(got)[~close], want[~close]) and want.sum() > 10
+
+
+def test_attention_radius_adapts_to_the_target_size_only_when_asked():
+    assert attention_radius(CFG, 0.3) == 0.05
+    sized = config_from_dict({}, ["grasp.attention_from_size=true"])
+    assert float(attention_radius(sized, 0.22)) == pytest.approx(0.11)
+    assert float(attention_radius(sized, 0.04)) == pytest.approx(0.05)
+    with pytest.raises(ValueError, match="object_extent"):
+        attention_radius(sized)
+
+
+class _Maps:
+    """A stand-in network whose 'parameters' are the four raw maps it returns."""
+
+    def apply(self, params, depth):
+        return {k: v[None] for k, v in params.items()}
+
+
+def _synthetic(theta=0.4, width=0.5):
+    """Two quality bumps: the higher one 10 cm from the estimate, the lower one 2 cm away."""
+    v, u = np.mgrid[0:INTR.height, 0:INTR.width]
+    bump = lambda cu, cv, h: h * np.exp(-((u - cu) ** 2 + (v - cv) ** 2) / 8.0)  # noqa: E731
+    q = bump(20, 30, 0.9) + bump(52, 44, 0.6)
+    return {"quality": jnp.asarray(q, jnp.float32),
+            "cos": jnp.full(q.shape, math.cos(2 * theta), jnp.float32),
+            "sin": jnp.full(q.shape, math.sin(2 * theta), jnp.float32),
+            "width": jnp.full(q.shape, width, jnp.float32)}
+
+
+def _flat(height=0.05):
+    """A table-top scene: a thick slab whose top is at `height`."""
+    return _scene([(GEOM_BOX, (0.5, 0.5, height / 2), np.array([0.0, 0.0, height / 2]),
+                    np.eye(3))])
+
+
+def test_plan_grasp_takes_the_peak_inside_the_mask_and_maps_it_to_the_world():
+    estimate = jnp.array([0.05, -0.04, 0.05])
+    cam_pos, cam_rot = grasp_camera_pose(CFG, estimate)
+    depth = render_depth(_flat(), cam_pos, cam_rot, INTR)
+    maps = _synthetic(theta=0.4, width=0.5)
+    g = plan_grasp(_Maps(), maps, CFG, depth, cam_pos, cam_rot, estimate)
+    # Reference: scipy-smoothed quality, argmax inside a float64 5 cm circle.
+    q = ndimage.gaussian_filter(np.asarray(maps["quality"], np.float64), CFG.grasp.sigma,
+                                mode="nearest").reshape(-1)
+    p = np.asarray(cam_pos, np.float64) + np.asarray(depth, np.float64).reshape(-1, 1) * \
+        _rays_world(cam_rot)
+    inside = np.hypot(p[:, 0] - 0.05, p[:, 1] + 0.04) <= 0.05
+    k = int(np.argmax(np.where(inside, q, -np.inf)))
+    assert bool(g.valid) and float(g.quality) == pytest.approx(q[k], abs=1e-5)
+    points, _ = deproject(depth, INTR, cam_pos, cam_rot)
+    np.testing.assert_allclose(g.centre[:2], points[k, :2], atol=1e-6)
+    assert float(g.centre[2]) == pytest.approx(0.05 - 0.02, abs=1e-6)
+    # Back through the pinhole: the grasp's surface point lands on the chosen pixel.
+    cam = np.asarray(cam_rot, np.float64).T @ (np.asarray(g.centre, np.float64) + [0, 0, 0.02] -
+                                               np.asarray(cam_pos, np.float64))
+    u, v = INTR.fx * cam[0] / cam[2] + INTR.cx, INTR.fy * cam[1] / cam[2] + INTR.cy
+    assert (round(v), round(u)) == divmod(k, INTR.width)
+    # Image angle 0.4 (u right, v down) seen from above with image x = world x: yaw -0.4.
+    d = (float(g.yaw) + 0.4) % math.pi
+    assert min(d, math.pi - d) < 1e-5
+    opening = 0.5 * CFG.grasp.max_width_px * float(depth.reshape(-1)[k]) / INTR.fx
+    assert float(g.width) == pytest.approx(opening + CFG.grasp.width_margin, rel=1e-5)
+
+
+def test_plan_grasp_flags_invalid_inputs_without_nan():
+    estimate = jnp.array([0.0, 0.0, 0.05])
+    cam_pos, cam_rot = grasp_camera_pose(CFG, estimate)
+    depth = render_depth(_flat(), cam_pos, cam_rot, INTR)
+    maps = _synthetic()
+    cases = {"no depth": (jnp.zeros_like(depth), estimate),
+             "NaN depth": (jnp.full_like(depth, jnp.nan), estimate),
+             "estimate outside the view": (depth, jnp.array([0.3, 0.3, 0.05]))}
+    for name, (d, e) in cases.items():
+        g = plan_grasp(_Maps(), maps, CFG, d, cam_pos, cam_rot, e)
+        assert not bool(g.valid), name
+        assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(g)), name
+        assert float(g.width) == pytest.approx(CFG.grasp.stroke) and float(g.quality) == 0.0
+    wide = plan_grasp(_Maps(), _synthetic(width=3.0), CFG, depth, cam_pos, cam_rot, estimate)
+    assert float(wide.width) == pytest.approx(CFG.grasp.stroke)
+
+
+def test_plan_grasp_jit_equals_no_jit_and_vmaps():
+    network, params, _ = load_ggcnn(SHIPPED, CFG)
+    bank = load_bank(ROOT / "data" / "eval_los_scattered.npz")
+    tags = jnp.asarray(bank.tag_pos[np.arange(2), bank.target[:2]])
+    views = jax.vmap(lambda e: grasp_camera_pose(CFG, e))(tags)
+    tasks = bank.tasks(np.arange(2))
+    depth = jax.jit(jax.vmap(lambda s, p, r: render_depth(s, p, r, INTR)))(tasks.scene, *views)
+    plan = lambda d, p, r, e: plan_grasp(network, params, CFG, d, p, r, e)  # noqa: E731
+    batched = jax.jit(jax.vmap(plan))(depth, *views, tags)
+    assert bool(batched.valid.all())
+    for i, run in ((0, plan), (1, jax.jit(plan))):
+        one = run(depth[i], views[0][i], views[1][i], tags[i])
+        for a, b in zip(jax.tree.leaves(one), jax.tree.leaves(batched)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b)[i], atol=1e-5)
+
+
+def test_shipped_weights_find_correct_grasps_on_fixed_validation_crops():
+    network, params, header = load_ggcnn(SHIPPED, CFG)
+    from agents.grasp_train import predict
+    tasks = []
+    for name in ("eval_los_scattered", "eval_los_one_pile"):
+        bank = load_bank(ROOT / "data" / f"{name}.npz")
+        tasks.append(bank.tasks(np.arange(12)))
+    tasks = jax.tree.map(lambda *x: jnp.concatenate(x), *tasks)
+    crops = render_crops(jax.random.PRNGKey(0), tasks, CFG, augment=False, chunk=24)
+    pred = predict(network, params, CFG, crops, chunk=24)
+    ok = [grasp_correct(*p[:4], jax.tree.map(lambda x: x[i], crops.truth))
+          for i, p in enumerate(pred["best"]) if crops.truth["present"][i].any()]
+    assert len(ok) >= 15
+    assert np.mean(ok) >= 0.6, f"{np.mean(ok):.2f} of {len(ok)} crops correct"
