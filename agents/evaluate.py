@@ -212,8 +212,13 @@ def run_eval(policy_path, bank_paths, methods, seed: int, out_dir,
     if "rl_no_vision" in methods:
         if no_vision_policy is None:
             raise ValueError("method 'rl_no_vision' needs --no-vision-policy")
+        if cfg is None:
+            raise ValueError("give --policy: the environment is built from its config")
         nv_cfg, nv_net, nv_params, _ = load_policy(no_vision_policy)
-        no_vision = (config_from_dict(to_dict(nv_cfg), overrides),
+        # §9.2b: "the stopping criteria in this implementation is the same as RFusion"
+        same_rule = (f"localize.stop_tol={cfg.localize.stop_tol}",
+                     f"localize.stop_consecutive={cfg.localize.stop_consecutive}")
+        no_vision = (config_from_dict(to_dict(nv_cfg), same_rule + tuple(overrides)),
                      greedy_policy(nv_net, nv_params))
     if cfg is None:
         raise ValueError("give --policy: the environment is built from its config")

@@ -5,6 +5,8 @@
 
 fusion:
   voxel_size: 0.02
+localize:
+  stop_tol: 0.01  # the (1 cm, 2x) rule of §8.2: 0.37 cm less error than (4 cm, 2x) for 0.2 m more travel
 env:
   success_radius: 0.02  # pay only fixes within 2 cm: the policy must buy aperture for accuracy
 train:
