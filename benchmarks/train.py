@@ -1,0 +1,111 @@
+"""Training throughput and time to the quality bar of issue 5.
+
+    python benchmarks/train.py [--config configs/train.yaml] [--set KEY=VALUE ...]
+                               [--iterations 200] [--to-bar] [--out FILE]
+
+Throughput: compile time of `init` and of one chunk of `--iterations` training iterations
+(jit of the whole scan: acting, auto-resetting environments, replay, updates), then the
+environment steps per second of a second, compiled chunk (warm, blocked on the result).
+
+With `--to-bar` it then trains the config's `train.iterations` in chunks of
+`train.checkpoint_interval` and, after each chunk, evaluates the greedy policy and the 9-point
+array scan on every `data/eval_*.npz` episode (paired keys): the bar is met when the array's
+median travel is at least 1.9x the policy's and the policy's median error is within 0.5 cm of
+the array's. It reports the first iteration and the wall time (compilation included) at which
+the bar was met, or null. Prints one JSON object (and writes it to `--out`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from agents.baselines import array_scan
+from agents.dqn import greedy_policy, make_train
+from agents.evaluate import evaluate, greedy_episode
+from envs.scenes import load_bank
+from rfusion_jax.config import config_hash, load_config
+
+ROOT = Path(__file__).resolve().parents[1]
+TRAVEL_RATIO_BAR, ERROR_GAP_BAR = 1.9, 0.005  # issue 5, point 4
+
+
+def _eval_tasks():
+    banks = [load_bank(p) for p in sorted((ROOT / "data").glob("eval_*.npz"))]
+    parts = [b.tasks(*b.episodes()) for b in banks]
+    return jax.tree.map(lambda *x: np.concatenate(x), *parts)
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--config", type=Path, default=ROOT / "configs/train.yaml")
+    ap.add_argument("--set", dest="overrides", action="append", default=[])
+    ap.add_argument("--iterations", type=int, default=200, help="iterations per timed chunk")
+    ap.add_argument("--to-bar", action="store_true", help="train to the issue-5 bar")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", type=Path)
+    args = ap.parse_args(argv)
+    cfg = load_config(args.config, args.overrides)
+    bank = load_bank(ROOT / "data/train.npz")
+    train = make_train(cfg, bank.tasks(*bank.episodes()))
+    key = jax.random.PRNGKey(args.seed)
+    start = time.perf_counter()
+    init = jax.jit(train.init).lower(key).compile()
+    init_compile = time.perf_counter() - start
+    carry = jax.block_until_ready(init(key))
+    n = args.iterations
+    t0 = time.perf_counter()
+    run = jax.jit(train.run, static_argnums=1).lower(carry, n).compile()
+    chunk_compile = time.perf_counter() - t0
+    carry, _ = jax.block_until_ready(run(carry))  # warm-up chunk
+    t0 = time.perf_counter()
+    carry, _ = jax.block_until_ready(run(carry))
+    seconds = time.perf_counter() - t0
+    result = {"device": jax.devices()[0].device_kind, "backend": jax.default_backend(),
+              "config": str(args.config), "overrides": args.overrides,
+              "config_hash": config_hash(cfg), "num_envs": cfg.train.num_envs,
+              "updates_per_iteration": cfg.train.updates_per_iteration,
+              "init_compile_s": round(init_compile, 2),
+              "chunk_compile_s": round(chunk_compile, 2), "chunk_iterations": n,
+              "env_steps_per_s": round(n * cfg.train.num_envs / seconds, 1),
+              "iterations_per_s": round(n / seconds, 2)}
+    if args.to_bar:
+        result.update(to_bar(cfg, train, key, start))
+    text = json.dumps(result, indent=2)
+    print(text)
+    if args.out:
+        args.out.write_text(text + "\n")
+    return result
+
+
+def to_bar(cfg, train, key, start: float) -> dict:
+    """Train from scratch in chunks; evaluate against the array scan after each."""
+    tasks, k_eval = _eval_tasks(), jax.random.PRNGKey(1)
+    env = train.env
+    array = evaluate(env, lambda k, t: array_scan(env, k, t), tasks, k_eval)
+    a_travel, a_error = np.median(array["travelled"]), np.median(array["error"])
+    chunk = cfg.train.checkpoint_interval
+    run = jax.jit(train.run, static_argnums=1)
+    carry, curve, met = jax.jit(train.init)(key), [], None
+    for it in range(chunk, cfg.train.iterations + 1, chunk):
+        carry, _ = jax.block_until_ready(run(carry, chunk))
+        info = evaluate(env, greedy_episode(env, greedy_policy(train.network, carry.params)),
+                        tasks, k_eval)
+        travel, error = np.median(info["travelled"]), np.median(info["error"])
+        ok = a_travel / travel >= TRAVEL_RATIO_BAR and error - a_error <= ERROR_GAP_BAR
+        curve.append({"iteration": it, "wall_s": round(time.perf_counter() - start, 1),
+                      "median_error_m": float(error), "median_travel_m": float(travel),
+                      "travel_ratio": float(a_travel / travel), "bar_met": bool(ok)})
+        if ok and met is None:
+            met = curve[-1]
+    return {"array_median_error_m": float(a_error), "array_median_travel_m": float(a_travel),
+            "curve": curve, "bar_met_at": met}
+
+
+if __name__ == "__main__":
+    main()
