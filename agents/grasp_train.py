@@ -200,4 +200,6 @@ def run_grasp_training(cfg: Config, out_dir: Path, resume: bool = False,
                                                      if k.startswith("val_")}})
             if on_progress is not None:
                 on_progress(record)
+    if not record:  # resumed a finished run: its last validation
+        record = json.loads((out_dir / "metrics.jsonl").read_text().splitlines()[-1])
     return record
