@@ -8,7 +8,8 @@ family per graspable object, antipodal for a parallel jaw:
   box: across its shorter horizontal side, centred anywhere along the longer one;
   capsule / cylinder: across the diameter, anywhere along the axis (lying), or at any angle
     about the axis (standing within `max_tilt_deg` of vertical);
-  sphere: across the diameter at any angle.
+  sphere: across the diameter at any angle;
+  other primitives (ellipsoids, which the object library does not use): none.
 An object is graspable when its opening fits the stroke (and a box lies within `max_tilt_deg`
 of flat); only pixels that see the object itself are labelled (occluded parts are not). Where
 any angle works the angle maps get no loss weight.
