@@ -102,8 +102,8 @@ def cmd_demo(args) -> int:
           f"{100 * np.median(totals['rfusion']['error']):.1f} cm against "
           f"{100 * np.median(totals['array scan']['error']):.1f} cm")
 
-    bank = load_bank(ROOT / "data" / "eval_nlos_one_pile.npz", expect_category="nlos_one_pile")
-    print(f"3. Localize, declutter and retrieve (§5) on NLOS one-pile scene {args.scene}, with "
+    bank = load_bank(ROOT / "data" / "eval_nlos_two_piles.npz", expect_category="nlos_two_piles")
+    print(f"3. Localize, declutter and retrieve (§5) on NLOS two-pile scene {args.scene}, with "
           f"the policy and GG-CNN ({args.ggcnn}) (compiling ...)", flush=True)
     result = demo_retrieval(cfg, network, params, args.ggcnn, bank, args.scene,
                             jax.random.PRNGKey(args.seed), Path(args.out) / "retrieval.gif",
@@ -215,10 +215,13 @@ def cmd_train_grasp(args) -> int:
 
 
 def cmd_eval(args) -> int:
+    import json
+
+    from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
     from agents.evaluate import run_eval
     banks = args.bank or sorted((ROOT / "data").glob("eval_*.npz"))
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
     with Progress(SpinnerColumn(), TextColumn("[bold]eval"), TextColumn("{task.description}"),
                   TimeElapsedColumn()) as bar:
         task = bar.add_task("loading")
@@ -226,12 +229,24 @@ def cmd_eval(args) -> int:
                           tuple(args.overrides), no_vision_policy=args.no_vision_policy,
                           orientation_scenes=args.orientation_scenes,
                           progress=lambda msg: bar.update(task, description=msg))
+        if args.retrieval:
+            from agents.report import add_retrieval
+            from agents.retrieve import run_retrieval_eval
+            retrieval = run_retrieval_eval(
+                None, args.policy, args.ggcnn, banks, args.seed, Path(args.out) / "retrieval",
+                progress=lambda msg: bar.update(task, description=msg))
+            add_retrieval(args.out, retrieval)
+            result["retrieval"] = json.loads((Path(args.out) / "summary.json").read_text())[
+                "retrieval"]
     print(f"{'method':<13} {'n':>5} {'median err':>11} {'p90 err':>8} {'median travel':>14} "
           f"{'vantage':>8} {'success':>8}")
     for name, r in result["methods"].items():
         print(f"{name:<13} {r['n']:>5} {100 * r['median_error_m']:>9.2f}cm "
               f"{100 * r['p90_error_m']:>6.1f}cm {r['median_travel_m']:>12.2f} m "
               f"{r['median_vantage_points']:>8.0f} {100 * r['success_rate']:>7.0f}%")
+    for cat, r in result.get("retrieval", {}).items():
+        print(f"retrieval {cat:<20} n {r['n']:>3}  success {100 * r['success_rate']:>4.0f}%  "
+              f"median picks {r['median_picks']:.1f}  p90 {r['p90_picks']:.1f}")
     print(f"summary: {Path(args.out) / 'summary.json'}; report: {Path(args.out) / 'report.md'}")
     return 0
 
@@ -252,8 +267,8 @@ def build_parser() -> argparse.ArgumentParser:
                       help="scenes per category (default: %(default)s)")
     demo.add_argument("--ggcnn", type=Path, default=ROOT / "checkpoints" / "ggcnn.msgpack",
                       help="GG-CNN weights (default: the shipped ones)")
-    demo.add_argument("--scene", type=int, default=0,
-                      help="NLOS one-pile scene retrieved in step 3 (default: %(default)s)")
+    demo.add_argument("--scene", type=int, default=13,
+                      help="NLOS two-pile scene retrieved in step 3 (default: %(default)s)")
     demo.add_argument("--seed", type=int, default=0, help="PRNG seed (default: %(default)s)")
     demo.add_argument("--out", type=Path, default=Path("runs/demo"),
                       help="where the figure goes (default: %(default)s)")
@@ -301,6 +316,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the RF-only policy of method rl_no_vision (default: the shipped one)")
     ev.add_argument("--methods", default="rfusion,array,no_rl_vision,rl_no_vision,no_rotation,"
                     "random", help="comma-separated methods (default: %(default)s)")
+    ev.add_argument("--retrieval", action="store_true",
+                    help="also run the retrieval evaluation (Fig. 10, Fig. 14, Table 2, the "
+                         "vision-only baseline) into OUT/retrieval and the report")
+    ev.add_argument("--ggcnn", type=Path, default=ROOT / "checkpoints" / "ggcnn.msgpack",
+                    help="GG-CNN weights for --retrieval (default: the shipped ones)")
     ev.add_argument("--orientation-scenes", type=int, default=20,
                     help="scenes per bank for Table 1, at each of 6 tag orientations "
                          "(0: skip; default: %(default)s)")

@@ -206,10 +206,10 @@ def report_rows(infos: dict, steps: dict | None, stopped: dict | None) -> list[d
 # --- rendering -----------------------------------------------------------------------------------
 
 def _fmt(v, unit):
-    if v is None:
+    if v is None or (isinstance(v, float) and not np.isfinite(v)):
         return "failed" if unit == "cm" else "–"
-    return f"{100 * v:.2f} cm" if unit == "cm" else (f"{v:.2f} m" if unit == "m"
-                                                     else f"{v:.2f}×")
+    return {"cm": f"{100 * v:.2f} cm", "m": f"{v:.2f} m", "%": f"{100 * v:.0f}%",
+            "picks": f"{v:.1f}"}.get(unit, f"{v:.2f}×")
 
 
 def render_report(out_dir) -> str:
@@ -260,7 +260,8 @@ def render_report(out_dir) -> str:
             if paper:
                 lines.append(f"| paper: {LABELS.get(m, m)} | "
                              + " | ".join(_fmt(p, "cm") for p in paper) + " |")
-    figures = sorted(p.name for p in out.glob("*.png"))
+    figures = sorted(str(p.relative_to(out)) for p in [*out.glob("*.png"),
+                                                        *out.glob("retrieval/*.png")])
     if figures:
         lines += ["", "## Figures", ""] + [f"![{f}]({f})" for f in figures]
     return "\n".join(lines) + "\n"
@@ -379,3 +380,59 @@ def write_report(out_dir, infos: dict, steps: dict | None, stopped: dict | None,
     plot_all(out)
     write_atomic(out / "report.md", render_report(out).encode())
     return figures
+
+
+# --- retrieval (§8.3, §9.3, §9.5), from agents.retrieve.run_retrieval_eval's files -------------
+
+def retrieval_rows(retrieval_dir) -> list[dict]:
+    """Report rows for the retrieval evaluation: success and picks per scenario against
+    Table 2 and Fig. 14, vision-only mechanical search against [5], Fig. 10's efficiencies."""
+    from agents.retrieve import FIG10_ERRORS
+    from agents.retrieve import PAPER as RETRIEVAL_PAPER
+    from envs.scenes import CATEGORIES
+
+    ep = dict(np.load(Path(retrieval_dir) / "episodes.npz"))
+    med = lambda x: float(np.median(x)) if len(x) else None  # noqa: E731
+    rows = []
+    for c in CATEGORIES:
+        if f"rfusion.{c}.success" not in ep:
+            continue
+        ok = ep[f"rfusion.{c}.success"].astype(bool)
+        rows.append(_row(f"{c}: success rate", "§9.5, Table 2", float(ok.mean()),
+                         RETRIEVAL_PAPER["table2_successes_of_10"][c] / 10, len(ok),
+                         bootstrap_ci(np.mean, ok.astype(float)), "%"))
+        for m, label, paper in (("rfusion", "RFusion", RETRIEVAL_PAPER["fig14_median_picks"][c]),
+                                ("vision_only", "vision-only mechanical search",
+                                 RETRIEVAL_PAPER["vision_only_median_picks"])):
+            good = ep[f"{m}.{c}.success"].astype(bool)
+            picks = ep[f"{m}.{c}.picks"][good].astype(float)
+            ci = bootstrap_ci(np.median, picks) if len(picks) > 1 else None
+            rows.append(_row(f"{c}: {label} median picks (successful episodes)",
+                             "§9.3, Fig. 14", med(picks), paper, int(good.sum()), ci, "picks"))
+    for e in FIG10_ERRORS:
+        key = f"injected_{100 * e:.0f}cm.efficiency"
+        if key in ep:
+            x = ep[key].astype(float)
+            rows.append(_row(f"mean retrieval efficiency, {100 * e:.0f} cm injected error",
+                             "§8.3, Fig. 10", float(x.mean()),
+                             RETRIEVAL_PAPER["fig10_mean_efficiency"][f"{100 * e:.0f}"], len(x),
+                             bootstrap_ci(np.mean, x), "%"))
+    return rows
+
+
+def add_retrieval(out_dir, retrieval: dict) -> None:
+    """Adds the retrieval evaluation (its files under `out_dir/retrieval`) to `summary.json`
+    (the "retrieval" entry: per category n, success rate, median and p90 picks),
+    `report.json` and `report.md`."""
+    from agents.checkpoint import write_atomic
+    out = Path(out_dir)
+    summary = json.loads((out / "summary.json").read_text())
+    summary["retrieval"] = {c: {k: r[k] for k in ("n", "success_rate", "median_picks",
+                                                   "p90_picks")}
+                            for c, r in retrieval["table2"]["rfusion"].items()}
+    write_atomic(out / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
+    report = json.loads((out / "report.json").read_text())
+    report["rows"] = [r for r in report["rows"] if not r["section"].startswith(
+        ("§9.5", "§9.3", "§8.3"))] + retrieval_rows(out / "retrieval")
+    write_atomic(out / "report.json", (json.dumps(report, indent=1) + "\n").encode())
+    write_atomic(out / "report.md", render_report(out).encode())

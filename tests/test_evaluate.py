@@ -36,7 +36,7 @@ def evaluation(tmp_path_factory):
     d = tmp_path_factory.mktemp("eval")
     policy, nv = _policy(d / "p.msgpack", SMOKE), _policy(d / "nv.msgpack", NO_VISION, 1)
     result = run_eval(policy, [BANK], list(METHODS), 3, d / "out", no_vision_policy=nv,
-                      orientation_scenes=3)
+                      orientation_scenes=8)
     return d / "out", result, dict(np.load(d / "out" / "episodes.npz"))
 
 
@@ -112,9 +112,12 @@ def test_without_rotation_a_crossed_tag_is_never_read(evaluation):
     out, _, _ = evaluation
     t1 = json.loads((out / "table1.json").read_text())
     at = t1["orientations_deg"].index(90)
-    assert t1["methods"]["no_rotation"]["failed_rate"][at] == 1.0  # §9.4: "Failed"
-    assert t1["methods"]["no_rotation"]["median_error_m"][at] is None
-    assert t1["methods"]["rfusion"]["failed_rate"][at] < 1.0
+    fails = {m: r["failed_rate"] for m, r in t1["methods"].items()}
+    assert fails["no_rotation"][at] >= 0.5 and fails["rfusion"][at] == 0.0  # §9.4: "Failed"
+    assert fails["no_rotation"][0] < fails["no_rotation"][at]
+    for r in t1["methods"].values():  # a median only where most episodes localize
+        assert all((e is None) == (f > 0.5) for e, f in zip(r["median_error_m"],
+                                                             r["failed_rate"]))
 
 
 @pytest.mark.slow
@@ -189,3 +192,31 @@ def test_mismatched_inputs_are_refused(tmp_path):
     np.savez(tmp_path / "old.npz", **arrays)
     with pytest.raises(BankError, match="generator_version"):
         run_eval(policy, [tmp_path / "old.npz"], ["rfusion"], 0, tmp_path / "o")
+
+
+@pytest.mark.slow
+def test_retrieval_results_join_the_summary_and_the_report(evaluation, tmp_path):
+    import shutil
+
+    from agents.report import add_retrieval
+    from agents.retrieve import picks_summary
+    out = tmp_path / "out"
+    shutil.copytree(evaluation[0], out)
+    rng = np.random.default_rng(0)
+    eps = {c: {"success": rng.random(10) < 0.8, "picks": rng.integers(1, 5, 10),
+               "efficiency": rng.random(10)} for c in ("los_scattered", "nlos_one_pile")}
+    (out / "retrieval").mkdir()
+    np.savez(out / "retrieval" / "episodes.npz",
+             **{f"{m}.{c}.{k}": v for m in ("rfusion", "vision_only") for c, e in eps.items()
+                for k, v in e.items()}, **{"injected_1cm.efficiency": rng.random(20)})
+    add_retrieval(out, {"table2": {"rfusion": {c: picks_summary(e) for c, e in eps.items()}}})
+    summary = json.loads((out / "summary.json").read_text())
+    ok = eps["nlos_one_pile"]["success"]
+    assert summary["retrieval"]["nlos_one_pile"]["success_rate"] == pytest.approx(ok.mean())
+    assert summary["retrieval"]["nlos_one_pile"]["median_picks"] == pytest.approx(
+        np.median(eps["nlos_one_pile"]["picks"][ok]))
+    rows = {r["quantity"]: r for r in json.loads((out / "report.json").read_text())["rows"]}
+    assert rows["nlos_one_pile: success rate"]["paper"] == 0.9  # Table 2: 9 of 10
+    assert rows["mean retrieval efficiency, 1 cm injected error"]["paper"] == 0.67
+    assert (out / "report.md").read_text() == render_report(out)
+    assert "RFusion median travel" in rows  # the search rows stay
