@@ -39,7 +39,7 @@ from envs.retrieval import (
     run_retrieval,
 )
 from envs.scenes import CATEGORIES, Bank
-from envs.search import SearchEnv, Task
+from envs.search import SearchEnv
 from rfusion_jax.config import Config
 
 FIG10_ERRORS = (0.01, 0.02, 0.04, 0.08)  # §8.3: injected localization errors (m)
@@ -60,41 +60,41 @@ def episode_key(seed: int, bank_index: int, episode: int) -> jax.Array:
     return jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), bank_index), episode)
 
 
-def policy_localizer(env: SearchEnv, policy: Callable[[jax.Array], jax.Array]
-                     ) -> tuple[Localize, Callable[[jax.Array, Task], jax.Array]]:
-    """(one, many): one localization round with the greedy policy (key, task) -> estimate,
-    and the same vmapped over (keys, tasks) with a leading axis; both jitted."""
-    def estimate(k, t):
-        return run_policy(env, lambda _, obs: policy(obs), k, t).estimate
-    one = jax.jit(estimate)
-    return (lambda k, t: np.asarray(one(k, t))), jax.jit(jax.vmap(estimate))
+def policy_localizer(env: SearchEnv, policy: Callable[[jax.Array], jax.Array]) -> Localize:
+    """One localization round with the greedy policy, (key, task) -> estimate (3,), jitted
+    once for the first round and every re-localization alike."""
+    one = jax.jit(lambda k, t: run_policy(env, lambda _, obs: policy(obs), k, t).estimate)
+    return lambda k, t: np.asarray(one(k, jax.tree.map(jnp.asarray, t)))
 
 
-def localization_trace(env: SearchEnv, policy: Callable[[jax.Array], jax.Array],
-                       key: jax.Array, task: Task, step=None) -> tuple:
-    """One localization round step by step, with the keys of `agents.evaluate.rollout`
-    (so it ends where run_policy does): (final state, one dict per vantage point with the
-    wrist, the reading, the candidates left (Eq. 2 on the carved cloud) and the estimate).
-    `step` (optional) is a jitted (key, state, action) -> (state, obs) to reuse across calls.
-    """
-    step = step or jax.jit(lambda k, s, a: env.step(k, s, a)[:2])
-    k_reset, k_run = jax.random.split(key)
-    state, obs = jax.jit(env.reset)(k_reset, task)
+def localization_tracer(env: SearchEnv, policy: Callable[[jax.Array], jax.Array]):
+    """(key, task) -> (final state, trace): one localization round step by step with the keys
+    of `agents.evaluate.rollout` (so it ends where run_policy does), and per vantage point the
+    wrist, the reading, the candidates left (Eq. 2 on the carved cloud) and the estimate.
+    Reset, step and policy are jitted once for every call."""
+    reset, policy = jax.jit(env.reset), jax.jit(policy)
+    step = jax.jit(lambda k, s, a: env.step(k, s, a)[:2])
+    candidates = jax.jit(lambda s: jnp.sum(env.candidates(s)))
 
     def record(s):
         t = int(s.t) - 1
         return {"wrist": np.asarray(s.wrists[t]), "round_trip": float(s.round_trip[t]),
-                "valid": bool(s.valid[t]), "candidates": int(np.sum(env.candidates(s))),
+                "valid": bool(s.valid[t]), "candidates": int(candidates(s)),
                 "estimate": np.asarray(s.estimate), "estimate_ok": bool(s.estimate_ok)}
 
-    trace = [record(state)]
-    for k in jax.random.split(k_run, env.cfg.env.max_vantage_points - env.cfg.env.start_points):
-        if bool(state.done):
-            break
-        _, k_step = jax.random.split(k)
-        state, obs = step(k_step, state, policy(obs))
-        trace.append(record(state))
-    return state, trace
+    def trace(key, task):
+        k_reset, k_run = jax.random.split(key)
+        state, obs = reset(k_reset, task)
+        steps = [record(state)]
+        cfg = env.cfg.env
+        for k in jax.random.split(k_run, cfg.max_vantage_points - cfg.start_points):
+            if bool(state.done):
+                break
+            _, k_step = jax.random.split(k)
+            state, obs = step(k_step, state, policy(obs))
+            steps.append(record(state))
+        return state, steps
+    return trace
 
 
 def grasp_planner(cfg: Config, network, params) -> tuple[View, Plan]:
@@ -179,12 +179,14 @@ def _write_json(path: Path, data: dict) -> None:
 
 
 def run_retrieval_eval(cfg: Config | None, policy_path, ggcnn_path, bank_paths, seed: int,
-                       out_dir, progress: Callable[[str], None] | None = None) -> dict:
+                       out_dir, progress: Callable[[str], None] | None = None,
+                       planner: tuple[View, Plan] | None = None) -> dict:
     """The whole retrieval evaluation; writes fig10/fig14/table2 .json/.png and
     `episodes.npz` under `out_dir` and returns the "retrieval" dict.
 
     The search runs in the policy's own config; `cfg` (default: that config) supplies the
     `grasp` and `retrieval` sections. Fig. 10 uses the LOS banks among `bank_paths`.
+    `planner` (view, plan) replaces GG-CNN from `ggcnn_path` (a planner ablation, tests).
     """
     from agents.dqn import greedy_policy, load_policy
     from agents.ggcnn import load_ggcnn
@@ -196,10 +198,12 @@ def run_retrieval_eval(cfg: Config | None, policy_path, ggcnn_path, bank_paths, 
     pcfg, qnet, qparams, _ = load_policy(policy_path)
     if cfg is not None:
         pcfg = dataclasses.replace(pcfg, grasp=cfg.grasp, retrieval=cfg.retrieval)
-    network, params, _ = load_ggcnn(ggcnn_path, pcfg)
+    planner_name = "given" if planner is not None else f"GG-CNN {ggcnn_path}"
+    if planner is None:
+        planner = grasp_planner(pcfg, *load_ggcnn(ggcnn_path, pcfg)[:2])
+    view, plan = planner
     search = SearchEnv(pcfg)
-    one, many = policy_localizer(search, greedy_policy(qnet, qparams))
-    view, plan = grasp_planner(pcfg, network, params)
+    localize = policy_localizer(search, greedy_policy(qnet, qparams))
     renv = RetrievalEnv(pcfg, grasp_intrinsics(pcfg))
     ours, vision, injected = {}, {}, {e: None for e in FIG10_ERRORS}
     for b, path in enumerate(bank_paths):
@@ -209,11 +213,11 @@ def run_retrieval_eval(cfg: Config | None, policy_path, ggcnn_path, bank_paths, 
                              f"{bank.category!r}")
         n, c = bank.num_scenes, bank.category
         keys = [episode_key(seed, b, i) for i in range(n)]
-        say(f"{c}: localizing {n} scenes with the policy")
-        estimates = np.asarray(many(jnp.stack(keys), bank.tasks(*bank.episodes())))
-        say(f"{c}: retrieving (RFusion, then vision-only mechanical search)")
+        say(f"{c}: localizing {n} scenes with the policy, retrieving, then vision-only "
+            f"mechanical search")
+        estimates = np.stack([localize(k, bank.task(i)) for i, k in enumerate(keys)])
         ours[c] = _join(ours.get(c), retrieval_episodes(renv, bank, estimates, keys, view,
-                                                        plan, localize=one))
+                                                        plan, localize=localize))
         vision[c] = _join(vision.get(c), retrieval_episodes(renv, bank, estimates, keys, view,
                                                             plan, vision_only=True))
         if c.startswith("los"):
@@ -246,7 +250,7 @@ def run_retrieval_eval(cfg: Config | None, policy_path, ggcnn_path, bank_paths, 
     write_atomic(out / "episodes.npz", buf.getvalue())
     return {"fig10": fig10, "fig14": fig14, "table2": table2, "files": files, "seed": seed,
             "banks": [str(p) for p in bank_paths], "policy": str(policy_path),
-            "ggcnn": str(ggcnn_path)}
+            "grasp_planner": planner_name}
 
 
 def _fmt(v) -> str:
@@ -268,9 +272,7 @@ def demo_retrieval(cfg: Config, qnet, qparams, ggcnn_path, bank: Bank, index: in
     from rfusion_jax.viz_retrieval import overview_depth, save_episode_gif
 
     network, params, _ = load_ggcnn(ggcnn_path, cfg)
-    search = SearchEnv(cfg)
-    policy = jax.jit(greedy_policy(qnet, qparams))
-    step = jax.jit(lambda k, s, a: search.step(k, s, a)[:2])
+    trace_round = localization_tracer(SearchEnv(cfg), greedy_policy(qnet, qparams))
     task, target, items = bank.task(index), int(bank.target[index]), bank.item[index]
     tag = np.asarray(task.tag)
     name = lambda slot: LIBRARY[int(items[slot])].name
@@ -279,7 +281,7 @@ def demo_retrieval(cfg: Config, qnet, qparams, ggcnn_path, bank: Bank, index: in
     say(f"   target: the {name(target)} in slot {target}, tag at {_fmt(tag)} m, hidden under "
         f"{int(np.asarray(task.scene.active).sum()) - 1} other items")
     say("   vp  wrist (m)                  round trip  candidates  estimate (m)         error")
-    state, trace = localization_trace(search, policy, k_loc, task, step)
+    state, trace = trace_round(k_loc, task)
     first = overview_depth(task.scene)
     for t, r in enumerate(trace):
         rt = f"{r['round_trip']:.3f} m" if r["valid"] else "no read"
@@ -295,9 +297,9 @@ def demo_retrieval(cfg: Config, qnet, qparams, ggcnn_path, bank: Bank, index: in
     renv = RetrievalEnv(cfg, grasp_intrinsics(cfg))
     view, plan = grasp_planner(cfg, network, params)
     rstate = renv.reset(task, items, target, state.estimate, float(state.yaw))
-    rstate, events = run_retrieval(
-        renv, k_ret, rstate, lambda k, t: localization_trace(search, policy, k, t, step)[0]
-        .estimate, view, plan)
+    rstate, events = run_retrieval(renv, k_ret, rstate,
+                                   lambda k, t: np.asarray(trace_round(k, t)[0].estimate),
+                                   view, plan)
     scene_before = task.scene
     for e in events:
         if e["kind"] == "grasp":

@@ -14,7 +14,8 @@ def test_demo_command_runs_end_to_end(tmp_path):
                          cwd=ROOT, timeout=900)
     assert out.returncode == 0, out.stderr[-2000:]
     assert (tmp_path / "fusion.png").stat().st_size > 10_000
-    assert "array scan" in out.stdout and "stopped by the (4 cm, 2x) rule" in out.stdout
+    assert "array scan" in out.stdout and "localized after" in out.stdout
+    assert (tmp_path / "retrieval.gif").stat().st_size > 10_000
 
 
 def test_eval_refuses_an_unknown_method(tmp_path):
