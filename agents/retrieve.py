@@ -118,7 +118,8 @@ def retrieval_episodes(renv: RetrievalEnv, bank: Bank, estimates: np.ndarray, ke
                        vision_only: bool = False) -> dict:
     """One retrieval per scene of an evaluation bank from the given first estimates (N, 3);
     per-episode numpy arrays (`envs.retrieval.episode_metrics` plus the first estimate's
-    error). With `vision_only`, the mechanical-search baseline instead (estimates unused)."""
+    error). With `vision_only`, the mechanical-search baseline instead (estimates unused,
+    error NaN)."""
     rows = []
     for i in range(bank.num_scenes):
         task = bank.task(i)
@@ -127,8 +128,9 @@ def retrieval_episodes(renv: RetrievalEnv, bank: Bank, estimates: np.ndarray, ke
             state, _ = run_mechanical_search(renv, keys[i], state, view, plan)
         else:
             state, _ = run_retrieval(renv, keys[i], state, localize, view, plan)
-        rows.append({**episode_metrics(state), "scene": i, "localization_error": float(
-            np.linalg.norm(np.asarray(estimates[i]) - np.asarray(task.tag)))})
+        error = np.linalg.norm(np.asarray(estimates[i]) - np.asarray(task.tag))
+        rows.append({**episode_metrics(state), "scene": i,
+                     "localization_error": np.nan if vision_only else float(error)})
     return _stack(rows)
 
 
