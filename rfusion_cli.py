@@ -245,8 +245,10 @@ def cmd_eval(args) -> int:
               f"{100 * r['p90_error_m']:>6.1f}cm {r['median_travel_m']:>12.2f} m "
               f"{r['median_vantage_points']:>8.0f} {100 * r['success_rate']:>7.0f}%")
     for cat, r in result.get("retrieval", {}).items():
+        picks = ("no success" if r["median_picks"] is None else
+                 f"median picks {r['median_picks']:.1f}, p90 {r['p90_picks']:.1f}")
         print(f"retrieval {cat:<20} n {r['n']:>3}  success {100 * r['success_rate']:>4.0f}%  "
-              f"median picks {r['median_picks']:.1f}  p90 {r['p90_picks']:.1f}")
+              f"{picks}")
     print(f"summary: {Path(args.out) / 'summary.json'}; report: {Path(args.out) / 'report.md'}")
     return 0
 

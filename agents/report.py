@@ -402,8 +402,9 @@ def retrieval_rows(retrieval_dir) -> list[dict]:
                          RETRIEVAL_PAPER["table2_successes_of_10"][c] / 10, len(ok),
                          bootstrap_ci(np.mean, ok.astype(float)), "%"))
         for m, label, paper in (("rfusion", "RFusion", RETRIEVAL_PAPER["fig14_median_picks"][c]),
-                                ("vision_only", "vision-only mechanical search",
-                                 RETRIEVAL_PAPER["vision_only_median_picks"])):
+                                ("vision_only", "vision-only mechanical search",  # [5]: piles
+                                 RETRIEVAL_PAPER["vision_only_median_picks"]
+                                 if c.startswith("nlos") else None)):
             good = ep[f"{m}.{c}.success"].astype(bool)
             picks = ep[f"{m}.{c}.picks"][good].astype(float)
             ci = bootstrap_ci(np.median, picks) if len(picks) > 1 else None
@@ -427,8 +428,9 @@ def add_retrieval(out_dir, retrieval: dict) -> None:
     from agents.checkpoint import write_atomic
     out = Path(out_dir)
     summary = json.loads((out / "summary.json").read_text())
-    summary["retrieval"] = {c: {k: r[k] for k in ("n", "success_rate", "median_picks",
-                                                   "p90_picks")}
+    finite = lambda v: v if np.isfinite(v) else None  # noqa: E731  (no picks: nothing succeeded)
+    summary["retrieval"] = {c: {k: finite(r[k]) for k in ("n", "success_rate", "median_picks",
+                                                          "p90_picks")}
                             for c, r in retrieval["table2"]["rfusion"].items()}
     write_atomic(out / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
     report = json.loads((out / "report.json").read_text())
