@@ -630,8 +630,8 @@ def describe(cls: type = Config, prefix: str = "") -> list[tuple[str, Any, str]]
 
 __all__ = [
     "CameraConfig", "Config", "ConfigError", "EnvConfig", "FeaturesConfig", "FusionConfig",
-    "HardwareConfig",
-    "GraspConfig", "GraspTrainConfig", "LocalizeConfig", "RFConfig", "RetrievalConfig", "RewardConfig", "ScenesConfig", "TrainConfig",
+    "GraspConfig", "GraspTrainConfig", "HardwareConfig", "LocalizeConfig", "RFConfig",
+    "RetrievalConfig", "RewardConfig", "ScenesConfig", "TrainConfig",
     "WorkspaceConfig", "WristConfig", "config_from_dict", "config_hash", "describe",
     "load_config", "to_dict",
 ]
