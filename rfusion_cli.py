@@ -55,7 +55,7 @@ def cmd_demo(args) -> int:
 
     from agents.baselines import array_scan
     from agents.dqn import greedy_policy, load_policy
-    from agents.evaluate import run_policy
+    from agents.evaluate import greedy_episode
     from agents.retrieve import demo_retrieval
     from envs.scenes import CATEGORIES, load_bank
     from envs.search import SearchEnv
@@ -73,8 +73,7 @@ def cmd_demo(args) -> int:
     cfg = config_from_dict(to_dict(cfg), args.overrides)
     env = SearchEnv(cfg)
     policy = greedy_policy(network, params)
-    methods = {"rfusion": jax.jit(jax.vmap(lambda k, t: run_policy(
-                   env, lambda _, obs: policy(obs), k, t))),
+    methods = {"rfusion": jax.jit(jax.vmap(greedy_episode(env, policy))),
                "array scan": jax.jit(jax.vmap(lambda k, t: array_scan(env, k, t)))}
     info = jax.jit(jax.vmap(env.info))
     print(f"2. Search with the shipped policy ({args.policy}, iteration "

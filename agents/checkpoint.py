@@ -9,6 +9,7 @@ not match raises `CheckpointError` saying what.
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import tempfile
@@ -45,6 +46,13 @@ def write_atomic(path: Path, data: bytes) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def write_npz_atomic(path: Path, arrays: dict) -> None:
+    """`arrays` as a compressed `.npz` (no pickle), written with `write_atomic`."""
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    write_atomic(path, buf.getvalue())
 
 
 def save(path: str | Path, tree: Any, header: dict) -> Path:

@@ -113,7 +113,6 @@ def summary(info: dict) -> dict:
 
 
 METHODS = ("rfusion", "array", "no_rl_vision", "rl_no_vision", "no_rotation", "random")
-NO_VISION_OVERRIDES = ("env.use_vision=false", "env.start_points=3")  # §9.2b
 
 
 @dataclasses.dataclass(frozen=True)
@@ -163,7 +162,7 @@ def build_methods(names, cfg, policy: Callable[[jax.Array], jax.Array] | None,
                                  f"{e.cfg.env.start_points}")
             out[m] = Method(e, greedy_episode(e, no_vision[1]))
         else:  # random
-            out[m] = Method(env, lambda k, t, env=env: run_policy(
+            out[m] = Method(env, lambda k, t: run_policy(
                 env, lambda key, obs: jax.random.randint(key, (), 0, env.num_actions), k, t))
     return out
 
@@ -178,7 +177,8 @@ def _git_commit() -> str:
         return ""
 
 
-def _concat(parts: list) -> dict:
+def concatenate(parts: list):
+    """Pytrees (tasks, per-episode info) joined along their leading (episode) axis."""
     return jax.tree.map(lambda *x: np.concatenate(x), *parts)
 
 
@@ -197,40 +197,37 @@ def run_eval(policy_path, bank_paths, methods, seed: int, out_dir,
     """
     from pathlib import Path
 
+    from agents.checkpoint import write_atomic, write_npz_atomic
     from agents.dqn import greedy_policy, load_policy
     from agents.report import write_report
     from envs.scenes import load_bank
     from rfusion_jax.config import config_from_dict, config_hash, to_dict
 
     say = progress or (lambda msg: None)
-    cfg, policy, header = None, None, {}
-    if policy_path is not None:
-        cfg, network, params, header = load_policy(policy_path)
-        cfg = config_from_dict(to_dict(cfg), overrides)
-        policy = greedy_policy(network, params)
+    if policy_path is None:
+        raise ValueError("give --policy: the environment is built from its config")
+    cfg, network, params, header = load_policy(policy_path)
+    cfg = config_from_dict(to_dict(cfg), overrides)
+    policy = greedy_policy(network, params)
     no_vision = None
     if "rl_no_vision" in methods:
         if no_vision_policy is None:
             raise ValueError("method 'rl_no_vision' needs --no-vision-policy")
-        if cfg is None:
-            raise ValueError("give --policy: the environment is built from its config")
         nv_cfg, nv_net, nv_params, _ = load_policy(no_vision_policy)
         # §9.2b: "the stopping criteria in this implementation is the same as RFusion"
         same_rule = (f"localize.stop_tol={cfg.localize.stop_tol}",
                      f"localize.stop_consecutive={cfg.localize.stop_consecutive}")
         no_vision = (config_from_dict(to_dict(nv_cfg), same_rule + tuple(overrides)),
                      greedy_policy(nv_net, nv_params))
-    if cfg is None:
-        raise ValueError("give --policy: the environment is built from its config")
     built = build_methods(methods, cfg, policy, no_vision)
     banks = [load_bank(p) for p in bank_paths]
     # All banks in one batch (one compile per method); bank b's episode i has key
     # fold_in(fold_in(seed, b), i) for every method.
     root = jax.random.PRNGKey(seed)
     per_bank = [bank.tasks(*bank.episodes()) for bank in banks]
-    tasks = _concat(per_bank)
-    keys = jnp.concatenate([episode_keys(jax.random.fold_in(root, b), len(t.tag))
-                            for b, t in enumerate(per_bank)])
+    bank_keys = [episode_keys(jax.random.fold_in(root, b), len(t.tag))
+                 for b, t in enumerate(per_bank)]
+    tasks, keys = concatenate(per_bank), jnp.concatenate(bank_keys)
     infos = {}
     for m, method in built.items():
         say(f"{m} on {len(keys)} episodes")
@@ -245,19 +242,18 @@ def run_eval(policy_path, bank_paths, methods, seed: int, out_dir,
         stopped = {c: jax.tree.map(np.asarray, jax.vmap(lambda s, c=c: at_stop(s, *c))(steps))
                    for c in STOPPING_CRITERIA}
     if "rfusion" in built and "no_rotation" in built and orientation_scenes > 0:
-        few = [jax.tree.map(lambda x: x[:orientation_scenes], t) for t in per_bank]
-        few_keys = jnp.concatenate([k[:orientation_scenes] for k in jnp.split(
-            keys, np.cumsum([len(t.tag) for t in per_bank])[:-1])])
-        few = _concat(few)
+        few = concatenate([jax.tree.map(lambda x: x[:orientation_scenes], t)
+                           for t in per_bank])
+        few_keys = jnp.concatenate([k[:orientation_scenes] for k in bank_keys])
         n = len(few_keys)
-        all_deg = _concat([with_tag_orientation(few, d) for d in TAG_ORIENTATIONS_DEG])
+        all_deg = concatenate([with_tag_orientation(few, d) for d in TAG_ORIENTATIONS_DEG])
         oriented = {}
         for m in ("rfusion", "no_rotation"):
             say(f"{m} at {len(TAG_ORIENTATIONS_DEG)} tag orientations (Table 1)")
             e = SearchEnv(config_from_dict(to_dict(built[m].env.cfg),
                                            ("env.start_yaw_max_deg=0",)))
-            info = paired(lambda k, t, e=e: e.info(greedy_episode(e, policy)(k, t)), all_deg,
-                          jnp.tile(few_keys, (len(TAG_ORIENTATIONS_DEG), 1)))
+            info = paired(lambda k, t, e=e, f=greedy_episode(e, policy): e.info(f(k, t)),
+                          all_deg, jnp.tile(few_keys, (len(TAG_ORIENTATIONS_DEG), 1)))
             oriented[m] = {d: jax.tree.map(lambda x, i=i: x[i * n:(i + 1) * n], info)
                            for i, d in enumerate(TAG_ORIENTATIONS_DEG)}
     result = {"methods": {m: summary(info) for m, info in infos.items()},
@@ -270,11 +266,11 @@ def run_eval(policy_path, bank_paths, methods, seed: int, out_dir,
               "overrides": list(overrides)}
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "summary.json").write_text(json.dumps(result, indent=2) + "\n")
+    write_atomic(out / "summary.json", (json.dumps(result, indent=2) + "\n").encode())
     arrays = {f"{m}.{k}": v for m, info in infos.items() for k, v in info.items()}
     if steps is not None:
         arrays.update({f"rfusion_steps.{k}": v for k, v in steps.items()})
-    np.savez_compressed(out / "episodes.npz", **arrays)
+    write_npz_atomic(out / "episodes.npz", arrays)
     say("figures and report")
     write_report(out, infos, steps, stopped, oriented)
     return result

@@ -17,7 +17,6 @@ and for the retrieval, so methods share scenes, start poses and noise.
 from __future__ import annotations
 
 import dataclasses
-import io
 import json
 from collections.abc import Callable
 from pathlib import Path
@@ -26,8 +25,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from agents.checkpoint import write_atomic
-from agents.evaluate import run_policy
+from agents.checkpoint import write_atomic, write_npz_atomic
+from agents.evaluate import greedy_episode
 from envs.retrieval import (
     NO_ITEM,
     Localize,
@@ -63,7 +62,8 @@ def episode_key(seed: int, bank_index: int, episode: int) -> jax.Array:
 def policy_localizer(env: SearchEnv, policy: Callable[[jax.Array], jax.Array]) -> Localize:
     """One localization round with the greedy policy, (key, task) -> estimate (3,), jitted
     once for the first round and every re-localization alike."""
-    one = jax.jit(lambda k, t: run_policy(env, lambda _, obs: policy(obs), k, t).estimate)
+    episode = greedy_episode(env, policy)
+    one = jax.jit(lambda k, t: episode(k, t).estimate)
     return lambda k, t: np.asarray(one(k, jax.tree.map(jnp.asarray, t)))
 
 
@@ -247,9 +247,7 @@ def run_retrieval_eval(cfg: Config | None, policy_path, ggcnn_path, bank_paths, 
               for c, eps in per.items() for k, v in eps.items()}
     arrays.update({f"injected_{100 * e:.0f}cm.{k}": v for e, eps in injected.items()
                    if eps is not None for k, v in eps.items()})
-    buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
-    write_atomic(out / "episodes.npz", buf.getvalue())
+    write_npz_atomic(out / "episodes.npz", arrays)
     return {"fig10": fig10, "fig14": fig14, "table2": table2, "files": files, "seed": seed,
             "banks": [str(p) for p in bank_paths], "policy": str(policy_path),
             "grasp_planner": planner_name}

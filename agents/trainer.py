@@ -20,7 +20,7 @@ import numpy as np
 
 from agents.checkpoint import CheckpointError, load, save
 from agents.dqn import greedy_policy, load_policy, make_train, save_policy
-from agents.evaluate import evaluate, run_policy, summary
+from agents.evaluate import evaluate, greedy_episode, summary
 from envs.scenes import load_bank
 from rfusion_jax.config import Config, config_hash, to_dict
 
@@ -96,8 +96,7 @@ def run_training(cfg: Config, out_dir: Path, resume: bool = False,
         m["env_steps_per_second"] = n * t.num_envs / (time.perf_counter() - t0)
         done = int(carry.iteration)
         policy = greedy_policy(train.network, carry.params)
-        episode = lambda k, task: run_policy(env, lambda _, obs: policy(obs), k, task)  # noqa: E731
-        last_eval = summary(evaluate(env, episode, evaluation, k_eval))
+        last_eval = summary(evaluate(env, greedy_episode(env, policy), evaluation, k_eval))
         record = {**m, **{f"eval_{k}": v for k, v in last_eval.items()}}
         with open(out_dir / "metrics.jsonl", "a") as f:
             f.write(json.dumps({k: v if not _scalar(v) or np.isfinite(v) else None

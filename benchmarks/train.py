@@ -27,7 +27,7 @@ import numpy as np
 
 from agents.baselines import array_scan
 from agents.dqn import greedy_policy, make_train
-from agents.evaluate import evaluate, greedy_episode
+from agents.evaluate import concatenate, evaluate, greedy_episode
 from envs.scenes import load_bank
 from rfusion_jax.config import config_hash, load_config
 
@@ -37,8 +37,7 @@ TRAVEL_RATIO_BAR, ERROR_GAP_BAR = 1.9, 0.005  # issue 5, point 4
 
 def _eval_tasks():
     banks = [load_bank(p) for p in sorted((ROOT / "data").glob("eval_*.npz"))]
-    parts = [b.tasks(*b.episodes()) for b in banks]
-    return jax.tree.map(lambda *x: np.concatenate(x), *parts)
+    return concatenate([b.tasks(*b.episodes()) for b in banks])
 
 
 def main(argv=None) -> dict:
