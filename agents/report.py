@@ -139,11 +139,26 @@ def _row(quantity, section, ours, paper, n, ci, unit="cm"):
             "ci95": list(ci) if ci is not None else None, "unit": unit}
 
 
+def _median(x) -> float:
+    return float(np.median(x))
+
+
+def _p90(x) -> float:
+    return float(np.percentile(x, 90))
+
+
+def _median_ratio(x, y) -> float:
+    return _median(x) / _median(y)
+
+
+def _median_gap(x, y) -> float:
+    return _median(x) - _median(y)
+
+
 def report_rows(infos: dict, steps: dict | None, stopped: dict | None) -> list[dict]:
     """Every number of the paper we reproduce, with ours, the ratio and a 95% interval."""
     rows = []
-    med = lambda x: float(np.median(x))  # noqa: E731
-    p90 = lambda x: float(np.percentile(x, 90))  # noqa: E731
+    med, p90, ratio = _median, _p90, _median_ratio
     if "rfusion" in infos:
         xyz = infos["rfusion"]["error_xyz"]
         for i, a in enumerate("xyz"):
@@ -164,14 +179,12 @@ def report_rows(infos: dict, steps: dict | None, stopped: dict | None) -> list[d
                              len(e), bootstrap_ci(med, e)))
     if "rfusion" in infos and "array" in infos:
         a, r = infos["array"], infos["rfusion"]
-        ratio = lambda x, y: med(x) / med(y)  # noqa: E731
         rows.append(_row("travel ratio, array / RFusion (medians)", "§9.2a",
                          ratio(a["travelled"], r["travelled"]), 2.31 / 1.18, len(r["error"]),
                          bootstrap_ci(ratio, a["travelled"], r["travelled"]), "×"))
-        gap = lambda x, y: med(x) - med(y)  # noqa: E731
         rows.append(_row("error gap, RFusion - array (medians)", "§9.2a",
-                         gap(r["error"], a["error"]), 0.0118 - 0.0102, len(r["error"]),
-                         bootstrap_ci(gap, r["error"], a["error"])))
+                         _median_gap(r["error"], a["error"]), 0.0118 - 0.0102, len(r["error"]),
+                         bootstrap_ci(_median_gap, r["error"], a["error"])))
     for m in ("no_rl_vision", "rl_no_vision"):
         if m in infos:
             t, e = infos[m]["travelled"], infos[m]["error"]
@@ -196,7 +209,6 @@ def report_rows(infos: dict, steps: dict | None, stopped: dict | None) -> list[d
                              bootstrap_ci(f, x)))
     if stopped is not None:
         t1, t4 = stopped[(0.01, 2)]["travelled"], stopped[(0.04, 2)]["travelled"]
-        ratio = lambda x, y: med(x) / med(y)  # noqa: E731
         rows.append(_row("travel ratio, (1 cm, 2×) / (4 cm, 2×)", "§8.2, Fig. 9",
                          ratio(t1, t4), PAPER["fig9"]["travel_ratio_1cm_over_4cm_2x"], len(t1),
                          bootstrap_ci(ratio, t1, t4), "×"))
@@ -392,7 +404,6 @@ def retrieval_rows(retrieval_dir) -> list[dict]:
     from envs.scenes import CATEGORIES
 
     ep = dict(np.load(Path(retrieval_dir) / "episodes.npz"))
-    med = lambda x: float(np.median(x)) if len(x) else None  # noqa: E731
     rows = []
     for c in CATEGORIES:
         if f"rfusion.{c}.success" not in ep:
@@ -409,7 +420,8 @@ def retrieval_rows(retrieval_dir) -> list[dict]:
             picks = ep[f"{m}.{c}.picks"][good].astype(float)
             ci = bootstrap_ci(np.median, picks) if len(picks) > 1 else None
             rows.append(_row(f"{c}: {label} median picks (successful episodes)",
-                             "§9.3, Fig. 14", med(picks), paper, int(good.sum()), ci, "picks"))
+                             "§9.3, Fig. 14", _median(picks) if len(picks) else None, paper,
+                             int(good.sum()), ci, "picks"))
     for e in FIG10_ERRORS:
         key = f"injected_{100 * e:.0f}cm.efficiency"
         if key in ep:
