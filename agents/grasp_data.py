@@ -10,9 +10,10 @@ family per graspable object, antipodal for a parallel jaw:
     about the axis (standing within `max_tilt_deg` of vertical);
   sphere: across the diameter at any angle;
   other primitives (ellipsoids, which the object library does not use): none.
-An object is graspable when its opening fits the stroke (and a box lies within `max_tilt_deg`
-of flat); only pixels that see the object itself are labelled (occluded parts are not). Where
-any angle works the angle maps get no loss weight.
+An object is graspable when its opening fits `max_opening` (the stroke plus the grip compliance
+that `envs.retrieval.held_object` allows, so that labels and the held-item rule agree) and a box
+lies within `max_tilt_deg` of flat; only pixels that see the object itself are labelled
+(occluded parts are not). Where any angle works the angle maps get no loss weight.
 
 Augmentation is done by the camera, exactly: rotation is the camera's yaw, zoom its height
 (scaled about `env.pregrasp_height`), and the crop centre is the tag plus an estimate error.
@@ -57,8 +58,15 @@ def _unit(v: jax.Array) -> jax.Array:
     return v / jnp.maximum(jnp.linalg.norm(v, axis=-1, keepdims=True), 1e-9)
 
 
-def object_grasps(scene: Scene, max_tilt_deg: float, stroke: float) -> ObjectGrasps:
-    """The antipodal grasp family of every slot from its primitive's geometry."""
+def max_opening(cfg: Config) -> float:
+    """The widest opening an object may need to be graspable (m): `grasp.stroke` plus
+    `retrieval.grip_compliance`, the same margin `envs.retrieval.held_object` holds items with."""
+    return cfg.grasp.stroke + cfg.retrieval.grip_compliance
+
+
+def object_grasps(scene: Scene, max_tilt_deg: float, opening: float) -> ObjectGrasps:
+    """The antipodal grasp family of every slot from its primitive's geometry; objects that need
+    more than `opening` (m) get none."""
     axes = jnp.swapaxes(scene.rot, -1, -2)                 # (M, 3 axes, 3 world)
     cos_tilt = math.cos(math.radians(max_tilt_deg))
     horizontal = jnp.array([1.0, 1.0, 0.0])
@@ -85,7 +93,7 @@ def object_grasps(scene: Scene, max_tilt_deg: float, stroke: float) -> ObjectGra
     half_along = jnp.where(is_box, jnp.maximum(e1, e2),
                            jnp.where(any_angle, 0.0, scene.size[:, 1]))
     supported = is_sphere | is_round | (is_box & box_flat)
-    graspable = scene.active & supported & (2 * half_across <= stroke)
+    graspable = scene.active & supported & (2 * half_across <= opening)
     return ObjectGrasps(closing=closing, along=along, half_across=half_across,
                         half_along=half_along, any_angle=any_angle, graspable=graspable)
 
@@ -137,7 +145,7 @@ def grasp_labels(scene: Scene, depth: jax.Array, slot: jax.Array, intrinsics: In
     (2, 2) pixel ends (u, v) of the grasp centres' segment at the surface seen, "angle",
     "opening_px", "any_angle".
     """
-    g = object_grasps(scene, cfg.grasp_train.max_tilt_deg, cfg.grasp.stroke)
+    g = object_grasps(scene, cfg.grasp_train.max_tilt_deg, max_opening(cfg))
     points, valid = deproject(depth, intrinsics, cam_pos, cam_rot)
     j = jnp.maximum(slot, 0)
     offset = points - scene.pos[j]

@@ -24,14 +24,16 @@ from agents.grasp_data import (
     grasp_correct,
     grasp_labels,
     grasp_rectangle,
+    max_opening,
     polygon_iou,
     render_crops,
     render_with_slots,
 )
+from envs.retrieval import NO_ITEM, held_object
 from envs.scenes import load_bank
 from rfusion_jax.camera import deproject, render_depth
 from rfusion_jax.config import config_from_dict
-from rfusion_jax.types import GEOM_BOX, GEOM_CAPSULE, GEOM_SPHERE, Scene
+from rfusion_jax.types import GEOM_BOX, GEOM_CAPSULE, GEOM_SPHERE, GraspPose, Scene
 
 CFG = config_from_dict({})
 INTR = grasp_intrinsics(CFG)
@@ -144,24 +146,39 @@ def test_sphere_and_standing_capsule_take_any_angle():
         assert truth["any_angle"][0]
 
 
-def test_objects_wider_than_the_stroke_or_tilted_boxes_get_no_grasp():
-    tissue = (GEOM_BOX, (0.12, 0.06, 0.05), np.array([0.0, 0.0, 0.05]), _yaw(0.4))
+def test_objects_wider_than_the_opening_or_tilted_boxes_get_no_grasp():
+    assert max_opening(CFG) == pytest.approx(0.145)  # 85 mm stroke + 6 cm compliance
+    wide = (GEOM_BOX, (0.12, 0.075, 0.05), np.array([0.0, 0.0, 0.05]), _yaw(0.4))  # 15 cm
     tilt = np.array([[1, 0, 0], [0, math.cos(0.7), -math.sin(0.7)],
                      [0, math.sin(0.7), math.cos(0.7)]])
     tilted = (GEOM_BOX, (0.04, 0.02, 0.02), np.array([0.0, 0.0, 0.04]), tilt)
-    for obj in (tissue, tilted):
+    for obj in (wide, tilted):
         maps, truth, _, _ = _labels(_scene([obj]), obj[2])
         assert maps["quality"].sum() == 0 and not truth["present"].any()
 
 
+def test_a_cover_wider_than_the_stroke_but_held_with_compliance_is_labelled():
+    """A 12 cm tissue box exceeds the 85 mm stroke, but `held_object` holds it (6 cm grip
+    compliance), so GG-CNN must learn to grasp it: NLOS targets lie under such covers."""
+    tissue = (GEOM_BOX, (0.12, 0.06, 0.05), np.array([0.0, 0.0, 0.05]), _yaw(0.4))
+    maps, truth, _, _ = _labels(_scene([tissue]), tissue[2])
+    assert maps["quality"].sum() > 20 and truth["present"][0]
+    across = GraspPose(centre=jnp.array([0.0, 0.0, 0.08]), yaw=jnp.float32(0.4 + math.pi / 2),
+                       width=jnp.float32(CFG.grasp.stroke), quality=jnp.float32(1.0),
+                       valid=jnp.asarray(True))
+    samples, compliance = CFG.retrieval.closing_samples, CFG.retrieval.grip_compliance
+    assert int(held_object(_scene([tissue]), across, samples, compliance)) == 0
+    assert int(held_object(_scene([tissue]), across, samples, 0.0)) == NO_ITEM
+
+
 def test_an_occluded_part_gets_no_label():
     low = (GEOM_BOX, (0.045, 0.02, 0.02), np.array([0.0, 0.0, 0.02]), np.eye(3))
-    cover = (GEOM_BOX, (0.05, 0.06, 0.01), np.array([0.03, 0.0, 0.05]), np.eye(3))  # 10 cm
+    cover = (GEOM_BOX, (0.08, 0.08, 0.01), np.array([0.06, 0.0, 0.05]), np.eye(3))  # 16 cm
     alone, *_ = _labels(_scene([low]), low[2])
     covered, _, cam_pos, cam_rot = _labels(_scene([low, cover]), low[2])
     rays = _rays_world(cam_rot)
     t = (cam_pos[2] - 0.06) / -rays[:, 2]
-    under = np.abs((cam_pos + t[:, None] * rays)[:, 0] - 0.03) <= 0.05     # below the cover
+    under = np.abs((cam_pos + t[:, None] * rays)[:, 0] - 0.06) <= 0.08     # below the cover
     q_alone, q_cov = alone["quality"].reshape(-1), covered["quality"].reshape(-1)
     assert q_alone[under].sum() > 20 and q_cov[under].sum() == 0
     assert np.array_equal(q_cov[~under] > 0, q_alone[~under] > 0)
