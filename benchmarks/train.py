@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -100,6 +101,7 @@ def to_bar(cfg, train, key, start: float) -> dict:
         curve.append({"iteration": it, "wall_s": round(time.perf_counter() - start, 1),
                       "median_error_m": float(error), "median_travel_m": float(travel),
                       "travel_ratio": float(a_travel / travel), "bar_met": bool(ok)})
+        print(json.dumps(curve[-1]), file=sys.stderr, flush=True)  # survives a timeout
         if ok and met is None:
             met = curve[-1]
     return {"array_median_error_m": float(a_error), "array_median_travel_m": float(a_travel),
