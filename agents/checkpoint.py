@@ -109,20 +109,19 @@ def load(path: str | Path, template: Any, expect: dict | None = None) -> tuple[A
         if header.get(field) != value:
             raise CheckpointError(f"{path}: header field {field!r} is {header.get(field)!r}, "
                                   f"expected {value!r}")
-    want = flat_state(template)
+    flat, treedef = jax.tree_util.tree_flatten_with_path(template)  # shapes only: no fetch
+    want = {jax.tree_util.keystr(p): x for p, x in flat}
     if not isinstance(state, dict):
         raise CheckpointError(f"{path}: the state is not a mapping of arrays")
     missing, extra = sorted(set(want) - set(state)), sorted(set(state) - set(want))
     if missing or extra:
         raise CheckpointError(f"{path}: arrays missing {missing[:5]}, unexpected {extra[:5]}")
     for name, w in want.items():
-        g = np.asarray(state[name])
-        if g.shape != w.shape or g.dtype != w.dtype:
+        g, shape, dtype = np.asarray(state[name]), tuple(np.shape(w)), np.dtype(w.dtype)
+        if g.shape != shape or g.dtype != dtype:
             raise CheckpointError(f"{path}: '{name}' has shape {g.shape} {g.dtype}, expected "
-                                  f"{w.shape} {w.dtype}")
-    leaves, treedef = jax.tree_util.tree_flatten(template)
-    names = list(want)
-    return jax.tree_util.tree_unflatten(treedef, [state[n] for n in names]), header
+                                  f"{shape} {dtype}")
+    return jax.tree_util.tree_unflatten(treedef, [state[n] for n in want]), header
 
 
 def flat_state(tree: Any) -> dict[str, np.ndarray]:

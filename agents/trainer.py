@@ -6,6 +6,10 @@ evaluation bank, and writes `checkpoint.msgpack` (the whole loop state) atomical
 continues from that file and gives the same result as an uninterrupted run with the same seed,
 because the chunk boundaries are the same. After every chunk `policy.msgpack` holds the latest
 policy.
+
+Across hosts (`jax.distributed.initialize`, README) every process runs this same function:
+the environment-sharded loop state is gathered from all of them before a checkpoint, a resumed
+or initial state is placed back with the live state's shardings, and only process 0 writes.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ from pathlib import Path
 
 import jax
 import numpy as np
+from jax.experimental import multihost_utils
 
 from agents.checkpoint import CheckpointError, load, save
 from agents.dqn import greedy_policy, load_policy, make_train, save_policy
@@ -67,25 +72,29 @@ def run_training(cfg: Config, out_dir: Path, resume: bool = False,
             raise CheckpointError(f"{init_policy}: its network (actions, hidden) "
                                   f"{shape(network)} differs from this config's "
                                   f"{shape(train.network)}")
-        carry = carry.replace(params=params, target_params=params)
+        carry = carry.replace(params=_placed(params, carry.params),
+                              target_params=_placed(params, carry.target_params))
         header["init_policy"] = {"path": str(init_policy),
                                  "iteration": policy_header.get("iteration")}
     ckpt = out_dir / CHECKPOINT
     if resume:
-        carry, got = load(ckpt, carry, expect={"kind": "train-state",
-                                               "config_hash": config_hash(cfg)})
+        loaded, got = load(ckpt, carry, expect={"kind": "train-state",
+                                                "config_hash": config_hash(cfg)})
+        carry = _placed(loaded, carry)
         if got.get("iteration", 0) > t.iterations:
             raise CheckpointError(f"{ckpt}: at iteration {got['iteration']}, beyond "
                                   f"train.iterations={t.iterations}")
     elif ckpt.exists():
         raise FileExistsError(f"{out_dir} already holds a run; pass --resume to continue it "
                               f"or choose another --out")
-    out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "config.json").write_text(json.dumps(to_dict(cfg), indent=2) + "\n")
+    writes = jax.process_index() == 0
+    if writes:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / "config.json").write_text(json.dumps(to_dict(cfg), indent=2) + "\n")
     run = jax.jit(train.run, static_argnums=1)
     evaluation = eval_tasks(cfg)
     k_eval = jax.random.PRNGKey(t.seed + 1)
-    writer = _tensorboard(out_dir)
+    writer = _tensorboard(out_dir) if writes else None
     done = int(carry.iteration)
     last_eval = None
     while done < t.iterations:
@@ -98,22 +107,39 @@ def run_training(cfg: Config, out_dir: Path, resume: bool = False,
         policy = greedy_policy(train.network, carry.params)
         last_eval = summary(evaluate(env, greedy_episode(env, policy), evaluation, k_eval))
         record = {**m, **{f"eval_{k}": v for k, v in last_eval.items()}}
-        with open(out_dir / "metrics.jsonl", "a") as f:
-            f.write(json.dumps({k: v if not _scalar(v) or np.isfinite(v) else None
-                                for k, v in record.items()}) + "\n")
-        if writer is not None:
-            for k, v in record.items():
-                if _scalar(v) and np.isfinite(v):
-                    writer.add_scalar(k, v, int(m["env_steps"]))
-            writer.flush()
-        save(ckpt, carry, {**header, "iteration": done})
-        # The latest policy too, so that an interrupted run still leaves one to use.
-        save_policy(out_dir / POLICY, train.network, carry.params, cfg, done,
-                    extra={"eval": last_eval, "eval_bank": t.eval_bank,
-                           "init_policy": header.get("init_policy")})
+        state = _on_host(carry)  # a collective across hosts: every process gathers
+        if writes:
+            with open(out_dir / "metrics.jsonl", "a") as f:
+                f.write(json.dumps({k: v if not _scalar(v) or np.isfinite(v) else None
+                                    for k, v in record.items()}) + "\n")
+            if writer is not None:
+                for k, v in record.items():
+                    if _scalar(v) and np.isfinite(v):
+                        writer.add_scalar(k, v, int(m["env_steps"]))
+                writer.flush()
+            save(ckpt, state, {**header, "iteration": done})
+            # The latest policy too, so that an interrupted run still leaves one to use.
+            save_policy(out_dir / POLICY, train.network, state.params, cfg, done,
+                        extra={"eval": last_eval, "eval_bank": t.eval_bank,
+                               "init_policy": header.get("init_policy")})
         if on_chunk is not None:
             on_chunk(record)
     return last_eval or {}
+
+
+def _on_host(tree):
+    """`tree` as numpy arrays of the global values; across hosts the environment-sharded leaves
+    are gathered from every process (each must call this)."""
+    if jax.process_count() == 1:
+        return jax.device_get(tree)
+    return multihost_utils.process_allgather(tree, tiled=True)
+
+
+def _placed(tree, like):
+    """The host arrays `tree` placed with the shardings of the live arrays `like` (on one host
+    or, given the same file on every host, across hosts)."""
+    return jax.tree.map(lambda x, t: jax.make_array_from_callback(
+        t.shape, t.sharding, lambda index: np.asarray(x, t.dtype)[index]), tree, like)
 
 
 def _scalar(v) -> bool:
