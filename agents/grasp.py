@@ -106,6 +106,143 @@ def grasp_at_pixel(cfg: Config, intrinsics: Intrinsics, maps: dict[str, jax.Arra
         valid=ok)
 
 
+def grasp_reach(cfg: Config) -> float:
+    """The widest item the open fingertips clear (m): `grasp.stroke` plus
+    `retrieval.grip_compliance`, as `envs.retrieval.held_object` holds items and as the GG-CNN
+    labels count them graspable (`agents.grasp_data.max_opening`)."""
+    return cfg.grasp.stroke + cfg.retrieval.grip_compliance
+
+
+def project_to_pixels(intrinsics: Intrinsics, cam_pos: jax.Array, cam_rot: jax.Array,
+                      points: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The nearest pixel (flat index, row-major) of world points (N, 3) and whether it lies in
+    the image in front of the camera (the pinhole of `deproject`, inverted); index 0 if not."""
+    cam = (points - cam_pos) @ cam_rot                                # optical frame
+    front = cam[:, 2] > 1e-6
+    zc = jnp.where(front, cam[:, 2], 1.0)
+    u = jnp.round(intrinsics.fx * cam[:, 0] / zc + intrinsics.cx)
+    v = jnp.round(intrinsics.fy * cam[:, 1] / zc + intrinsics.cy)
+    inside = front & (u >= 0) & (u < intrinsics.width) & (v >= 0) & (v < intrinsics.height)
+    index = jnp.where(inside, v * intrinsics.width + u, 0.0).astype(jnp.int32)
+    return index, inside
+
+
+def closing_chord(points: jax.Array, has_depth: jax.Array, index: jax.Array,
+                  seen: jax.Array, offsets: jax.Array, direction: jax.Array,
+                  surface: jax.Array, close_z: jax.Array, width_for, compliance: float):
+    """The chord of the top item along one closing line, from the depth crop.
+
+    The line runs through `surface` (the grasp pixel's surface point) along `direction`
+    (3,), sampled at `offsets` (S,) m (S odd, 0 in the middle), each sample seen at pixel
+    `index` (S,) (in the crop where `seen`). A sample is *above* when its pixel has a return
+    whose surface lies above the closing height `close_z`, and *below* when it has one that
+    does not; a pixel without a return (depth 0) is neither and never ends the run. The chord
+    is the contiguous run of samples about the pixel that are not below; each end lies halfway
+    between the run's outermost surface point and the first sample below (taken where its
+    own surface point is, when that is nearer: the side face of a box seen below the closing
+    height). It is *bounded* when both first samples below lie in the crop.
+
+    The grasp it gives, centred on the chord, opens `width_for(chord)`; it is feasible when
+    the open fingertips (the opening plus `compliance` apart, as `held_object` has them)
+    clear the chord and nothing else above the closing height lies between them and it (in
+    the crop). Returns (mid, chord, bounded, ok): the chord's midpoint along the line from
+    `surface` (m), its length (m; 0 unless bounded), whether it is bounded, and whether it is
+    also feasible.
+    """
+    count = offsets.shape[0]
+    k = jnp.arange(count)
+    centre = count // 2
+    z = points[index, 2]
+    known = seen & has_depth[index]
+    above = known & (z > close_z)
+    stop = ~seen | (known & ~above)                      # below the closing height, or off the crop
+    along = (points[index] - surface) @ direction        # where each sample's surface point is
+    right = jnp.min(jnp.where(stop & (k > centre), k, count))
+    left = jnp.max(jnp.where(stop & (k < centre), k, -1))
+    r, lft = jnp.minimum(right, count - 1), jnp.maximum(left, 0)
+    bounded = (right < count) & (left >= 0) & seen[r] & seen[lft]
+    run = above & (k > left) & (k < right)
+    # The run's outermost surface points; the pixel's own point is in it by construction.
+    inner_r = jnp.maximum(jnp.max(jnp.where(run, along, -jnp.inf)), 0.0)
+    inner_l = jnp.minimum(jnp.min(jnp.where(run, along, jnp.inf)), 0.0)
+    outer_r = jnp.clip(jnp.where(known[r], along[r], offsets[r]), inner_r, offsets[r])
+    outer_l = jnp.clip(jnp.where(known[lft], along[lft], offsets[lft]), offsets[lft], inner_l)
+    edge_r, edge_l = (inner_r + outer_r) / 2, (inner_l + outer_l) / 2
+    chord, mid = edge_r - edge_l, (edge_r + edge_l) / 2
+    tips = (width_for(chord) + compliance) / 2                     # open fingertips about mid
+    between = (jnp.abs(offsets - mid) <= tips) & ((k <= left) | (k >= right))
+    clear = ~jnp.any(between & (~seen | above))
+    ok = bounded & clear & (chord < 2 * tips)
+    return (jnp.where(ok, mid, 0.0), jnp.where(bounded, chord, 0.0), bounded, ok)
+
+
+def across_angle(angles: jax.Array, chords: jax.Array, bounded: jax.Array):
+    """The closing angle across a strip from chords through one point at several angles:
+    between parallel edges w apart, chord(φ) = w / cos(φ - φ0), so 1/chord = a cos φ +
+    b sin φ with φ0 = atan2(b, a); least squares over the bounded chords. Returns (φ0, fit):
+    fit is False (φ0 = 0) with fewer than three bounded chords or a singular system."""
+    w = bounded.astype(jnp.float32)
+    basis = jnp.stack([jnp.cos(angles), jnp.sin(angles)], axis=-1) * w[:, None]   # (K, 2)
+    target = jnp.where(bounded, 1.0 / jnp.where(bounded, chords, 1.0), 0.0)
+    m, rhs = basis.T @ basis, basis.T @ target
+    det = m[0, 0] * m[1, 1] - m[0, 1] * m[1, 0]
+    fit = (jnp.sum(w) >= 3) & (det > 1e-6)
+    safe = jnp.where(fit, det, 1.0)
+    a = (m[1, 1] * rhs[0] - m[0, 1] * rhs[1]) / safe
+    b = (m[0, 0] * rhs[1] - m[1, 0] * rhs[0]) / safe
+    fit = fit & (a > 0)
+    return jnp.where(fit, jnp.arctan2(b, jnp.where(fit, a, 1.0)), 0.0), fit
+
+
+def refine_grasp(cfg: Config, intrinsics: Intrinsics, grasp: GraspPose, index: jax.Array,
+                 depth: jax.Array, cam_pos: jax.Array, cam_rot: jax.Array) -> GraspPose:
+    """GG-CNN's grasp refined on the depth crop, as grasp pipelines do after the network's
+    peak (§5: GG-CNN [44] picks the pixel; its quality label is 1 on the middle third of the
+    grasp and its angle is coarse, so a cover wider than the stroke falls out of reach).
+
+    Along the closing lines through pixel `index` at the closing angles
+    `grasp.refine_angle_step_deg` x (-n..n) about GG-CNN's (n = `grasp.refine_angles`), the
+    top item's chord at the grasp's closing height (`closing_chord`: `grasp.refine_samples`
+    samples over the reach `grasp_reach` either side). The chords give the across direction
+    (`across_angle`); its chord, when feasible, is taken (one estimate from every chord,
+    steadier than the shortest of them, which pixel steps blur); else the shortest feasible
+    chord among the candidates. The grasp is centred on the chord's midpoint (at GG-CNN's
+    height) and opens chord + `grasp.width_margin`, up to the stroke. When no angle gives a
+    feasible chord, or the grasp is invalid, it is returned unchanged.
+    """
+    g = cfg.grasp
+    chex.assert_shape([depth], (intrinsics.height, intrinsics.width))
+    points, has_depth = deproject(depth, intrinsics, cam_pos, cam_rot)
+    surface = points[index]
+    reach = grasp_reach(cfg)
+    offsets = jnp.linspace(-reach, reach, g.refine_samples + 1 - g.refine_samples % 2)
+    width_for = lambda chord: jnp.minimum(chord + g.width_margin, g.stroke)  # noqa: E731
+
+    def chord_at(yaw):
+        direction = jnp.stack([jnp.cos(yaw), jnp.sin(yaw), jnp.zeros_like(yaw)])
+        line = surface + offsets[:, None] * direction
+        pixel, seen = project_to_pixels(intrinsics, cam_pos, cam_rot, line)
+        return closing_chord(points, has_depth, pixel, seen, offsets, direction, surface,
+                             grasp.centre[2], width_for, cfg.retrieval.grip_compliance)
+
+    turn = jnp.deg2rad(g.refine_angle_step_deg) * jnp.arange(-g.refine_angles,
+                                                               g.refine_angles + 1)
+    mids, chords, bounded, oks = jax.vmap(chord_at)(grasp.yaw + turn)
+    across, fit = across_angle(turn, chords, bounded)
+    mid_f, chord_f, _, ok_f = chord_at(grasp.yaw + across)
+    shortest = jnp.argmin(jnp.where(oks, chords, jnp.inf))
+    use_fit = fit & ok_f
+    yaw = grasp.yaw + jnp.where(use_fit, across, turn[shortest])
+    mid = jnp.where(use_fit, mid_f, mids[shortest])
+    chord = jnp.where(use_fit, chord_f, chords[shortest])
+    centre = (surface + mid * jnp.stack([jnp.cos(yaw), jnp.sin(yaw), 0.0])).at[2].set(
+        grasp.centre[2])
+    use = grasp.valid & (use_fit | jnp.any(oks))
+    return grasp.replace(centre=jnp.where(use, centre, grasp.centre),
+                         yaw=jnp.where(use, jnp.arctan2(jnp.sin(yaw), jnp.cos(yaw)), grasp.yaw),
+                         width=jnp.where(use, width_for(chord), grasp.width))
+
+
 def plan_grasp(network: GGCNN, params, cfg: Config, depth: jax.Array, cam_pos: jax.Array,
                cam_rot: jax.Array, estimate: jax.Array,
                object_extent: jax.Array | float | None = None) -> GraspPose:
@@ -130,4 +267,7 @@ def plan_grasp(network: GGCNN, params, cfg: Config, depth: jax.Array, cam_pos: j
     mask = attention_mask(intr, cam_pos, cam_rot, depth, estimate,
                           attention_radius(cfg, object_extent))
     index, found = select_peak(maps["quality"], mask)
-    return grasp_at_pixel(cfg, intr, maps, index, found, depth, cam_pos, cam_rot, estimate)
+    grasp = grasp_at_pixel(cfg, intr, maps, index, found, depth, cam_pos, cam_rot, estimate)
+    if cfg.grasp.refine:  # static: the config says whether to refine
+        grasp = refine_grasp(cfg, intr, grasp, index, depth, cam_pos, cam_rot)
+    return grasp

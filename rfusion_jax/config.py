@@ -255,6 +255,15 @@ class GraspConfig(_Section):
                                  lo=0.0)
     grasp_depth: float = _field(0.02, "fingertips close this far below the surface seen (m), "
                                 "at most half the height above the table", lo=0.0)
+    refine: bool = _field(True, "refine GG-CNN's grasp on the depth crop: the shortest chord of "
+                          "the top item bounded within reach, among angles about GG-CNN's")
+    refine_angle_step_deg: float = _field(10.0, "refinement: spacing of the candidate closing "
+                                          "angles about GG-CNN's (deg)", lo=0.0, lo_open=True,
+                                          hi=90.0)
+    refine_angles: int = _field(3, "refinement: candidate angles on each side of GG-CNN's "
+                                "(0 keeps its angle, refining the centre and width)", lo=0)
+    refine_samples: int = _field(257, "refinement: depth samples along each closing line, "
+                                 "which spans the reach either side of the pixel", lo=3)
 
     def check(self):
         if self.crop_size % 12:

@@ -16,9 +16,13 @@ from agents.ggcnn import SHIPPED, load_ggcnn
 from agents.grasp import (
     attention_mask,
     attention_radius,
+    grasp_at_pixel,
     grasp_camera_pose,
     grasp_intrinsics,
+    image_angle,
     plan_grasp,
+    project_to_pixels,
+    refine_grasp,
 )
 from agents.grasp_data import (
     grasp_correct,
@@ -32,7 +36,7 @@ from agents.grasp_data import (
 from envs.retrieval import NO_ITEM, held_object
 from envs.scenes import load_bank
 from rfusion_jax.camera import deproject, render_depth
-from rfusion_jax.config import config_from_dict
+from rfusion_jax.config import config_from_dict, load_config
 from rfusion_jax.types import GEOM_BOX, GEOM_CAPSULE, GEOM_SPHERE, GraspPose, Scene
 
 CFG = config_from_dict({})
@@ -355,3 +359,138 @@ def test_shipped_weights_find_correct_grasps_on_fixed_validation_crops():
           for i, p in enumerate(pred["best"]) if crops.truth["present"][i].any()]
     assert len(ok) >= 15
     assert np.mean(ok) >= 0.6, f"{np.mean(ok):.2f} of {len(ok)} crops correct"
+
+
+# --- Depth refinement of GG-CNN's grasp ---------------------------------------------------
+
+@jax.jit
+def _refine_case(scene, estimate, surface, yaw):
+    """Depth of the grasping view above `estimate`, GG-CNN's grasp at the pixel that sees
+    `surface` with closing direction `yaw`, and that grasp refined."""
+    cam_pos, cam_rot = grasp_camera_pose(CFG, estimate)
+    depth = render_depth(scene, cam_pos, cam_rot, INTR)
+    (index,), _ = project_to_pixels(INTR, cam_pos, cam_rot, surface[None])
+    grasp = _gg_grasp(depth, index, yaw, cam_pos, cam_rot, estimate)
+    return grasp, refine_grasp(CFG, INTR, grasp, index, depth, cam_pos, cam_rot), depth, index
+
+
+_refine = jax.jit(lambda g, i, d, p, r: refine_grasp(CFG, INTR, g, i, d, p, r))
+
+
+def _gg_grasp(depth, index, yaw, cam_pos, cam_rot, estimate):
+    """`grasp_at_pixel` of constant maps whose angle closes along world `yaw`, at full width."""
+    theta = image_angle(cam_rot, jnp.stack([jnp.cos(yaw), jnp.sin(yaw), 0.0]))
+    maps = {"quality": jnp.ones(depth.shape), "angle": jnp.full(depth.shape, theta),
+            "width": jnp.full(depth.shape, 2.0)}
+    return grasp_at_pixel(CFG, INTR, maps, index, jnp.asarray(True), depth, cam_pos, cam_rot,
+                          estimate)
+
+
+def _fold(a):
+    """|a| modulo π, in [0, π/2]: the angle between two closing lines."""
+    a = abs(a) % math.pi
+    return min(a, math.pi - a)
+
+
+# (name, half sizes, the local axis to close across): the covers over NLOS targets.
+COVERS = {"paperback": ((0.07, 0.10, 0.015), 0), "tissue_box": ((0.12, 0.06, 0.05), 1)}
+
+
+@pytest.mark.parametrize("cover,yaw,off,err", [
+    ("paperback", 0.3, 0.02, math.radians(20)), ("paperback", 2.2, -0.015, math.radians(-17)),
+    ("paperback", 4.0, 0.02, math.radians(24)), ("tissue_box", 1.1, -0.02, math.radians(15)),
+    ("tissue_box", 5.5, 0.02, math.radians(-22))])
+def test_refinement_centres_a_cover_wider_than_the_stroke_so_it_is_held(cover, yaw, off, err):
+    size, short = COVERS[cover]
+    rot = _yaw(yaw)
+    pos = np.array([0.03, -0.02, size[2]])
+    scene = _scene([(GEOM_BOX, size, pos, rot)])
+    across, along = rot[:, short], rot[:, 1 - short]
+    # GG-CNN's pixel: a couple of cm off the centre line (and along it), its angle 15-25° off.
+    surface = pos + off * across + 0.01 * along + [0, 0, size[2]]
+    estimate = pos + [0.01, 0.01, size[2]]
+    yaw0 = math.atan2(across[1], across[0]) + err
+    f = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    before, after, _, _ = _refine_case(scene, f(estimate), f(surface), f(yaw0))
+    assert bool(after.valid)
+    c = np.asarray(after.centre, np.float64)
+    assert abs((c - pos) @ across) < 0.002                      # on the centre line
+    assert float(after.centre[2]) == pytest.approx(float(before.centre[2]))
+    assert _fold(float(after.yaw) - math.atan2(across[1], across[0])) < math.radians(3)
+    assert float(after.width) == pytest.approx(CFG.grasp.stroke)
+    samples, compliance = CFG.retrieval.closing_samples, CFG.retrieval.grip_compliance
+    assert int(held_object(scene, after, samples, compliance)) == 0
+    assert int(held_object(scene, before, samples, compliance)) == NO_ITEM
+
+
+def test_refinement_narrows_the_opening_to_a_small_item():
+    """A 4 cm block: the chord plus width_margin, centred on the block, closing across it."""
+    pos = np.array([0.0, 0.0, 0.02])
+    scene = _scene([(GEOM_BOX, (0.02, 0.02, 0.02), pos, _yaw(0.5))])
+    f = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    _, after, _, _ = _refine_case(scene, f(pos + [0, 0, 0.02]), f(pos + [0.005, 0, 0.04]),
+                                  f(0.5 + math.radians(12)))
+    # Lines through an off-centre point cross a square's adjacent sides: no strip to fit,
+    # the shortest chord wins, within a pixel step of across.
+    assert _fold(float(after.yaw) - 0.5) < math.radians(10)
+    np.testing.assert_allclose(after.centre[:2], pos[:2], atol=0.005)
+    assert float(after.width) == pytest.approx(0.04 + CFG.grasp.width_margin, abs=0.005)
+    assert int(held_object(scene, after, CFG.retrieval.closing_samples,
+                           CFG.retrieval.grip_compliance)) == 0
+
+
+def test_refinement_keeps_the_grasp_when_no_chord_is_bounded_and_never_nans():
+    estimate = jnp.array([0.0, 0.0, 0.05])
+    f = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    # A slab wider than the crop: every closing line runs off it.
+    before, after, depth, index = _refine_case(_flat(), estimate, f([0.01, 0.0, 0.05]), f(0.3))
+    assert bool(before.valid)
+    for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(after)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    cam_pos, cam_rot = grasp_camera_pose(CFG, estimate)
+    for name, d in {"no depth": jnp.zeros_like(depth), "NaN depth": jnp.full_like(depth, jnp.nan),
+                    "dropout": jnp.where(jnp.arange(depth.size).reshape(depth.shape) % 3 == 0,
+                                         0.0, depth)}.items():
+        g = _gg_grasp(d, index, f(0.3), cam_pos, cam_rot, estimate)
+        r = _refine(g, index, d, cam_pos, cam_rot)
+        assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(r)), name
+        assert bool(r.valid) == bool(g.valid), name
+
+
+def test_refinement_jit_equals_no_jit_and_vmaps():
+    size, short = COVERS["paperback"]
+    f = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    cases = []
+    for yaw, off in ((0.4, 0.02), (1.3, -0.02), (2.0, 0.01)):
+        pos = np.array([0.0, 0.01, size[2]])
+        scene = _scene([(GEOM_BOX, size, pos, _yaw(yaw))])
+        across = _yaw(yaw)[:, short]
+        estimate = f(pos + [0, 0, size[2]])
+        _, _, depth, index = _refine_case(scene, estimate, f(pos + off * across + [0, 0, 0.03]),
+                                          f(yaw + 0.3))
+        cam_pos, cam_rot = grasp_camera_pose(CFG, estimate)
+        cases.append((_gg_grasp(depth, index, f(yaw + 0.3), cam_pos, cam_rot, estimate), index,
+                      depth, cam_pos, cam_rot))
+    run = lambda g, i, d, p, r: refine_grasp(CFG, INTR, g, i, d, p, r)  # noqa: E731
+    batched = jax.jit(jax.vmap(run))(*jax.tree.map(lambda *x: jnp.stack(x), *cases))
+    for i, fn in ((0, run), (1, _refine), (2, _refine)):
+        for a, b in zip(jax.tree.leaves(fn(*cases[i])), jax.tree.leaves(batched)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b)[i], atol=1e-5)
+
+
+def test_plan_grasp_refines_only_when_configured():
+    assert CFG.grasp.refine and load_config(ROOT / "configs" / "default.yaml").grasp.refine
+    plain = config_from_dict({}, ["grasp.refine=false"])
+    size, short = COVERS["tissue_box"]
+    pos = np.array([0.0, 0.0, size[2]])
+    scene = _scene([(GEOM_BOX, size, pos, _yaw(0.7))])
+    estimate = jnp.asarray(pos + [0.02, 0.0, size[2]], jnp.float32)
+    cam_pos, cam_rot = grasp_camera_pose(CFG, estimate)
+    depth = render_depth(scene, cam_pos, cam_rot, INTR)
+    maps = _synthetic(theta=0.4, width=0.5)
+    g_plain = plan_grasp(_Maps(), maps, plain, depth, cam_pos, cam_rot, estimate)
+    g_ref = plan_grasp(_Maps(), maps, CFG, depth, cam_pos, cam_rot, estimate)
+    assert bool(g_plain.valid) and bool(g_ref.valid)
+    assert int(held_object(scene, g_ref, CFG.retrieval.closing_samples,
+                           CFG.retrieval.grip_compliance)) == 0
+    assert _fold(float(g_ref.yaw) - float(g_plain.yaw)) > 0.05
