@@ -12,6 +12,8 @@ and is pure: callers jit and vmap.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -127,9 +129,26 @@ def project_to_pixels(intrinsics: Intrinsics, cam_pos: jax.Array, cam_rot: jax.A
     return index, inside
 
 
+class Chord(NamedTuple):
+    """The top item along one closing line through the grasp pixel (`closing_chord`);
+    positions are metres along the line from the pixel's surface point."""
+
+    mid: jax.Array       # the chord's midpoint (0 unless ok)
+    length: jax.Array    # the chord's length (0 unless bounded)
+    bounded: jax.Array   # both ends lie in the crop
+    ok: jax.Array        # bounded, and the grasp centred on it clears and holds it
+    edge_l: jax.Array    # the left end (<= 0), meaningful where stop_l
+    edge_r: jax.Array    # the right end (>= 0), meaningful where stop_r
+    stop_l: jax.Array    # the left end lies in the crop
+    stop_r: jax.Array    # the right end lies in the crop
+    hedge: jax.Array     # the one-sided grasp's centre (0 unless hedge_ok)
+    hedge_ok: jax.Array  # one end lies in the crop, the item runs off it at the other
+
+
 def closing_chord(points: jax.Array, has_depth: jax.Array, index: jax.Array,
                   seen: jax.Array, offsets: jax.Array, direction: jax.Array,
-                  surface: jax.Array, close_z: jax.Array, width_for, compliance: float):
+                  surface: jax.Array, close_z: jax.Array, width_for, compliance: float,
+                  reach: float, clearance: float) -> Chord:
     """The chord of the top item along one closing line, from the depth crop.
 
     The line runs through `surface` (the grasp pixel's surface point) along `direction`
@@ -142,12 +161,15 @@ def closing_chord(points: jax.Array, has_depth: jax.Array, index: jax.Array,
     own surface point is, when that is nearer: the side face of a box seen below the closing
     height). It is *bounded* when both first samples below lie in the crop.
 
-    The grasp it gives, centred on the chord, opens `width_for(chord)`; it is feasible when
-    the open fingertips (the opening plus `compliance` apart, as `held_object` has them)
-    clear the chord and nothing else above the closing height lies between them and it (in
-    the crop). Returns (mid, chord, bounded, ok): the chord's midpoint along the line from
-    `surface` (m), its length (m; 0 unless bounded), whether it is bounded, and whether it is
-    also feasible.
+    The grasp centred on the chord opens `width_for(chord)`; it is ok when the open fingertips
+    (the opening plus `compliance` apart, as `held_object` has them) clear the chord and
+    nothing else seen above the closing height lies between them and it (beyond the crop,
+    unseen, it may: the fingertips' descent there is a risk the robot takes).
+
+    When one end lies in the crop and the run goes on to the crop's edge at the other (an
+    item wider than the view: a cover close under the camera), the *hedge* opens the full
+    `reach` with the fingertip `clearance` beyond the seen end: it holds the item whenever
+    its chord is within reach - clearance, and the run seen must be.
     """
     count = offsets.shape[0]
     k = jnp.arange(count)
@@ -160,7 +182,9 @@ def closing_chord(points: jax.Array, has_depth: jax.Array, index: jax.Array,
     right = jnp.min(jnp.where(stop & (k > centre), k, count))
     left = jnp.max(jnp.where(stop & (k < centre), k, -1))
     r, lft = jnp.minimum(right, count - 1), jnp.maximum(left, 0)
-    bounded = (right < count) & (left >= 0) & seen[r] & seen[lft]
+    stop_r, stop_l = (right < count) & seen[r], (left >= 0) & seen[lft]
+    open_r, open_l = (right < count) & ~seen[r], (left >= 0) & ~seen[lft]
+    bounded = stop_r & stop_l
     run = above & (k > left) & (k < right)
     # The run's outermost surface points; the pixel's own point is in it by construction.
     inner_r = jnp.maximum(jnp.max(jnp.where(run, along, -jnp.inf)), 0.0)
@@ -169,11 +193,22 @@ def closing_chord(points: jax.Array, has_depth: jax.Array, index: jax.Array,
     outer_l = jnp.clip(jnp.where(known[lft], along[lft], offsets[lft]), offsets[lft], inner_l)
     edge_r, edge_l = (inner_r + outer_r) / 2, (inner_l + outer_l) / 2
     chord, mid = edge_r - edge_l, (edge_r + edge_l) / 2
+
+    def clear(lo, hi):  # nothing seen above the closing height on [lo, hi] beyond the run
+        return ~jnp.any((offsets >= lo) & (offsets <= hi) & ((k <= left) | (k >= right)) &
+                        above)
+
     tips = (width_for(chord) + compliance) / 2                     # open fingertips about mid
-    between = (jnp.abs(offsets - mid) <= tips) & ((k <= left) | (k >= right))
-    clear = ~jnp.any(between & (~seen | above))
-    ok = bounded & clear & (chord < 2 * tips)
-    return (jnp.where(ok, mid, 0.0), jnp.where(bounded, chord, 0.0), bounded, ok)
+    ok = bounded & clear(mid - tips, mid + tips) & (chord < 2 * tips)
+    hedge_r = stop_r & open_l & clear(edge_r, edge_r + clearance) & (
+        edge_r - offsets[lft] < reach - clearance)
+    hedge_l = stop_l & open_r & clear(edge_l - clearance, edge_l) & (
+        offsets[r] - edge_l < reach - clearance)
+    hedge = jnp.where(hedge_r, edge_r + clearance - reach / 2, edge_l - clearance + reach / 2)
+    hedge_ok = hedge_r | hedge_l
+    return Chord(mid=jnp.where(ok, mid, 0.0), length=jnp.where(bounded, chord, 0.0),
+                 bounded=bounded, ok=ok, edge_l=edge_l, edge_r=edge_r, stop_l=stop_l,
+                 stop_r=stop_r, hedge=jnp.where(hedge_ok, hedge, 0.0), hedge_ok=hedge_ok)
 
 
 def across_angle(angles: jax.Array, chords: jax.Array, bounded: jax.Array):
@@ -204,11 +239,17 @@ def refine_grasp(cfg: Config, intrinsics: Intrinsics, grasp: GraspPose, index: j
     `grasp.refine_angle_step_deg` x (-n..n) about GG-CNN's (n = `grasp.refine_angles`), the
     top item's chord at the grasp's closing height (`closing_chord`: `grasp.refine_samples`
     samples over the reach `grasp_reach` either side). The chords give the across direction
-    (`across_angle`); its chord, when feasible, is taken (one estimate from every chord,
-    steadier than the shortest of them, which pixel steps blur); else the shortest feasible
-    chord among the candidates. The grasp is centred on the chord's midpoint (at GG-CNN's
-    height) and opens chord + `grasp.width_margin`, up to the stroke. When no angle gives a
-    feasible chord, or the grasp is invalid, it is returned unchanged.
+    (`across_angle`); its chord, when ok, is taken (one estimate from every chord, steadier
+    than the shortest of them, which pixel steps blur); else the shortest ok chord among the
+    candidates. The grasp is centred on the chord's midpoint (at GG-CNN's height) and opens
+    chord + `grasp.width_margin`, up to the stroke.
+
+    With no ok chord and `grasp.refine_one_sided`, an item that runs off the crop on one side
+    (a cover close under the camera) is grasped across its seen edge: the edge's normal from
+    the edge's distances along the candidate lines (`across_angle` again: d(φ) = h / cos(φ -
+    φ0)); along it, the chord if both ends show and it is ok, else the full stroke with the
+    near fingertip `grasp.width_margin` / 2 beyond the edge (`Chord.hedge`). Otherwise, or
+    when the grasp is invalid, it is returned unchanged.
     """
     g = cfg.grasp
     chex.assert_shape([depth], (intrinsics.height, intrinsics.width))
@@ -223,24 +264,38 @@ def refine_grasp(cfg: Config, intrinsics: Intrinsics, grasp: GraspPose, index: j
         line = surface + offsets[:, None] * direction
         pixel, seen = project_to_pixels(intrinsics, cam_pos, cam_rot, line)
         return closing_chord(points, has_depth, pixel, seen, offsets, direction, surface,
-                             grasp.centre[2], width_for, cfg.retrieval.grip_compliance)
+                             grasp.centre[2], width_for, cfg.retrieval.grip_compliance, reach,
+                             g.width_margin / 2)
 
     turn = jnp.deg2rad(g.refine_angle_step_deg) * jnp.arange(-g.refine_angles,
                                                                g.refine_angles + 1)
-    mids, chords, bounded, oks = jax.vmap(chord_at)(grasp.yaw + turn)
-    across, fit = across_angle(turn, chords, bounded)
-    mid_f, chord_f, _, ok_f = chord_at(grasp.yaw + across)
-    shortest = jnp.argmin(jnp.where(oks, chords, jnp.inf))
-    use_fit = fit & ok_f
+    ch = jax.vmap(chord_at)(grasp.yaw + turn)
+    across, fit = across_angle(turn, ch.length, ch.bounded)
+    fitted = chord_at(grasp.yaw + across)
+    shortest = jnp.argmin(jnp.where(ch.ok, ch.length, jnp.inf))
+    use_fit = fit & fitted.ok
+    two_sided = use_fit | jnp.any(ch.ok)
     yaw = grasp.yaw + jnp.where(use_fit, across, turn[shortest])
-    mid = jnp.where(use_fit, mid_f, mids[shortest])
-    chord = jnp.where(use_fit, chord_f, chords[shortest])
+    mid = jnp.where(use_fit, fitted.mid, ch.mid[shortest])
+    width = width_for(jnp.where(use_fit, fitted.length, ch.length[shortest]))
+    if g.refine_one_sided:  # static: the config says whether to hedge
+        side_r = jnp.sum(ch.stop_r) >= jnp.sum(ch.stop_l)
+        dist = jnp.where(side_r, ch.edge_r, -ch.edge_l)
+        normal, fit_e = across_angle(turn, dist, jnp.where(side_r, ch.stop_r, ch.stop_l) &
+                                     (dist > 0))
+        hedged = chord_at(grasp.yaw + normal)     # across the seen edge: both ends may show
+        chord = ~two_sided & fit_e & hedged.ok
+        hedge = ~two_sided & fit_e & ~hedged.ok & hedged.hedge_ok
+        yaw = jnp.where(chord | hedge, grasp.yaw + normal, yaw)
+        mid = jnp.where(chord, hedged.mid, jnp.where(hedge, hedged.hedge, mid))
+        width = jnp.where(chord, width_for(hedged.length), jnp.where(hedge, g.stroke, width))
+        two_sided = two_sided | chord | hedge
     centre = (surface + mid * jnp.stack([jnp.cos(yaw), jnp.sin(yaw), 0.0])).at[2].set(
         grasp.centre[2])
-    use = grasp.valid & (use_fit | jnp.any(oks))
+    use = grasp.valid & two_sided
     return grasp.replace(centre=jnp.where(use, centre, grasp.centre),
                          yaw=jnp.where(use, jnp.arctan2(jnp.sin(yaw), jnp.cos(yaw)), grasp.yaw),
-                         width=jnp.where(use, width_for(chord), grasp.width))
+                         width=jnp.where(use, width, grasp.width))
 
 
 def plan_grasp(network: GGCNN, params, cfg: Config, depth: jax.Array, cam_pos: jax.Array,

@@ -89,6 +89,7 @@ grasp:  # grasping
   refine: true  # refine GG-CNN's grasp on the depth crop: the shortest chord of the top item bounded within reach, among angles about GG-CNN's
   refine_angle_step_deg: 10.0  # refinement: spacing of the candidate closing angles about GG-CNN's (deg)
   refine_angles: 3  # refinement: candidate angles on each side of GG-CNN's (0 keeps its angle, refining the centre and width)
+  refine_one_sided: true  # refinement: an item running off the crop on one side is grasped across its seen edge, fully open
   refine_samples: 257  # refinement: depth samples along each closing line, which spans the reach either side of the pixel
 
 grasp_train:  # GG-CNN training

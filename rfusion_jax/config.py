@@ -262,6 +262,8 @@ class GraspConfig(_Section):
                                           hi=90.0)
     refine_angles: int = _field(3, "refinement: candidate angles on each side of GG-CNN's "
                                 "(0 keeps its angle, refining the centre and width)", lo=0)
+    refine_one_sided: bool = _field(True, "refinement: an item running off the crop on one "
+                                    "side is grasped across its seen edge, fully open")
     refine_samples: int = _field(257, "refinement: depth samples along each closing line, "
                                  "which spans the reach either side of the pixel", lo=3)
 

@@ -423,6 +423,33 @@ def test_refinement_centres_a_cover_wider_than_the_stroke_so_it_is_held(cover, y
     assert int(held_object(scene, before, samples, compliance)) == NO_ITEM
 
 
+@pytest.mark.parametrize("yaw,err", [(0.4, math.radians(20)), (2.5, math.radians(-18))])
+def test_refinement_hedges_across_the_seen_edge_of_a_cover_wider_than_the_view(yaw, err):
+    """A tissue box 20 cm under the camera fills the crop (±7 cm there) past one long side:
+    one fingertip just beyond the side seen, fully open, holds it; without the hedge the
+    grasp stays GG-CNN's, which does not."""
+    size, short = COVERS["tissue_box"]
+    rot = _yaw(yaw)
+    across = rot[:, short]
+    estimate = np.array([0.0, 0.0, 0.0])                      # the tag under the box
+    pos = estimate + 0.035 * across + [0, 0, size[2]]         # its far side 9.5 cm out
+    scene = _scene([(GEOM_BOX, size, pos, rot)])
+    f = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    surface = estimate + 0.01 * rot[:, 1 - short] + [0, 0, 2 * size[2]]
+    before, after, depth, index = _refine_case(scene, f(estimate), f(surface),
+                                               f(math.atan2(across[1], across[0]) + err))
+    samples, compliance = CFG.retrieval.closing_samples, CFG.retrieval.grip_compliance
+    assert int(held_object(scene, after, samples, compliance)) == 0
+    assert int(held_object(scene, before, samples, compliance)) == NO_ITEM
+    assert _fold(float(after.yaw) - math.atan2(across[1], across[0])) < math.radians(5)
+    assert float(after.width) == pytest.approx(CFG.grasp.stroke)
+    plain = config_from_dict({}, ["grasp.refine_one_sided=false"])
+    cam_pos, cam_rot = grasp_camera_pose(CFG, f(estimate))
+    kept = refine_grasp(plain, INTR, before, index, depth, cam_pos, cam_rot)
+    for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(kept)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_refinement_narrows_the_opening_to_a_small_item():
     """A 4 cm block: the chord plus width_margin, centred on the block, closing across it."""
     pos = np.array([0.0, 0.0, 0.02])
