@@ -153,12 +153,31 @@ def test_shipped_policy_loads():
     assert header["obs_size"] == OBS_SIZE and net.num_actions == 75
 
 
-def test_resume_gives_the_same_result_as_an_uninterrupted_run(tmp_path, tasks):
+RESUME_SETTINGS = ["train.checkpoint_interval=10", "train.eval_episodes=2"]
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    """The run directory of one uninterrupted smoke run on one device."""
     from agents import trainer
 
-    cfg = load_config(ROOT / "configs/smoke.yaml", ["train.checkpoint_interval=10",
-                                                    "train.eval_episodes=2"])
-    trainer.run_training(cfg, tmp_path / "full")
+    out = tmp_path_factory.mktemp("full")
+    trainer.run_training(load_config(ROOT / "configs/smoke.yaml", RESUME_SETTINGS), out)
+    return out
+
+
+def _params(run_dir):
+    return jax.tree.leaves(load_policy(run_dir / "policy.msgpack")[2])
+
+
+def _metrics(run_dir):
+    return [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_resume_gives_the_same_result_as_an_uninterrupted_run(tmp_path, uninterrupted):
+    from agents import trainer
+
+    cfg = load_config(ROOT / "configs/smoke.yaml", RESUME_SETTINGS)
 
     class Stop(Exception):
         pass
@@ -173,43 +192,78 @@ def test_resume_gives_the_same_result_as_an_uninterrupted_run(tmp_path, tasks):
     with pytest.raises(FileExistsError):
         trainer.run_training(cfg, tmp_path / "cut")
     trainer.run_training(cfg, tmp_path / "cut", resume=True)
-    _, _, full, _ = load_policy(tmp_path / "full" / trainer.POLICY)
-    _, _, resumed, _ = load_policy(tmp_path / "cut" / trainer.POLICY)
-    for a, b in zip(jax.tree.leaves(full), jax.tree.leaves(resumed)):
+    for a, b in zip(_params(uninterrupted), _params(tmp_path / "cut")):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    lines = [json.loads(x) for x in (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()]
-    assert [r["iteration"] for r in lines] == [10.0, 20.0]
-    other = load_config(ROOT / "configs/smoke.yaml", ["train.checkpoint_interval=10",
-                                                      "train.eval_episodes=2", "train.seed=5"])
+    assert [r["iteration"] for r in _metrics(tmp_path / "cut")] == [10.0, 20.0]
+    other = load_config(ROOT / "configs/smoke.yaml", [*RESUME_SETTINGS, "train.seed=5"])
     with pytest.raises(CheckpointError, match="config_hash"):
         trainer.run_training(other, tmp_path / "cut", resume=True)
 
 
-def test_environments_shard_across_local_devices(tmp_path):
-    """On 4 (forced host) devices the environment state is split 4 ways and training runs."""
+# Process PID of NUM over localhost (gloo collectives), each with DEVICES forced host devices:
+# the smoke run of `uninterrupted`, cut after its first chunk and resumed, then the devices that
+# hold the initial environment state.
+MULTI_HOST_RUN = """
+import os, sys
+root, out, devices, pid, num, port = sys.argv[1], sys.argv[2], *map(int, sys.argv[3:7])
+os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+sys.path.insert(0, root)
+import jax
+jax.config.update("jax_cpu_collectives_implementation", "gloo")
+jax.distributed.initialize(f"localhost:{port}", num_processes=num, process_id=pid)
+jax.config.update("jax_compilation_cache_dir", os.path.join(out, f"cache{pid}"))  # the resume
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)  # compiles nothing again
+from agents import trainer
+from agents.dqn import make_train
+from envs.scenes import load_bank
+from rfusion_jax.config import load_config
+cfg = load_config(os.path.join(root, "configs/smoke.yaml"), SETTINGS)
+
+class Stop(Exception):
+    pass
+
+def stop(record):
+    raise Stop
+
+try:
+    trainer.run_training(cfg, out, on_chunk=stop)
+except Stop:
+    pass
+trainer.run_training(cfg, out, resume=True)
+bank = load_bank(trainer.bank_path(cfg.train.bank))
+carry = jax.jit(make_train(cfg, bank.tasks(*bank.episodes())).init)(jax.random.PRNGKey(0))
+print("env state on", len(carry.env_state.possible.sharding.device_set), "of",
+      jax.device_count(), "devices in", jax.process_count(), "processes")
+""".replace("SETTINGS", repr(RESUME_SETTINGS))
+
+
+def test_multi_host_sharded_run_agrees_with_one_device(tmp_path, uninterrupted):
+    """Environments split over 2 processes of 2 devices each (the multi-host path:
+    `jax.distributed.initialize`, checkpoints gathered from both, a resume placed back onto
+    both) give the run of one device: the same episodes and evaluations, and parameters within
+    Adam's step size (XLA sums the minibatch gradient in another order)."""
+    import socket
     import subprocess
     import sys
 
-    script = tmp_path / "shard.py"
-    script.write_text(f"""
-import os
-os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
-import sys
-sys.path.insert(0, {str(ROOT)!r})
-import jax, numpy as np
-from rfusion_jax.config import load_config
-from envs.scenes import load_bank
-from agents.dqn import make_train
-cfg = load_config({str(ROOT / "configs/smoke.yaml")!r}, ["train.iterations=4",
-                                                         "train.min_buffer=4"])
-bank = load_bank({str(ROOT / "data/train.npz")!r})
-s, t = bank.episodes()
-carry, m = jax.jit(make_train(cfg, bank.tasks(s[:8], t[:8])))(jax.random.PRNGKey(0))
-assert jax.device_count() == 4
-assert len(carry.env_state.possible.sharding.device_set) == 4
-assert np.isfinite(float(m["loss"]))
-print("sharded ok")
-""")
-    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
-                         timeout=600)
-    assert out.returncode == 0 and "sharded ok" in out.stdout, out.stderr[-2000:]
+    script = tmp_path / "run.py"
+    script.write_text(MULTI_HOST_RUN)
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        port = s.getsockname()[1]
+    runs = [subprocess.Popen([sys.executable, str(script), str(ROOT), str(tmp_path / "hosts"),
+                              "2", str(i), "2", str(port)], stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True) for i in (0, 1)]
+    outs = [p.communicate(timeout=900) for p in runs]
+    for p, (stdout, stderr) in zip(runs, outs):
+        assert p.returncode == 0, stderr[-3000:]
+        assert "env state on 4 of 4 devices in 2 processes" in stdout
+    got, want = _metrics(tmp_path / "hosts"), _metrics(uninterrupted)
+    assert [r["iteration"] for r in got] == [10.0, 20.0]
+    for r, w in zip(got, want):
+        for k in ("episodes", "mean_return", "mean_travel", "eval_median_error_m",
+                  "eval_median_travel_m"):
+            assert r[k] == pytest.approx(w[k], rel=1e-5), k
+    lr = load_config(ROOT / "configs/smoke.yaml").train.learning_rate
+    for a, b in zip(_params(uninterrupted), _params(tmp_path / "hosts")):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=5 * lr)
