@@ -111,7 +111,7 @@ def grasp_at_pixel(cfg: Config, intrinsics: Intrinsics, maps: dict[str, jax.Arra
 def grasp_reach(cfg: Config) -> float:
     """The widest item the open fingertips clear (m): `grasp.stroke` plus
     `retrieval.grip_compliance`, as `envs.retrieval.held_object` holds items and as the GG-CNN
-    labels count them graspable (`agents.grasp_data.max_opening`)."""
+    labels count them graspable (`agents.grasp_data.object_grasps`)."""
     return cfg.grasp.stroke + cfg.retrieval.grip_compliance
 
 

@@ -10,10 +10,10 @@ family per graspable object, antipodal for a parallel jaw:
     about the axis (standing within `max_tilt_deg` of vertical);
   sphere: across the diameter at any angle;
   other primitives (ellipsoids, which the object library does not use): none.
-An object is graspable when its opening fits `max_opening` (the stroke plus the grip compliance
-that `envs.retrieval.held_object` allows, so that labels and the held-item rule agree) and a box
-lies within `max_tilt_deg` of flat; only pixels that see the object itself are labelled
-(occluded parts are not). Where any angle works the angle maps get no loss weight.
+An object is graspable when its opening fits `agents.grasp.grasp_reach` (the stroke plus the
+grip compliance that `envs.retrieval.held_object` allows, so that labels and the held-item rule
+agree) and a box lies within `max_tilt_deg` of flat; only pixels that see the object itself are
+labelled (occluded parts are not). Where any angle works the angle maps get no loss weight.
 
 Augmentation is done by the camera, exactly: rotation is the camera's yaw, zoom its height
 (scaled about `env.pregrasp_height`), and the crop centre is the tag plus an estimate error.
@@ -28,7 +28,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from agents.grasp import grasp_camera_pose, grasp_intrinsics, image_angle, top_down_view
+from agents.grasp import (
+    grasp_camera_pose,
+    grasp_intrinsics,
+    grasp_reach,
+    image_angle,
+    top_down_view,
+)
 from rfusion_jax.camera import add_depth_noise, deproject, render_depth
 from rfusion_jax.config import Config
 from rfusion_jax.types import (
@@ -56,12 +62,6 @@ class ObjectGrasps:
 
 def _unit(v: jax.Array) -> jax.Array:
     return v / jnp.maximum(jnp.linalg.norm(v, axis=-1, keepdims=True), 1e-9)
-
-
-def max_opening(cfg: Config) -> float:
-    """The widest opening an object may need to be graspable (m): `grasp.stroke` plus
-    `retrieval.grip_compliance`, the same margin `envs.retrieval.held_object` holds items with."""
-    return cfg.grasp.stroke + cfg.retrieval.grip_compliance
 
 
 def object_grasps(scene: Scene, max_tilt_deg: float, opening: float) -> ObjectGrasps:
@@ -145,7 +145,7 @@ def grasp_labels(scene: Scene, depth: jax.Array, slot: jax.Array, intrinsics: In
     (2, 2) pixel ends (u, v) of the grasp centres' segment at the surface seen, "angle",
     "opening_px", "any_angle".
     """
-    g = object_grasps(scene, cfg.grasp_train.max_tilt_deg, max_opening(cfg))
+    g = object_grasps(scene, cfg.grasp_train.max_tilt_deg, grasp_reach(cfg))
     points, valid = deproject(depth, intrinsics, cam_pos, cam_rot)
     j = jnp.maximum(slot, 0)
     offset = points - scene.pos[j]

@@ -19,6 +19,7 @@ from agents.grasp import (
     grasp_at_pixel,
     grasp_camera_pose,
     grasp_intrinsics,
+    grasp_reach,
     image_angle,
     plan_grasp,
     project_to_pixels,
@@ -28,7 +29,6 @@ from agents.grasp_data import (
     grasp_correct,
     grasp_labels,
     grasp_rectangle,
-    max_opening,
     polygon_iou,
     render_crops,
     render_with_slots,
@@ -151,7 +151,7 @@ def test_sphere_and_standing_capsule_take_any_angle():
 
 
 def test_objects_wider_than_the_opening_or_tilted_boxes_get_no_grasp():
-    assert max_opening(CFG) == pytest.approx(0.145)  # 85 mm stroke + 6 cm compliance
+    assert grasp_reach(CFG) == pytest.approx(0.145)  # 85 mm stroke + 6 cm compliance
     wide = (GEOM_BOX, (0.12, 0.075, 0.05), np.array([0.0, 0.0, 0.05]), _yaw(0.4))  # 15 cm
     tilt = np.array([[1, 0, 0], [0, math.cos(0.7), -math.sin(0.7)],
                      [0, math.sin(0.7), math.cos(0.7)]])
