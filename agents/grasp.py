@@ -298,10 +298,24 @@ def refine_grasp(cfg: Config, intrinsics: Intrinsics, grasp: GraspPose, index: j
                          width=jnp.where(use, width, grasp.width))
 
 
+def near_avoided(intrinsics: Intrinsics, cam_pos: jax.Array, cam_rot: jax.Array,
+                 depth: jax.Array, centres: jax.Array, valid: jax.Array, radius) -> jax.Array:
+    """(H, W) bool: pixels with a depth return whose surface point lies less than `radius`
+    from one of the `valid` (K,) grasp `centres` (K, 3) in x-y (a vertical cylinder about
+    each, as `attention_mask` draws its circle)."""
+    chex.assert_rank(centres, 2)
+    chex.assert_shape([centres], (valid.shape[0], 3))
+    points, has_depth = deproject(depth, intrinsics, cam_pos, cam_rot)
+    d2 = jnp.sum((points[:, None, :2] - centres[None, :, :2]) ** 2, axis=-1)     # (H*W, K)
+    near = jnp.any(valid[None, :] & (d2 < radius ** 2), axis=-1)
+    return (has_depth & near).reshape(depth.shape)
+
+
 def plan_grasp(network: GGCNN, params, cfg: Config, depth: jax.Array, cam_pos: jax.Array,
                cam_rot: jax.Array, estimate: jax.Array,
-               object_extent: jax.Array | float | None = None) -> GraspPose:
-    """The best grasp inside the RF attention mask (§5, Fig. 6).
+               object_extent: jax.Array | float | None = None,
+               avoid: tuple[jax.Array, jax.Array] | None = None) -> GraspPose:
+    """The best grasp inside the RF attention mask (§5, Fig. 6), away from grasps that failed.
 
     Args:
       network, params: GG-CNN (agents/ggcnn.py `load_ggcnn`).
@@ -311,18 +325,39 @@ def plan_grasp(network: GGCNN, params, cfg: Config, depth: jax.Array, cam_pos: j
       cam_pos, cam_rot: the camera pose (usually `grasp_camera_pose(cfg, estimate)`).
       estimate: (3,) the RF location estimate.
       object_extent: the target's longest extent (m), used when grasp.attention_from_size.
+      avoid: (centres (K, 3), valid (K,) bool), the centres of grasps that just lifted
+        nothing (fixed K; invalid slots are ignored). Pixels within
+        `grasp.retry_exclusion_radius` of a valid one in x-y are not selectable; if that
+        leaves none in the mask, the grasp is the one without `avoid` (a repeat beats giving
+        up: an invalid grasp would cost the attempt all the same). When the refinement
+        carries the new pixel's grasp back within the radius (it centres on the item's chord,
+        whichever of its pixels was picked), GG-CNN's own grasp at that pixel is kept. None,
+        or no valid slot, gives the grasp without `avoid`.
 
     Returns a `GraspPose`; valid=False (and no NaN) when no pixel in the mask has depth.
     """
+    g = cfg.grasp
     intr = grasp_intrinsics(cfg)
     chex.assert_shape([depth], (intr.height, intr.width))
     chex.assert_shape([cam_pos, estimate], (3,))
     maps = network.apply(params, depth[None, :, :, None])
-    maps = post_process({k: v[0] for k, v in maps.items()}, cfg.grasp.sigma)
+    maps = post_process({k: v[0] for k, v in maps.items()}, g.sigma)
     mask = attention_mask(intr, cam_pos, cam_rot, depth, estimate,
                           attention_radius(cfg, object_extent))
     index, found = select_peak(maps["quality"], mask)
+    if avoid is not None:  # static: whether the caller keeps failed grasps
+        centres, valid = avoid
+        excluded = near_avoided(intr, cam_pos, cam_rot, depth, centres, valid,
+                                g.retry_exclusion_radius)
+        other, elsewhere = select_peak(maps["quality"], mask & ~excluded)
+        index = jnp.where(elsewhere, other, index)
     grasp = grasp_at_pixel(cfg, intr, maps, index, found, depth, cam_pos, cam_rot, estimate)
-    if cfg.grasp.refine:  # static: the config says whether to refine
-        grasp = refine_grasp(cfg, intr, grasp, index, depth, cam_pos, cam_rot)
+    if g.refine:  # static: the config says whether to refine
+        refined = refine_grasp(cfg, intr, grasp, index, depth, cam_pos, cam_rot)
+        if avoid is not None:
+            back = jnp.any(valid & (jnp.sum((refined.centre[:2] - centres[:, :2]) ** 2, axis=-1)
+                                    < g.retry_exclusion_radius ** 2))
+            refined = jax.tree.map(lambda a, b: jnp.where(elsewhere & back, a, b), grasp,
+                                   refined)
+        grasp = refined
     return grasp

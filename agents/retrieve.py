@@ -99,14 +99,16 @@ def localization_tracer(env: SearchEnv, policy: Callable[[jax.Array], jax.Array]
 
 def grasp_planner(cfg: Config, network, params) -> tuple[View, Plan]:
     """(view, plan): the grasping view above an aim point and GG-CNN with the RF attention
-    mask (agents/grasp.py), both jitted."""
+    mask, away from the grasps that just failed (agents/grasp.py), both jitted once: the
+    `avoid` buffer has the fixed shape of `envs.retrieval.RetrievalState`'s."""
     from agents.grasp import grasp_camera_pose, plan_grasp
     view = jax.jit(lambda aim: grasp_camera_pose(cfg, aim))
-    plan = jax.jit(lambda depth, cam_pos, cam_rot, aim: plan_grasp(
-        network, params, cfg, depth, cam_pos, cam_rot, aim))
+    plan = jax.jit(lambda depth, cam_pos, cam_rot, aim, avoid: plan_grasp(
+        network, params, cfg, depth, cam_pos, cam_rot, aim, avoid=avoid))
     return ((lambda aim: view(jnp.asarray(aim, jnp.float32))),
-            (lambda d, p, r, a: plan(jnp.asarray(d), jnp.asarray(p), jnp.asarray(r),
-                                     jnp.asarray(a, jnp.float32))))
+            (lambda d, p, r, a, avoid: plan(
+                jnp.asarray(d), jnp.asarray(p), jnp.asarray(r), jnp.asarray(a, jnp.float32),
+                (jnp.asarray(avoid[0], jnp.float32), jnp.asarray(avoid[1], bool)))))
 
 
 def _stack(rows: list[dict]) -> dict:

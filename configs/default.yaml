@@ -91,6 +91,7 @@ grasp:  # grasping
   refine_angles: 3  # refinement: candidate angles on each side of GG-CNN's (0 keeps its angle, refining the centre and width)
   refine_one_sided: true  # refinement: an item running off the crop on one side is grasped across its seen edge, fully open
   refine_samples: 257  # refinement: depth samples along each closing line, which spans the reach either side of the pixel
+  retry_exclusion_radius: 0.02  # after a grasp that lifted nothing, pixels this near its centre in x-y are not picked (m): about a fingertip's width, a third of a small item (4-7 cm across), so a retry closes elsewhere; 0 repeats the grasp
 
 grasp_train:  # GG-CNN training
   seed: 0  # PRNG seed

@@ -15,7 +15,9 @@ ranged while lifted: a held target reads a round trip close to the antenna-to-fi
 (`rfusion_jax.verify.hold_verified`) and ends the episode; a wrong item is set aside outside the
 workspace. Before every retry the robot ranges again from the pre-grasp pose; a reading far
 from the estimate's round trip (`rfusion_jax.verify.target_moved`) triggers another
-localization round. Three consecutive grasps that lift nothing abort the episode (§9.5).
+localization round. Three consecutive grasps that lift nothing abort the episode (§9.5); until
+then each retry avoids the places that just failed: the planner gets the centres of the empty
+grasps since the last lift or localization round (`RetrievalState.avoid`).
 
 Physics choice: the re-settle runs host-side between jitted steps on MuJoCo's C engine
 (`envs.scenes.settle` with the 'rollout' backend), whatever the accelerator. It is one scene at
@@ -162,11 +164,24 @@ class RetrievalState:
     picks: int               # grasps that lifted an item (§8.3's denominator)
     attempts: int            # every grasp
     empty_streak: int        # consecutive grasps that lifted nothing (§9.5)
+    avoid_centres: np.ndarray  # (K, 3) the empty grasps since the last lift or localization
+    #                            round, newest first (K = retrieval.max_empty_grasps)
+    avoid_valid: np.ndarray    # (K,) bool: the slots of avoid_centres that hold one
     localizations: int       # localization rounds so far
     set_aside: np.ndarray    # (M,) bool: items lifted out and put aside
     done: bool
     success: bool            # the target was lifted (and, with RF, verified)
     aborted: bool            # three consecutive empty grasps (§9.5)
+
+    @property
+    def avoid(self) -> tuple[np.ndarray, np.ndarray]:
+        """The planner's `avoid` buffer: (centres (K, 3), valid (K,))."""
+        return self.avoid_centres, self.avoid_valid
+
+    def forget_failures(self) -> RetrievalState:
+        """The state with an empty `avoid` buffer (after a lift or a localization round)."""
+        return self.replace(avoid_centres=np.zeros_like(self.avoid_centres),
+                            avoid_valid=np.zeros_like(self.avoid_valid))
 
 
 def episode_metrics(state: RetrievalState) -> dict:
@@ -239,10 +254,13 @@ class RetrievalEnv:
               ) -> RetrievalState:
         """The episode after the first localization round, with the gripper empty."""
         m = int(np.asarray(task.scene.active).shape[0])
+        k = self.cfg.retrieval.max_empty_grasps
         host = jax.tree.map(np.asarray, task)
         return RetrievalState(task=host, items=np.asarray(items, np.int32), target=int(target),
                               estimate=np.asarray(estimate, np.float32), yaw=float(yaw), picks=0,
-                              attempts=0, empty_streak=0, localizations=1,
+                              attempts=0, empty_streak=0,
+                              avoid_centres=np.zeros((k, 3), np.float32),
+                              avoid_valid=np.zeros(k, bool), localizations=1,
                               set_aside=np.zeros(m, bool), done=False, success=False,
                               aborted=False)
 
@@ -254,13 +272,22 @@ class RetrievalEnv:
     def execute(self, state: RetrievalState, grasp: GraspPose) -> tuple[RetrievalState, int]:
         """Close the fingers at `grasp`; a held item is lifted out of the scene and the rest
         re-settles. Returns the state (grasp counted, not yet verified) and the held slot or
-        NO_ITEM. A held target's tag rises with the gripper by `retrieval.lift_height`."""
+        NO_ITEM. A held target's tag rises with the gripper by `retrieval.lift_height`.
+
+        An empty valid grasp's centre goes to the front of the `avoid` buffer (the oldest
+        drops out when it is full); an invalid one tried no place, so adds none. A lift
+        empties the buffer: the scene changed under the places that failed."""
         cfg = self.cfg.retrieval
         held = int(self._held(state.task.scene, jax.tree.map(jnp.asarray, grasp)))
         state = state.replace(attempts=state.attempts + 1)
         if held == NO_ITEM:
             streak = state.empty_streak + 1
             aborted = streak >= cfg.max_empty_grasps
+            if bool(grasp.valid):
+                state = state.replace(
+                    avoid_centres=np.concatenate([np.asarray(grasp.centre, np.float32)[None],
+                                                  state.avoid_centres[:-1]]),
+                    avoid_valid=np.concatenate([[True], state.avoid_valid[:-1]]))
             return state.replace(empty_streak=streak, aborted=aborted,
                                  done=aborted or state.attempts >= cfg.max_picks), held
         scene = state.task.scene
@@ -276,7 +303,8 @@ class RetrievalEnv:
             tag, axis = carry_tag(tag, axis, pos0, rot0, np.asarray(scene.pos)[t],
                                   np.asarray(scene.rot)[t])
         task = Task(scene=scene, tag=tag.astype(np.float32), tag_axis=axis.astype(np.float32))
-        return state.replace(task=task, picks=state.picks + 1, empty_streak=0), held
+        return state.replace(task=task, picks=state.picks + 1, empty_streak=0
+                             ).forget_failures(), held
 
     def lifted_wrist(self, grasp: GraspPose) -> jax.Array:
         """Wrist position holding an item: fingertips at the grasp centre, then lifted by
@@ -317,16 +345,20 @@ class RetrievalEnv:
 
 Localize = Callable[[jax.Array, Task], np.ndarray]           # (key, task) -> estimate (3,)
 View = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]  # estimate -> (cam_pos, cam_rot)
-Plan = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], GraspPose]
-#          (depth, cam_pos, cam_rot, estimate) -> grasp
+Plan = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                 tuple[np.ndarray, np.ndarray]], GraspPose]
+#          (depth, cam_pos, cam_rot, estimate, avoid) -> grasp; avoid: (centres (K, 3),
+#          valid (K,)) of grasps that just lifted nothing, to grasp elsewhere than
+#          (`agents.grasp.plan_grasp`'s avoid)
 
 
 def grasp_once(env: RetrievalEnv, key: jax.Array, state: RetrievalState, view: View,
                plan: Plan, aim: np.ndarray) -> tuple[RetrievalState, int, GraspPose, dict]:
-    """Move above `aim` in x-y, capture depth, plan a grasp there and execute it."""
+    """Move above `aim` in x-y, capture depth, plan a grasp there away from the grasps that
+    just failed (`state.avoid`) and execute it."""
     cam_pos, cam_rot = (np.asarray(a) for a in view(aim))
     depth = env.capture(key, state, cam_pos, cam_rot)
-    grasp = jax.tree.map(np.asarray, plan(depth, cam_pos, cam_rot, aim))
+    grasp = jax.tree.map(np.asarray, plan(depth, cam_pos, cam_rot, aim, state.avoid))
     state, held = env.execute(state, grasp)
     return state, held, grasp, {"depth": depth, "cam_pos": cam_pos, "cam_rot": cam_rot}
 
@@ -340,8 +372,9 @@ def run_retrieval(env: RetrievalEnv, key: jax.Array, state: RetrievalState,
     the episode, a wrong item is set aside. Before the next grasp the robot ranges from the
     pre-grasp pose and, unless `localize` is None (§8.3 keeps its injected estimate), calls
     `localize` on the scene as it is now when the target moved (at most
-    `retrieval.max_localizations` rounds in all). Returns the final state and one event dict
-    per step (for printing and drawing).
+    `retrieval.max_localizations` rounds in all), which also clears the failed grasps the
+    planner avoids. Returns the final state and one event dict per step (for printing and
+    drawing).
     """
     cfg = env.cfg.retrieval
     events = []
@@ -374,7 +407,7 @@ def run_retrieval(env: RetrievalEnv, key: jax.Array, state: RetrievalState,
         if moved and localize is not None and state.localizations < cfg.max_localizations:
             estimate = np.asarray(localize(k_loc, jax.tree.map(jnp.asarray, state.task)))
             state = state.replace(estimate=estimate.astype(np.float32),
-                                  localizations=state.localizations + 1)
+                                  localizations=state.localizations + 1).forget_failures()
             events.append({"kind": "localize", "estimate": state.estimate})
     return state, events
 

@@ -266,6 +266,12 @@ class GraspConfig(_Section):
                                     "side is grasped across its seen edge, fully open")
     refine_samples: int = _field(257, "refinement: depth samples along each closing line, "
                                  "which spans the reach either side of the pixel", lo=3)
+    retry_exclusion_radius: float = _field(0.02, "after a grasp that lifted nothing, pixels "
+                                           "this near its centre in x-y are not picked (m): "
+                                           "about a fingertip's width, a third of a small item "
+                                           "(4-7 cm across), so a retry closes elsewhere; 0 "
+                                           "repeats the grasp",
+                                           lo=0.0)
 
     def check(self):
         if self.crop_size % 12:

@@ -521,3 +521,108 @@ def test_plan_grasp_refines_only_when_configured():
     assert int(held_object(scene, g_ref, CFG.retrieval.closing_samples,
                            CFG.retrieval.grip_compliance)) == 0
     assert _fold(float(g_ref.yaw) - float(g_plain.yaw)) > 0.05
+
+
+# --- Retries: grasping away from the places that just failed ----------------------------------
+
+R_EX = CFG.grasp.retry_exclusion_radius
+
+
+def _avoid(*centres, slots=3):
+    """The `avoid` buffer of `slots` with the given centres first, the rest invalid."""
+    c = np.zeros((slots, 3), np.float32)
+    c[:len(centres)] = np.asarray(centres, np.float32).reshape(-1, 3)
+    return jnp.asarray(c), jnp.arange(slots) < len(centres)
+
+
+def _flat_view():
+    estimate = jnp.array([0.05, -0.04, 0.05])
+    cam_pos, cam_rot = grasp_camera_pose(CFG, estimate)
+    return render_depth(_flat(), cam_pos, cam_rot, INTR), cam_pos, cam_rot, estimate
+
+
+def _same(a, b):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_no_valid_failed_grasp_plans_exactly_as_without_avoid():
+    depth, cam_pos, cam_rot, estimate = _flat_view()
+    maps = _synthetic()
+    g = plan_grasp(_Maps(), maps, CFG, depth, cam_pos, cam_rot, estimate)
+    stale = (jnp.asarray(np.tile(np.asarray(g.centre), (3, 1))), jnp.zeros(3, bool))
+    _same(plan_grasp(_Maps(), maps, CFG, depth, cam_pos, cam_rot, estimate, avoid=stale), g)
+    _same(plan_grasp(_Maps(), maps, CFG, depth, cam_pos, cam_rot, estimate, avoid=_avoid()), g)
+
+
+@pytest.mark.parametrize("failed", [1, 2, 3])
+def test_a_retry_takes_the_peak_outside_the_failed_grasps(failed):
+    """Against numpy: the smoothed quality's argmax inside the 5 cm mask and at least the
+    exclusion radius (x-y) from each failed centre, the failures being the earlier retries."""
+    depth, cam_pos, cam_rot, estimate = _flat_view()
+    maps = _synthetic()
+    q = ndimage.gaussian_filter(np.asarray(maps["quality"], np.float64), CFG.grasp.sigma,
+                                mode="nearest").reshape(-1)
+    p = np.asarray(cam_pos, np.float64) + np.asarray(depth, np.float64).reshape(-1, 1) * \
+        _rays_world(cam_rot)
+    ok = np.hypot(p[:, 0] - 0.05, p[:, 1] + 0.04) <= 0.05
+    centres = []
+    for _ in range(failed):
+        g = plan_grasp(_Maps(), maps, CFG, depth, cam_pos, cam_rot, estimate,
+                       avoid=_avoid(*centres))
+        centres.append(np.asarray(g.centre))
+    g = plan_grasp(_Maps(), maps, CFG, depth, cam_pos, cam_rot, estimate, avoid=_avoid(*centres))
+    for c in centres:
+        ok &= np.hypot(p[:, 0] - c[0], p[:, 1] - c[1]) >= R_EX
+    k = int(np.argmax(np.where(ok, q, -np.inf)))
+    assert bool(g.valid) and float(g.quality) == pytest.approx(q[k], abs=1e-5)
+    np.testing.assert_allclose(g.centre[:2], p[k, :2], atol=1e-5)
+    assert min(np.hypot(*(np.asarray(g.centre[:2]) - c[:2])) for c in centres) >= R_EX - 1e-6
+
+
+def test_a_retry_with_the_whole_mask_excluded_repeats_the_grasp():
+    depth, cam_pos, cam_rot, estimate = _flat_view()
+    maps = _synthetic()
+    g = plan_grasp(_Maps(), maps, CFG, depth, cam_pos, cam_rot, estimate)
+    wide = config_from_dict({}, ["grasp.retry_exclusion_radius=0.2"])
+    _same(plan_grasp(_Maps(), maps, wide, depth, cam_pos, cam_rot, estimate,
+                     avoid=_avoid(np.asarray(estimate))), g)
+    off = config_from_dict({}, ["grasp.retry_exclusion_radius=0.0"])
+    _same(plan_grasp(_Maps(), maps, off, depth, cam_pos, cam_rot, estimate,
+                     avoid=_avoid(np.asarray(g.centre))), g)
+
+
+@pytest.mark.parametrize("yaw", [0.7, 2.0])
+def test_a_refined_retry_never_returns_onto_a_failed_grasp(yaw):
+    """A cover wider than the stroke: the refinement centres GG-CNN's pixel on the cover's
+    chord; a retry's grasp still keeps the exclusion radius from the failed one."""
+    size, _ = COVERS["tissue_box"]
+    pos = np.array([0.0, 0.0, size[2]])
+    scene = _scene([(GEOM_BOX, size, pos, _yaw(yaw))])
+    estimate = jnp.asarray(pos + [0.02, 0.0, size[2]], jnp.float32)
+    cam_pos, cam_rot = grasp_camera_pose(CFG, estimate)
+    depth = render_depth(scene, cam_pos, cam_rot, INTR)
+    maps = _synthetic(theta=0.4, width=0.5)
+    first = plan_grasp(_Maps(), maps, CFG, depth, cam_pos, cam_rot, estimate)
+    retry = plan_grasp(_Maps(), maps, CFG, depth, cam_pos, cam_rot, estimate,
+                       avoid=_avoid(np.asarray(first.centre)))
+    assert bool(first.valid) and bool(retry.valid)
+    assert np.hypot(*(np.asarray(retry.centre[:2]) - np.asarray(first.centre[:2]))) >= R_EX
+
+
+def test_plan_grasp_with_avoid_jit_equals_no_jit():
+    network, params, _ = load_ggcnn(SHIPPED, CFG)
+    bank = load_bank(ROOT / "data" / "eval_nlos_one_pile.npz")
+    tag = jnp.asarray(bank.tag_pos[0, bank.target[0]])
+    cam_pos, cam_rot = grasp_camera_pose(CFG, tag)
+    depth = render_depth(bank.task(0).scene, cam_pos, cam_rot, INTR)
+    plan = lambda d, p, r, e, a: plan_grasp(network, params, CFG, d, p, r, e,  # noqa: E731
+                                            avoid=a)
+    first = plan(depth, cam_pos, cam_rot, tag, _avoid())
+    avoid = _avoid(np.asarray(first.centre))
+    retry = plan(depth, cam_pos, cam_rot, tag, avoid)
+    for a, b in zip(jax.tree.leaves(retry),
+                    jax.tree.leaves(jax.jit(plan)(depth, cam_pos, cam_rot, tag, avoid))):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5)
+    assert bool(first.valid) and bool(retry.valid)
+    assert np.hypot(*(np.asarray(retry.centre[:2]) - np.asarray(first.centre[:2]))) >= R_EX

@@ -87,8 +87,9 @@ def grasp(centre, yaw=0.0, width=0.085, valid=True):
 
 def depth_planner(radius=0.05, stroke=0.085):
     """A non-learned planner on the depth image: the highest surface within `radius` of the
-    aim point; its top patch's centre, closing across the patch's minor axis."""
-    def plan(depth, cam_pos, cam_rot, aim):
+    aim point; its top patch's centre, closing across the patch's minor axis. It ignores
+    `avoid`: its grasp is a function of the scene alone."""
+    def plan(depth, cam_pos, cam_rot, aim, avoid):
         pts, ok = (np.asarray(a) for a in deproject(jnp.asarray(depth), INTR,
                                                     jnp.asarray(cam_pos), jnp.asarray(cam_rot)))
         ok = ok & (pts[:, 2] > 0.002)
@@ -240,7 +241,7 @@ def test_lift_removes_exactly_the_held_item_and_the_rest_resettles():
     plan = depth_planner()
     cam_pos, cam_rot = view(state.estimate)
     g = plan(env.capture(jax.random.PRNGKey(0), state, cam_pos, cam_rot), cam_pos, cam_rot,
-             state.estimate)
+             state.estimate, state.avoid)
     before = np.asarray(state.task.scene.active)
     new, held = env.execute(state, g)
     assert held != NO_ITEM and held != state.target   # the cover over the target
@@ -329,7 +330,7 @@ def test_abort_after_three_consecutive_empty_grasps():
     assert limit == 3   # §9.5
     scene, items = make_scene([("chalk_box", (0.0, 0.0, 0.02), 0.0)])
     state = env_state(env, scene, items, 0)
-    above = lambda depth, cam_pos, cam_rot, aim: grasp(np.asarray(aim) + [0, 0, 0.5])
+    above = lambda depth, cam_pos, cam_rot, aim, avoid: grasp(np.asarray(aim) + [0, 0, 0.5])
     state, events = run_retrieval(env, jax.random.PRNGKey(0), state, None, view, above)
     m = episode_metrics(state)
     assert (m["attempts"], m["picks"], m["aborted"], m["success"]) == (limit, 0, True, False)
@@ -339,7 +340,8 @@ def test_abort_after_three_consecutive_empty_grasps():
 @pytest.mark.parametrize("offset, calls", [(0.0, 0), (0.15, 1)])
 def test_relocalizes_when_the_target_moved(offset, calls):
     """An estimate 15 cm above the tag reads as a moved target before the retry: one new
-    localization round puts the estimate on the tag, and the next re-range agrees."""
+    localization round puts the estimate on the tag, and the next re-range agrees. The round
+    clears the empty grasps the planner avoids."""
     env = quiet_env()
     scene, items = make_scene([("chalk_box", (0.0, 0.0, 0.02), 0.0)])
     tag = np.array([0.0, 0.0, 0.03], np.float32)
@@ -350,12 +352,78 @@ def test_relocalizes_when_the_target_moved(offset, calls):
         asked.append(np.asarray(task.tag))
         return np.asarray(task.tag)
 
-    above = lambda depth, cam_pos, cam_rot, aim: grasp(np.asarray(aim) + [0, 0, 0.5])
+    avoided = []
+
+    def above(depth, cam_pos, cam_rot, aim, avoid):
+        avoided.append(int(np.sum(avoid[1])))
+        return grasp(np.asarray(aim) + [0, 0, 0.5])
+
     state, events = run_retrieval(env, jax.random.PRNGKey(0), state, localize, view, above)
+    assert avoided == ([0, 0, 1] if calls else [0, 1, 2])
     assert len(asked) == calls and state.localizations == 1 + calls
     assert np.allclose(state.estimate, tag + [0, 0, offset * (1 - calls)], atol=1e-6)
     moved = [e["moved"] for e in events if e["kind"] == "rerange"]
     assert moved[0] == (calls > 0) and not any(moved[1:])
+
+
+def test_the_avoid_buffer_keeps_the_empty_grasps_until_a_lift():
+    """Empty valid grasps enter the buffer newest first (the oldest drops out when full), an
+    invalid one tried no place and enters none, and a lift clears it."""
+    env = quiet_env()
+    k = env.cfg.retrieval.max_empty_grasps
+    scene, items = make_scene([("chalk_box", (0.0, 0.0, 0.02), 0.0),
+                               ("sponge", (0.2, 0.1, 0.02), 0.0)])
+    state = env_state(env, scene, items, 0)
+    assert state.avoid[0].shape == (k, 3) and not state.avoid[1].any()
+    tried = []
+    for i in range(k + 1):
+        centre = np.array([0.01 * i, -0.02, 0.5], np.float32)   # far above everything
+        state, held = env.execute(state, grasp(centre))
+        assert held == NO_ITEM
+        tried.insert(0, centre)
+        state, _ = env.execute(state, grasp(centre + 0.1, valid=False))
+        want = np.stack(tried[:k])
+        assert state.avoid[1].sum() == len(want) and state.avoid[1][:len(want)].all()
+        np.testing.assert_array_equal(state.avoid[0][:len(want)], want)
+    state, held = env.execute(state, grasp(scene.pos[1], yaw=np.pi / 2))
+    assert held == 1 and not state.avoid[1].any() and state.empty_streak == 0
+
+
+def test_retries_grasp_away_from_the_empty_grasps():
+    """GG-CNN on a shipped NLOS scene, each grasp raised out of reach so that it lifts
+    nothing: every retry's centre keeps the exclusion radius (x-y) from the grasps before it,
+    and the jitted planner agrees with plan_grasp unjitted on what it saw."""
+    from agents.ggcnn import SHIPPED, load_ggcnn
+    from agents.grasp import grasp_camera_pose, plan_grasp
+    from agents.retrieve import grasp_planner
+    network, params, _ = load_ggcnn(SHIPPED, CFG)
+    env = quiet_env()
+    bank = load_bank(ROOT / "data/eval_nlos_one_pile.npz")
+    task = bank.task(1)
+    state = env.reset(task, bank.item[1], int(bank.target[1]), np.asarray(task.tag))
+    view_gg, plan_gg = grasp_planner(CFG, network, params)
+    calls = []
+
+    def raised(depth, cam_pos, cam_rot, aim, avoid):
+        g = plan_gg(depth, cam_pos, cam_rot, aim, avoid)
+        calls.append((depth, cam_pos, cam_rot, aim, avoid, g))
+        return g.replace(centre=g.centre + jnp.array([0.0, 0.0, 0.5]))
+
+    state, events = run_retrieval(env, jax.random.PRNGKey(0), state, None, view_gg, raised)
+    centres = [np.asarray(e["grasp"].centre) for e in events if e["kind"] == "grasp"]
+    assert len(centres) == CFG.retrieval.max_empty_grasps and state.aborted
+    radius = CFG.grasp.retry_exclusion_radius
+    for i, c in enumerate(centres):
+        for before in centres[:i]:
+            assert np.hypot(*(c[:2] - before[:2])) >= radius
+    for depth, cam_pos, cam_rot, aim, avoid, g in calls:
+        np.testing.assert_allclose(cam_pos, np.asarray(grasp_camera_pose(CFG, jnp.asarray(
+            aim))[0]), atol=1e-6)
+        ref = plan_grasp(network, params, CFG, jnp.asarray(depth), jnp.asarray(cam_pos),
+                         jnp.asarray(cam_rot), jnp.asarray(aim, jnp.float32),
+                         avoid=tuple(jnp.asarray(a) for a in avoid))
+        for a, b in zip(jax.tree.leaves(ref), jax.tree.leaves(g)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5)
 
 
 @pytest.mark.parametrize("picks, success, want", [(1, True, 1.0), (3, True, 1 / 3),
