@@ -146,6 +146,7 @@ def cmd_train(args) -> int:
 
     from agents.trainer import run_training
     if os.environ.get("JAX_COORDINATOR_ADDRESS"):  # multi-host: one process per host
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU hosts; GPUs: NCCL
         jax.distributed.initialize()
     cfg = _load(args)
     out = args.resume or args.out
