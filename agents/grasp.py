@@ -306,9 +306,14 @@ def near_avoided(intrinsics: Intrinsics, cam_pos: jax.Array, cam_rot: jax.Array,
     chex.assert_rank(centres, 2)
     chex.assert_shape([centres], (valid.shape[0], 3))
     points, has_depth = deproject(depth, intrinsics, cam_pos, cam_rot)
-    d2 = jnp.sum((points[:, None, :2] - centres[None, :, :2]) ** 2, axis=-1)     # (H*W, K)
-    near = jnp.any(valid[None, :] & (d2 < radius ** 2), axis=-1)
-    return (has_depth & near).reshape(depth.shape)
+    return (has_depth & _near_any(points[:, :2], centres, valid, radius)).reshape(depth.shape)
+
+
+def _near_any(xy: jax.Array, centres: jax.Array, valid: jax.Array, radius) -> jax.Array:
+    """(...) bool: each point xy (..., 2) lies less than `radius` from one of the `valid` (K,)
+    `centres` (K, 3) in x-y."""
+    d2 = jnp.sum((xy[..., None, :] - centres[:, :2]) ** 2, axis=-1)             # (..., K)
+    return jnp.any(valid & (d2 < radius ** 2), axis=-1)
 
 
 def plan_grasp(network: GGCNN, params, cfg: Config, depth: jax.Array, cam_pos: jax.Array,
@@ -355,8 +360,7 @@ def plan_grasp(network: GGCNN, params, cfg: Config, depth: jax.Array, cam_pos: j
     if g.refine:  # static: the config says whether to refine
         refined = refine_grasp(cfg, intr, grasp, index, depth, cam_pos, cam_rot)
         if avoid is not None:
-            back = jnp.any(valid & (jnp.sum((refined.centre[:2] - centres[:, :2]) ** 2, axis=-1)
-                                    < g.retry_exclusion_radius ** 2))
+            back = _near_any(refined.centre[:2], centres, valid, g.retry_exclusion_radius)
             refined = jax.tree.map(lambda a, b: jnp.where(elsewhere & back, a, b), grasp,
                                    refined)
         grasp = refined

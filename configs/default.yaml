@@ -86,7 +86,7 @@ grasp:  # grasping
   stroke: 0.085  # gripper stroke (m): Robotiq 2F-85
   width_margin: 0.01  # opening beyond the predicted width (m), up to the stroke
   grasp_depth: 0.02  # fingertips close this far below the surface seen (m), at most half the height above the table
-  refine: true  # refine GG-CNN's grasp on the depth crop: the shortest chord of the top item bounded within reach, among angles about GG-CNN's
+  refine: true  # refine GG-CNN's grasp on the depth crop: centre it on the top item's chord, across the direction its chords at angles about GG-CNN's fit
   refine_angle_step_deg: 10.0  # refinement: spacing of the candidate closing angles about GG-CNN's (deg)
   refine_angles: 3  # refinement: candidate angles on each side of GG-CNN's (0 keeps its angle, refining the centre and width)
   refine_one_sided: true  # refinement: an item running off the crop on one side is grasped across its seen edge, fully open

@@ -255,8 +255,9 @@ class GraspConfig(_Section):
                                  lo=0.0)
     grasp_depth: float = _field(0.02, "fingertips close this far below the surface seen (m), "
                                 "at most half the height above the table", lo=0.0)
-    refine: bool = _field(True, "refine GG-CNN's grasp on the depth crop: the shortest chord of "
-                          "the top item bounded within reach, among angles about GG-CNN's")
+    refine: bool = _field(True, "refine GG-CNN's grasp on the depth crop: centre it on the top "
+                          "item's chord, across the direction its chords at angles about "
+                          "GG-CNN's fit")
     refine_angle_step_deg: float = _field(10.0, "refinement: spacing of the candidate closing "
                                           "angles about GG-CNN's (deg)", lo=0.0, lo_open=True,
                                           hi=90.0)
