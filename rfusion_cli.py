@@ -56,10 +56,10 @@ def cmd_demo(args) -> int:
     from agents.baselines import array_scan
     from agents.dqn import greedy_policy, load_policy
     from agents.evaluate import greedy_episode
-    from agents.retrieve import demo_retrieval
+    from agents.retrieve import GRASPING, demo_retrieval
     from envs.scenes import CATEGORIES, load_bank
     from envs.search import SearchEnv
-    from rfusion_jax.config import config_from_dict, to_dict
+    from rfusion_jax.config import load_config, with_sections
     from rfusion_jax.viz import save_demo_figure
 
     if args.episodes < 1:
@@ -70,7 +70,7 @@ def cmd_demo(args) -> int:
     print(f"   figure: {figure}")
 
     cfg, network, params, header = load_policy(args.policy)
-    cfg = config_from_dict(to_dict(cfg), args.overrides)
+    cfg = with_sections(cfg, load_config(DEFAULT_CONFIG), GRASPING, args.overrides)
     env = SearchEnv(cfg)
     policy = greedy_policy(network, params)
     methods = {"rfusion": jax.jit(jax.vmap(greedy_episode(env, policy))),
@@ -232,8 +232,10 @@ def cmd_eval(args) -> int:
         if args.retrieval:
             from agents.report import add_retrieval
             from agents.retrieve import run_retrieval_eval
+            from rfusion_jax.config import load_config
             retrieval = run_retrieval_eval(
-                None, args.policy, args.ggcnn, banks, args.seed, Path(args.out) / "retrieval",
+                load_config(DEFAULT_CONFIG, args.overrides), args.policy, args.ggcnn, banks,
+                args.seed, Path(args.out) / "retrieval",
                 progress=lambda msg: bar.update(task, description=msg))
             add_retrieval(args.out, retrieval)
             result["retrieval"] = json.loads((Path(args.out) / "summary.json").read_text())[
@@ -264,7 +266,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--policy", type=Path, default=ROOT / "checkpoints" / "policy.msgpack",
                       help="policy file (default: the shipped one)")
     demo.add_argument("--set", dest="overrides", action="append", default=[],
-                      metavar="KEY=VALUE", help="override a value of the policy's config")
+                      metavar="KEY=VALUE", help="override a value of the policy's config (its "
+                      "grasp and retrieval sections are configs/default.yaml's)")
     demo.add_argument("--episodes", type=int, default=4,
                       help="scenes per category (default: %(default)s)")
     demo.add_argument("--ggcnn", type=Path, default=ROOT / "checkpoints" / "ggcnn.msgpack",

@@ -2,7 +2,7 @@
 attention mask, and the best grasp inside it as a world gripper pose.
 
 After localization the gripper moves above the estimate in x-y (§5); the wrist camera looks
-straight down from `env.pregrasp_height` above it (`grasp_camera_pose`). Its depth crop, the
+straight down from `grasp.view_height` above it (`grasp_camera_pose`). Its depth crop, the
 central square of the D415 view (`grasp.crop_fov_deg`) at `grasp.crop_size` px, goes through
 GG-CNN; a circular binary mask of radius 5 cm about the estimate (§6.3), or one adapted to the
 target's size (§5 fn. 10), selects which pixels may be grasped; the highest-quality pixel inside
@@ -39,9 +39,9 @@ def top_down_view(target: jax.Array, height: jax.Array | float, yaw: jax.Array |
 
 
 def grasp_camera_pose(cfg: Config, estimate: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """The grasping view (§5): the camera `env.pregrasp_height` straight above the estimate,
+    """The grasping view (§5): the camera `grasp.view_height` straight above the estimate,
     image x along world x. The wrist sits at cam_pos - wrist.camera_offset."""
-    return top_down_view(estimate, cfg.env.pregrasp_height)
+    return top_down_view(estimate, cfg.grasp.view_height)
 
 
 def attention_radius(cfg: Config, object_extent: jax.Array | float | None = None):
@@ -58,14 +58,16 @@ def attention_radius(cfg: Config, object_extent: jax.Array | float | None = None
 
 
 def attention_mask(intrinsics: Intrinsics, cam_pos: jax.Array, cam_rot: jax.Array,
-                   depth: jax.Array, estimate: jax.Array, radius) -> jax.Array:
+                   depth: jax.Array, estimate: jax.Array, radius,
+                   min_height: float = 0.0) -> jax.Array:
     """(H, W) bool: pixels with a depth return whose surface point lies within `radius` of the
-    RF estimate in x-y (§5: a circular binary mask centred at the item's location). The circle
-    is horizontal, so a target under a pile selects what lies on top of it (decluttering)."""
+    RF estimate in x-y (§5: a circular binary mask centred at the item's location) and at least
+    `min_height` above the table (z = 0: the table itself is never grasped). The circle is
+    horizontal, so a target under a pile selects what lies on top of it (decluttering)."""
     chex.assert_shape([estimate], (3,))
     points, valid = deproject(depth, intrinsics, cam_pos, cam_rot)
     near = jnp.sum((points[:, :2] - estimate[:2]) ** 2, axis=-1) <= radius ** 2
-    return (valid & near).reshape(depth.shape)
+    return (valid & near & (points[:, 2] >= min_height)).reshape(depth.shape)
 
 
 def image_angle(cam_rot: jax.Array, direction: jax.Array) -> jax.Array:
@@ -348,7 +350,7 @@ def plan_grasp(network: GGCNN, params, cfg: Config, depth: jax.Array, cam_pos: j
     maps = network.apply(params, depth[None, :, :, None])
     maps = post_process({k: v[0] for k, v in maps.items()}, g.sigma)
     mask = attention_mask(intr, cam_pos, cam_rot, depth, estimate,
-                          attention_radius(cfg, object_extent))
+                          attention_radius(cfg, object_extent), g.min_surface_height)
     index, found = select_peak(maps["quality"], mask)
     if avoid is not None:  # static: whether the caller keeps failed grasps
         centres, valid = avoid

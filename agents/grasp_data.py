@@ -16,7 +16,7 @@ agree) and a box lies within `max_tilt_deg` of flat; only pixels that see the ob
 labelled (occluded parts are not). Where any angle works the angle maps get no loss weight.
 
 Augmentation is done by the camera, exactly: rotation is the camera's yaw, zoom its height
-(scaled about `env.pregrasp_height`), and the crop centre is the tag plus an estimate error.
+(scaled about `grasp.view_height`), and the crop centre is the tag plus an estimate error.
 """
 
 from __future__ import annotations
@@ -216,7 +216,7 @@ def render_crop(key: jax.Array, scene: Scene, tag: jax.Array, cfg: Config, augme
         estimate = tag + t.estimate_noise * jax.random.normal(k_err, (3,))
         yaw = jax.random.uniform(k_yaw, (), maxval=2 * jnp.pi) if t.rotate else 0.0
         zoom = jax.random.uniform(k_zoom, (), minval=t.zoom_min, maxval=t.zoom_max)
-        cam_pos, cam_rot = top_down_view(estimate, cfg.env.pregrasp_height * zoom, yaw)
+        cam_pos, cam_rot = top_down_view(estimate, cfg.grasp.view_height * zoom, yaw)
     else:
         estimate = tag
         cam_pos, cam_rot = grasp_camera_pose(cfg, estimate)

@@ -99,7 +99,8 @@ def _predictor(network: GGCNN, cfg: Config):
         loss = ggcnn_loss(params, network, depth[None], jax.tree.map(lambda m: m[None], maps))
         out = network.apply(params, depth[None, :, :, None])
         pp = post_process({k: v[0] for k, v in out.items()}, g.sigma)
-        mask = attention_mask(intr, cam_pos, cam_rot, depth, estimate, g.attention_radius)
+        mask = attention_mask(intr, cam_pos, cam_rot, depth, estimate, g.attention_radius,
+                              g.min_surface_height)
         rows = []
         for m in (jnp.ones_like(mask), mask):
             index, found = select_peak(pp["quality"], m)

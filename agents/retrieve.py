@@ -16,7 +16,6 @@ and for the retrieval, so methods share scenes, start poses and noise.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from collections.abc import Callable
 from pathlib import Path
@@ -39,9 +38,12 @@ from envs.retrieval import (
 )
 from envs.scenes import CATEGORIES, Bank
 from envs.search import SearchEnv
-from rfusion_jax.config import Config
+from rfusion_jax.config import Config, with_sections
 
 FIG10_ERRORS = (0.01, 0.02, 0.04, 0.08)  # §8.3: injected localization errors (m)
+# The config sections of grasping and the retrieval loop: not the search policy's (it never
+# sees them), so they come from the config in use rather than the policy file's header.
+GRASPING = ("grasp", "retrieval")
 # The paper's numbers, beside ours in every JSON: Fig. 10 mean efficiencies (§8.3), Fig. 14
 # median picks where the text states them (§9.3), Table 2 successes of 10 trials (§9.5), and
 # the median picks of vision-only mechanical search on piles like these ([5], §9.3).
@@ -201,7 +203,7 @@ def run_retrieval_eval(cfg: Config | None, policy_path, ggcnn_path, bank_paths, 
     say = progress or (lambda msg: None)
     pcfg, qnet, qparams, _ = load_policy(policy_path)
     if cfg is not None:
-        pcfg = dataclasses.replace(pcfg, grasp=cfg.grasp, retrieval=cfg.retrieval)
+        pcfg = with_sections(pcfg, cfg, GRASPING)
     planner_name = "given" if planner is not None else f"GG-CNN {ggcnn_path}"
     if planner is None:
         planner = grasp_planner(pcfg, *load_ggcnn(ggcnn_path, pcfg)[:2])

@@ -47,10 +47,13 @@ from rfusion_jax.camera import intrinsics_from_config, ray_geom, render_depth
 from rfusion_jax.config import Config
 from rfusion_jax.rf import sample_range
 from rfusion_jax.types import GraspPose, Intrinsics, RangeReading, Scene, pytree_dataclass
-from rfusion_jax.verify import hold_verified, target_absent, target_moved
+from rfusion_jax.verify import any_hold_verified, hold_decided, target_moved
 
 _RAY_TOP, _RAY_BOTTOM = 2.0, -1.0  # vertical rays start above / below everything (m)
 NO_ITEM = -1
+# An unreadable hold is ranged from beside the pile towards the workspace centre, then a quarter
+# turn about the estimate: a tag in the pile unreadable from one side may read from the other.
+BESIDE_TURNS = (0.0, np.pi / 2)
 
 
 # --- Which item the closing fingers hold (pure, jittable) ---------------------------------------
@@ -220,9 +223,11 @@ class RetrievalEnv:
         def verify(key, tag, tag_axis, grasp):
             wrist = self.lifted_wrist(grasp)
             tx, rx, axis = antennas(cfg, wrist, grasp.yaw)
-            reading = sample_range(key, tag, tx, rx, tag_axis, axis, cfg.rf)
+            readings = jax.vmap(lambda k: sample_range(k, tag, tx, rx, tag_axis, axis, cfg.rf))(
+                jax.random.split(key, r.verify_readings))
             fingertip = grasp.centre + jnp.array([0.0, 0.0, r.lift_height])
-            return reading, hold_verified(reading, fingertip, tx, rx, r.verify_tolerance)
+            index, ok = any_hold_verified(readings, fingertip, tx, rx, r.verify_tolerance)
+            return jax.tree.map(lambda x: x[index], readings), ok
 
         def rerange(key, tag, tag_axis, estimate, yaw, test):
             wrist = estimate + jnp.array([0.0, 0.0, cfg.env.pregrasp_height])
@@ -230,10 +235,13 @@ class RetrievalEnv:
             tx, rx, _ = antennas(cfg, wrist, yaw)
             return reading, test(reading, estimate, tx, rx, r.relocalize_tolerance)
 
-        def absent(key, tag, tag_axis, estimate, grasp, held_target):
+        def beside(key, tag, tag_axis, estimate, grasp, held_target, turn):
+            """A reading from beside the pre-grasp pose, `turn` about z from the direction to
+            the workspace centre, holding the item; and that pose's fingertips, tx, rx."""
             k_held, k_pile = jax.random.split(key)
             toward = -estimate[:2] / jnp.maximum(jnp.linalg.norm(estimate[:2]), 1e-6)
             toward = jnp.where(jnp.linalg.norm(estimate[:2]) > 1e-6, toward, jnp.array([1.0, 0]))
+            toward = yaw_matrix(turn)[:2, :2] @ toward
             wrist = jnp.clip(estimate + jnp.concatenate([r.absent_offset * toward, jnp.array(
                 [cfg.env.pregrasp_height])]), jnp.asarray(cfg.workspace.reach_lower),
                 jnp.asarray(cfg.workspace.reach_upper))
@@ -245,7 +253,15 @@ class RetrievalEnv:
             pile, yaw = range_with_rotation(k_pile, cfg, tag, tag_axis, wrist, grasp.yaw)
             reading = jax.tree.map(lambda a, b: jnp.where(held_target, a, b), held, pile)
             tx, rx, _ = antennas(cfg, wrist, jnp.where(held_target, grasp.yaw, yaw))
-            return reading, target_absent(reading, estimate, tx, rx, r.relocalize_tolerance)
+            fingertip = wrist + yaw_matrix(grasp.yaw) @ jnp.asarray(r.fingertip_offset)
+            return reading, fingertip, tx, rx
+
+        def absent(key, tag, tag_axis, estimate, grasp, held_target):
+            readings, fingertips, tx, rx = jax.vmap(
+                lambda k, turn: beside(k, tag, tag_axis, estimate, grasp, held_target, turn))(
+                jax.random.split(key, len(BESIDE_TURNS)), jnp.asarray(BESIDE_TURNS))
+            index, held = hold_decided(readings, fingertips, tx, rx, r.verify_tolerance)
+            return jax.tree.map(lambda x: x[index], readings), held
 
         self._verify, self._absent = jax.jit(verify), jax.jit(absent)
         self._rerange = jax.jit(lambda *a: rerange(*a, target_moved))
@@ -315,8 +331,9 @@ class RetrievalEnv:
 
     def verify(self, key: jax.Array, state: RetrievalState, grasp: GraspPose
                ) -> tuple[RangeReading, bool]:
-        """A reading of the target's tag from the lifted wrist, and whether it says the target
-        is in the gripper (§5 Grasping Verification)."""
+        """`retrieval.verify_readings` readings of the target's tag from the lifted wrist: the
+        one that decided, and whether one says the target is in the gripper (§5 Grasping
+        Verification, `rfusion_jax.verify.any_hold_verified`)."""
         reading, ok = self._verify(key, state.task.tag, state.task.tag_axis,
                                    jax.tree.map(jnp.asarray, grasp))
         return jax.tree.map(np.asarray, reading), bool(ok)
@@ -331,14 +348,15 @@ class RetrievalEnv:
 
     def absent(self, key: jax.Array, state: RetrievalState, grasp: GraspPose, held: int
                ) -> tuple[RangeReading, bool]:
-        """The hold check when the held tag is unreadable (§5): a reading from beside the
+        """The hold check when the held tag is unreadable (§5): readings from beside the
         pre-grasp pose (`retrieval.absent_offset` towards the workspace centre, where a dipole
-        unreadable from straight above reads), rotating while invalid, with the gripper still
-        holding slot `held`; and whether the target no longer answers at its estimate
-        (`rfusion_jax.verify.target_absent`)."""
-        reading, gone = self._absent(key, state.task.tag, state.task.tag_axis, state.estimate,
+        unreadable from straight above reads, then a quarter turn about the estimate,
+        `BESIDE_TURNS`), rotating while invalid, with the gripper still holding slot `held`;
+        the reading that decided and whether the target is held
+        (`rfusion_jax.verify.hold_decided`)."""
+        reading, held = self._absent(key, state.task.tag, state.task.tag_axis, state.estimate,
                                      jax.tree.map(jnp.asarray, grasp), held == state.target)
-        return jax.tree.map(np.asarray, reading), bool(gone)
+        return jax.tree.map(np.asarray, reading), bool(held)
 
 
 # --- The loops ---------------------------------------------------------------------------------

@@ -8,11 +8,12 @@ ran: `SearchEnv.update` (carve, fuse, trilaterate), `SearchEnv.is_done` (the sto
 §8.2), `SearchEnv.observation` and the greedy Q-network; move to the chosen point of the action
 grid (clipped to the reach box, `SearchEnv.clip_to_reach`).
 
-Grasp (§5). Move so that the camera looks down from `env.pregrasp_height` above the estimate
+Grasp (§5). Move so that the camera looks down from `grasp.view_height` above the estimate
 (`agents.grasp.grasp_camera_pose`), plan with GG-CNN inside the RF attention mask
 (`agents.grasp.plan_grasp`), open to the planned width, descend until the fingertips reach the
 grasp centre, close, lift by `retrieval.lift_height` and verify by ranging
-(`rfusion_jax.verify.hold_verified`) and by the gripper's object detection.
+(`rfusion_jax.verify.any_hold_verified`, `retrieval.verify_readings` readings) and by the
+gripper's object detection.
 
 Safety. Every move is checked before it is sent (`hardware.safety.check_move`: reach box, grasp
 floor, speed and acceleration caps, top-down rotation); every device call runs under a watchdog
@@ -365,7 +366,7 @@ class Runner:
     def grasp(self, estimate: np.ndarray) -> str:
         """View, plan, grasp and verify once above `estimate` (§5); returns the status."""
         from agents.grasp import grasp_camera_pose, grasp_intrinsics
-        from rfusion_jax.verify import hold_verified
+        from rfusion_jax.verify import any_hold_verified
         cfg, r = self.cfg, self.cfg.retrieval
         view_pos, view_rot = grasp_camera_pose(cfg, jnp.asarray(estimate, jnp.float32))
         view_yaw = wrist_yaw(np.asarray(view_rot) @ np.diag([1.0, -1.0, -1.0]))
@@ -398,13 +399,17 @@ class Runner:
         self.backend.call("gripper", "close")
         wrist, yaw = self.move(above, g_yaw, "lift")
         detected, _ = self.backend.call("gripper", "object_detected")
-        reading = to_range_reading(cfg, self._fresh("ranger", "read", cfg.hardware.epc))
+        readings = [to_range_reading(cfg, self._fresh("ranger", "read", cfg.hardware.epc))
+                    for _ in range(r.verify_readings)]
+        readings = jax.tree.map(lambda *x: jnp.stack(x), *readings)
         tx, rx, _ = antennas(cfg, jnp.asarray(wrist, jnp.float32), jnp.asarray(yaw, jnp.float32))
         fingertip = wrist + wrist_rotation(yaw) @ np.asarray(r.fingertip_offset)
-        verified = bool(hold_verified(reading, jnp.asarray(fingertip, jnp.float32), tx, rx,
-                                      r.verify_tolerance))
+        _, verified = any_hold_verified(readings, jnp.asarray(fingertip, jnp.float32), tx, rx,
+                                        r.verify_tolerance)
+        verified = bool(verified)
         self.rec.write("verify", detected=bool(detected), verified=verified,
-                       round_trip=np.asarray(reading.round_trip), valid=np.asarray(reading.valid))
+                       round_trip=np.asarray(readings.round_trip),
+                       valid=np.asarray(readings.valid))
         if not detected:
             return "empty grasp"
         return "retrieved" if verified else "wrong item"
@@ -506,12 +511,11 @@ def file_hash(path: Path) -> str:
 
 def robot_config(policy_cfg: Config, robot_cfg: Config, overrides=()) -> Config:
     """The policy's config (what it was trained with) with the robot's own sections
-    (`workspace`, `wrist`, `retrieval`, `hardware`) from the robot's config, then `overrides`."""
-    from rfusion_jax.config import config_from_dict, to_dict
-    data = to_dict(policy_cfg)
-    for section in ("workspace", "wrist", "retrieval", "hardware"):
-        data[section] = to_dict(getattr(robot_cfg, section))
-    return config_from_dict(data, overrides)
+    (`workspace`, `wrist`, `grasp`, `retrieval`, `hardware`) from the robot's config, then
+    `overrides`."""
+    from rfusion_jax.config import with_sections
+    return with_sections(policy_cfg, robot_cfg,
+                         ("workspace", "wrist", "grasp", "retrieval", "hardware"), overrides)
 
 
 def run_robot(robot: str, config_path, overrides, policy_path, seed: int, out_dir,

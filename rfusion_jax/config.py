@@ -247,6 +247,12 @@ class GraspConfig(_Section):
                             lo=12)
     crop_fov_deg: float = _field(40.0, "field of view of the crop (deg): the central square of "
                                  "the D415 view", lo=1.0, hi=179.0)
+    view_height: float = _field(0.4, "height of the grasping view's camera above the estimate "
+                                "(m), §5: from the 0.3 m pre-grasp height a buried target's "
+                                "cover, 10-25 cm up, fills the 40° crop and hides its edges",
+                                lo=0.0, lo_open=True)
+    min_surface_height: float = _field(0.005, "pixels whose surface lies below this height "
+                                       "(m) are the table, never a grasp", lo=0.0)
     sigma: float = _field(2.0, "Gaussian σ smoothing GG-CNN's output maps (px)", lo=0.0)
     max_width_px: float = _field(64.0, "gripper opening (px) that width 1 stands for",
                                  lo=0.0, lo_open=True)
@@ -261,8 +267,10 @@ class GraspConfig(_Section):
     refine_angle_step_deg: float = _field(10.0, "refinement: spacing of the candidate closing "
                                           "angles about GG-CNN's (deg)", lo=0.0, lo_open=True,
                                           hi=90.0)
-    refine_angles: int = _field(3, "refinement: candidate angles on each side of GG-CNN's "
-                                "(0 keeps its angle, refining the centre and width)", lo=0)
+    refine_angles: int = _field(9, "refinement: candidate angles on each side of GG-CNN's "
+                                "(0 keeps its angle, refining the centre and width); 9 of "
+                                "10° span every closing direction, which GG-CNN's angle on a "
+                                "cover filling the crop misses by 70° (median)", lo=0)
     refine_one_sided: bool = _field(True, "refinement: an item running off the crop on one "
                                     "side is grasped across its seen edge, fully open")
     refine_samples: int = _field(257, "refinement: depth samples along each closing line, "
@@ -334,6 +342,8 @@ class RetrievalConfig(_Section):
     verify_tolerance: float = _field(0.15, "a held target reads within this of the antenna-to-"
                                      "fingertip round trip (m), §5 Grasping Verification",
                                      lo=0.0, lo_open=True)
+    verify_readings: int = _field(3, "readings from the lifted wrist; the hold is verified "
+                                  "when one matches (multipath only lengthens a path)", lo=1)
     absent_offset: float = _field(0.25, "an unreadable hold is checked from this far beside the "
                                   "pre-grasp pose (m), where a vertical dipole reads", lo=0.0)
     relocalize_tolerance: float = _field(0.07, "re-localize when the reading before a retry "
@@ -622,6 +632,17 @@ def load_config(path: str | Path, overrides: Sequence[str] = ()) -> Config:
     return config_from_dict(data, overrides)
 
 
+def with_sections(cfg: Config, source: Config, sections: Sequence[str],
+                  overrides: Sequence[str] = ()) -> Config:
+    """`cfg` with the named top-level `sections` taken from `source`, then dotted `overrides`:
+    e.g. a policy's config (what it was trained with) with the grasping or the robot's own
+    sections from the config in use."""
+    data = to_dict(cfg)
+    for section in sections:
+        data[section] = to_dict(getattr(source, section))
+    return config_from_dict(data, overrides)
+
+
 def to_dict(cfg: Any) -> dict:
     """The config as plain nested dicts and lists (YAML/JSON-ready)."""
     return json.loads(json.dumps(dataclasses.asdict(cfg)))
@@ -651,5 +672,5 @@ __all__ = [
     "GraspConfig", "GraspTrainConfig", "HardwareConfig", "LocalizeConfig", "RFConfig",
     "RetrievalConfig", "RewardConfig", "ScenesConfig", "TrainConfig",
     "WorkspaceConfig", "WristConfig", "config_from_dict", "config_hash", "describe",
-    "load_config", "to_dict",
+    "load_config", "to_dict", "with_sections",
 ]

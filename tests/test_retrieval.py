@@ -42,7 +42,7 @@ from rfusion_jax.types import (
     RangeReading,
     Scene,
 )
-from rfusion_jax.verify import hold_verified, target_absent, target_moved
+from rfusion_jax.verify import any_hold_verified, hold_decided, hold_verified, target_moved
 
 ROOT = Path(__file__).resolve().parents[1]
 CFG = Config()
@@ -271,14 +271,40 @@ def test_verify_functions_against_numpy(seed):
             near = abs(delta) <= tol
             assert bool(hold_verified(reading, p, tx, rx, tol)) == (valid and near)
             assert bool(target_moved(reading, p, tx, rx, tol)) == (valid and not near)
-            assert bool(target_absent(reading, p, tx, rx, tol)) == (not valid or not near)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_checks_of_several_readings_against_numpy(seed):
+    """any_hold_verified (readings from one pose) and hold_decided (one reading per pose)
+    against a numpy reading of their rules."""
+    rng = np.random.default_rng(seed)
+    n, tol = 4, 0.1
+    tx, rx, tips = rng.normal(size=(3, n, 3))
+    delta = rng.choice([0.0, 0.05, -0.08, 0.2, -0.3], size=n)
+    valid = rng.random(n) < 0.6
+    near = np.abs(delta) <= tol
+
+    def readings(ref):
+        return RangeReading(round_trip=jnp.asarray(ref + delta, jnp.float32),
+                            snr_db=jnp.zeros(n), valid=jnp.asarray(valid))
+
+    one = np.linalg.norm(tips[0] - tx[0]) + np.linalg.norm(tips[0] - rx[0])
+    index, ok = any_hold_verified(readings(np.full(n, one)), tips[0], tx[0], rx[0], tol)
+    match = valid & near
+    want = np.argmax(match) if match.any() else (np.argmax(valid) if valid.any() else 0)
+    assert bool(ok) == match.any() and int(index) == want
+
+    each = np.linalg.norm(tips - tx, axis=1) + np.linalg.norm(tips - rx, axis=1)
+    index, held = hold_decided(readings(each), tips, tx, rx, tol)
+    first = np.argmax(valid) if valid.any() else 0
+    assert int(index) == first
+    assert bool(held) == (bool(near[first]) if valid.any() else True)
 
 
 @pytest.mark.parametrize("tag_axis", [(1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)])
 def test_verification_tells_target_from_distractor(tag_axis):
     """Lifting the target verifies; lifting the item beside it does not. Where the held tag is
-    unreadable (its dipole across the antennas), the target is found absent from its
-    estimate instead."""
+    unreadable (its dipole across the antennas), the readings from beside the pile decide."""
     from envs.search import antennas
     env = quiet_env()
     scene, items = make_scene([("chalk_box", (0.0, 0.0, 0.02), 0.0),
