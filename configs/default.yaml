@@ -81,6 +81,8 @@ grasp:  # grasping
   attention_size_scale: 0.5  # adapted radius: max(attention_radius, this x the target's longest extent)
   crop_size: 96  # side of the square GG-CNN depth crop (px), a multiple of 12
   crop_fov_deg: 40.0  # field of view of the crop (deg): the central square of the D415 view
+  view_height: 0.4  # height of the grasping view's camera above the estimate (m), §5: from the 0.3 m pre-grasp height a buried target's cover, 10-25 cm up, fills the 40° crop and hides its edges
+  min_surface_height: 0.005  # pixels whose surface lies below this height (m) are the table, never a grasp
   sigma: 2.0  # Gaussian σ smoothing GG-CNN's output maps (px)
   max_width_px: 64.0  # gripper opening (px) that width 1 stands for
   stroke: 0.085  # gripper stroke (m): Robotiq 2F-85
@@ -88,7 +90,7 @@ grasp:  # grasping
   grasp_depth: 0.02  # fingertips close this far below the surface seen (m), at most half the height above the table
   refine: true  # refine GG-CNN's grasp on the depth crop: centre it on the top item's chord, across the direction its chords at angles about GG-CNN's fit
   refine_angle_step_deg: 10.0  # refinement: spacing of the candidate closing angles about GG-CNN's (deg)
-  refine_angles: 3  # refinement: candidate angles on each side of GG-CNN's (0 keeps its angle, refining the centre and width)
+  refine_angles: 9  # refinement: candidate angles on each side of GG-CNN's (0 keeps its angle, refining the centre and width); 9 of 10° span every closing direction, which GG-CNN's angle on a cover filling the crop misses by 70° (median)
   refine_one_sided: true  # refinement: an item running off the crop on one side is grasped across its seen edge, fully open
   refine_samples: 257  # refinement: depth samples along each closing line, which spans the reach either side of the pixel
   retry_exclusion_radius: 0.02  # after a grasp that lifted nothing, pixels this near its centre in x-y are not picked (m): about a fingertip's width, a third of a small item (4-7 cm across), so a retry closes elsewhere; 0 repeats the grasp
@@ -118,7 +120,8 @@ retrieval:  # retrieval loop
   closing_samples: 64  # points along the closing line that find the held item
   grip_compliance: 0.06  # an item this much wider than the opening still fits (m): the paper's occluders fold, ours are rigid
   lift_height: 0.2  # the gripper rises this far with what it holds (m), §5
-  verify_tolerance: 0.15  # a held target reads within this of the antenna-to-fingertip round trip (m), §5 Grasping Verification
+  verify_tolerance: 0.2  # a held target reads within this of the antenna-to-fingertip round trip (m), §5 Grasping Verification: its tag may sit half an item's length (12 cm) from the fingertips, a tag left in the pile reads at least twice lift_height (0.4 m) longer
+  verify_readings: 3  # readings from the lifted wrist; the hold is verified when one matches (multipath only lengthens a path)
   absent_offset: 0.25  # an unreadable hold is checked from this far beside the pre-grasp pose (m), where a vertical dipole reads
   relocalize_tolerance: 0.07  # re-localize when the reading before a retry is this far from the estimate's round trip (m), §5
   max_empty_grasps: 3  # abort after this many consecutive grasps that lift nothing, §9.5

@@ -339,9 +339,11 @@ class RetrievalConfig(_Section):
                                     "fits (m): the paper's occluders fold, ours are rigid", lo=0.0)
     lift_height: float = _field(0.2, "the gripper rises this far with what it holds (m), §5",
                                 lo=0.0, lo_open=True)
-    verify_tolerance: float = _field(0.15, "a held target reads within this of the antenna-to-"
-                                     "fingertip round trip (m), §5 Grasping Verification",
-                                     lo=0.0, lo_open=True)
+    verify_tolerance: float = _field(0.2, "a held target reads within this of the antenna-to-"
+                                     "fingertip round trip (m), §5 Grasping Verification: its "
+                                     "tag may sit half an item's length (12 cm) from the "
+                                     "fingertips, a tag left in the pile reads at least twice "
+                                     "lift_height (0.4 m) longer", lo=0.0, lo_open=True)
     verify_readings: int = _field(3, "readings from the lifted wrist; the hold is verified "
                                   "when one matches (multipath only lengthens a path)", lo=1)
     absent_offset: float = _field(0.25, "an unreadable hold is checked from this far beside the "
