@@ -231,6 +231,21 @@ def across_angle(angles: jax.Array, chords: jax.Array, bounded: jax.Array):
     return jnp.where(fit, jnp.arctan2(b, jnp.where(fit, a, 1.0)), 0.0), fit
 
 
+# The strip fits of `refine_grasp` use the lines within this of the shortest one: those cross a
+# cover's two long sides (through its middle, every line within atan(length / width) >= 59° of
+# across does, for the 10-25 cm covers), where lines along it would end on its short ends.
+FIT_HALF_WIDTH = jnp.deg2rad(30.0)
+
+
+def near_shortest(angles: jax.Array, lengths: jax.Array, ok: jax.Array):
+    """The angles (K,) of closing lines as seen from the shortest `ok` one, folded into
+    (-π/2, π/2] about it (a line at φ + π is the line at φ), and which `ok` lines lie within
+    `FIT_HALF_WIDTH` of it: the inputs of a strip fit (`across_angle`)."""
+    shortest = angles[jnp.argmin(jnp.where(ok, lengths, jnp.inf))]
+    rel = jnp.pi / 2 - jnp.mod(jnp.pi / 2 - (angles - shortest), jnp.pi)
+    return shortest + rel, ok & (jnp.abs(rel) <= FIT_HALF_WIDTH)
+
+
 def refine_grasp(cfg: Config, intrinsics: Intrinsics, grasp: GraspPose, index: jax.Array,
                  depth: jax.Array, cam_pos: jax.Array, cam_rot: jax.Array) -> GraspPose:
     """GG-CNN's grasp refined on the depth crop, as grasp pipelines do after the network's
@@ -240,16 +255,16 @@ def refine_grasp(cfg: Config, intrinsics: Intrinsics, grasp: GraspPose, index: j
     Along the closing lines through pixel `index` at the closing angles
     `grasp.refine_angle_step_deg` x (-n..n) about GG-CNN's (n = `grasp.refine_angles`), the
     top item's chord at the grasp's closing height (`closing_chord`: `grasp.refine_samples`
-    samples over the reach `grasp_reach` either side). The chords give the across direction
-    (`across_angle`); its chord, when ok, is taken (one estimate from every chord, steadier
+    samples over the reach `grasp_reach` either side). The chords within `FIT_HALF_WIDTH` of
+    the shortest give the across direction (`near_shortest`, `across_angle`); its chord, when ok, is taken (one estimate from every chord, steadier
     than the shortest of them, which pixel steps blur); else the shortest ok chord among the
     candidates. The grasp is centred on the chord's midpoint (at GG-CNN's height) and opens
     chord + `grasp.width_margin`, up to the stroke.
 
     With no ok chord and `grasp.refine_one_sided`, an item that runs off the crop on one side
     (a cover close under the camera) is grasped across its seen edge: the edge's normal from
-    the edge's distances along the candidate lines (`across_angle` again: d(φ) = h / cos(φ -
-    φ0)); along it, the chord if both ends show and it is ok, else the full stroke with the
+    the edge's distances along the candidate lines near the shortest (`across_angle` again:
+    d(φ) = h / cos(φ - φ0)); along it, the chord if both ends show and it is ok, else the full stroke with the
     near fingertip `grasp.width_margin` / 2 beyond the edge (`Chord.hedge`). Otherwise, or
     when the grasp is invalid, it is returned unchanged.
     """
@@ -272,7 +287,8 @@ def refine_grasp(cfg: Config, intrinsics: Intrinsics, grasp: GraspPose, index: j
     turn = jnp.deg2rad(g.refine_angle_step_deg) * jnp.arange(-g.refine_angles,
                                                                g.refine_angles + 1)
     ch = jax.vmap(chord_at)(grasp.yaw + turn)
-    across, fit = across_angle(turn, ch.length, ch.bounded)
+    angles, near = near_shortest(turn, ch.length, ch.bounded)
+    across, fit = across_angle(angles, ch.length, near)
     fitted = chord_at(grasp.yaw + across)
     shortest = jnp.argmin(jnp.where(ch.ok, ch.length, jnp.inf))
     use_fit = fit & fitted.ok
@@ -283,8 +299,9 @@ def refine_grasp(cfg: Config, intrinsics: Intrinsics, grasp: GraspPose, index: j
     if g.refine_one_sided:  # static: the config says whether to hedge
         side_r = jnp.sum(ch.stop_r) >= jnp.sum(ch.stop_l)
         dist = jnp.where(side_r, ch.edge_r, -ch.edge_l)
-        normal, fit_e = across_angle(turn, dist, jnp.where(side_r, ch.stop_r, ch.stop_l) &
+        angles, near = near_shortest(turn, dist, jnp.where(side_r, ch.stop_r, ch.stop_l) &
                                      (dist > 0))
+        normal, fit_e = across_angle(angles, dist, near)
         hedged = chord_at(grasp.yaw + normal)     # across the seen edge: both ends may show
         chord = ~two_sided & fit_e & hedged.ok
         hedge = ~two_sided & fit_e & ~hedged.ok & hedged.hedge_ok

@@ -3,6 +3,7 @@ the rectangle metric against hand-computed IoUs, the RF attention mask against n
 planner on synthetic maps (in-mask peak, pixel -> world through deproject, invalid inputs,
 jit = no-jit = vmap), and the shipped weights on fixed validation crops."""
 
+import functools
 import math
 from pathlib import Path
 
@@ -287,7 +288,7 @@ def test_plan_grasp_takes_the_peak_inside_the_mask_and_maps_it_to_the_world():
     estimate = jnp.array([0.05, -0.04, 0.05])
     cam_pos, cam_rot = grasp_camera_pose(CFG, estimate)
     depth = render_depth(_flat(), cam_pos, cam_rot, INTR)
-    maps = _synthetic(theta=0.4, width=0.5)
+    maps = _synthetic(theta=0.4, width=0.35)   # an opening within the stroke
     g = plan_grasp(_Maps(), maps, CFG, depth, cam_pos, cam_rot, estimate)
     # Reference: scipy-smoothed quality, argmax inside a float64 5 cm circle.
     q = ndimage.gaussian_filter(np.asarray(maps["quality"], np.float64), CFG.grasp.sigma,
@@ -308,7 +309,8 @@ def test_plan_grasp_takes_the_peak_inside_the_mask_and_maps_it_to_the_world():
     # Image angle 0.4 (u right, v down) seen from above with image x = world x: yaw -0.4.
     d = (float(g.yaw) + 0.4) % math.pi
     assert min(d, math.pi - d) < 1e-5
-    opening = 0.5 * CFG.grasp.max_width_px * float(depth.reshape(-1)[k]) / INTR.fx
+    opening = 0.35 * CFG.grasp.max_width_px * float(depth.reshape(-1)[k]) / INTR.fx
+    assert opening + CFG.grasp.width_margin < CFG.grasp.stroke
     assert float(g.width) == pytest.approx(opening + CFG.grasp.width_margin, rel=1e-5)
 
 
@@ -363,15 +365,15 @@ def test_shipped_weights_find_correct_grasps_on_fixed_validation_crops():
 
 # --- Depth refinement of GG-CNN's grasp ---------------------------------------------------
 
-@jax.jit
-def _refine_case(scene, estimate, surface, yaw):
+@functools.partial(jax.jit, static_argnames="cfg")
+def _refine_case(scene, estimate, surface, yaw, cfg=CFG):
     """Depth of the grasping view above `estimate`, GG-CNN's grasp at the pixel that sees
     `surface` with closing direction `yaw`, and that grasp refined."""
-    cam_pos, cam_rot = grasp_camera_pose(CFG, estimate)
+    cam_pos, cam_rot = grasp_camera_pose(cfg, estimate)
     depth = render_depth(scene, cam_pos, cam_rot, INTR)
     (index,), _ = project_to_pixels(INTR, cam_pos, cam_rot, surface[None])
     grasp = _gg_grasp(depth, index, yaw, cam_pos, cam_rot, estimate)
-    return grasp, refine_grasp(CFG, INTR, grasp, index, depth, cam_pos, cam_rot), depth, index
+    return grasp, refine_grasp(cfg, INTR, grasp, index, depth, cam_pos, cam_rot), depth, index
 
 
 _refine = jax.jit(lambda g, i, d, p, r: refine_grasp(CFG, INTR, g, i, d, p, r))
@@ -425,9 +427,10 @@ def test_refinement_centres_a_cover_wider_than_the_stroke_so_it_is_held(cover, y
 
 @pytest.mark.parametrize("yaw,err", [(0.4, math.radians(20)), (2.5, math.radians(-18))])
 def test_refinement_hedges_across_the_seen_edge_of_a_cover_wider_than_the_view(yaw, err):
-    """A tissue box 20 cm under the camera fills the crop (±7 cm there) past one long side:
-    one fingertip just beyond the side seen, fully open, holds it; without the hedge the
-    grasp stays GG-CNN's, which does not."""
+    """A tissue box 20 cm under the camera (a view 0.3 m above the tag) fills the crop (±7 cm
+    there) past one long side: one fingertip just beyond the side seen, fully open, holds it;
+    without the hedge the grasp stays GG-CNN's, which does not."""
+    low = config_from_dict({}, ["grasp.view_height=0.3"])
     size, short = COVERS["tissue_box"]
     rot = _yaw(yaw)
     across = rot[:, short]
@@ -437,14 +440,14 @@ def test_refinement_hedges_across_the_seen_edge_of_a_cover_wider_than_the_view(y
     f = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
     surface = estimate + 0.01 * rot[:, 1 - short] + [0, 0, 2 * size[2]]
     before, after, depth, index = _refine_case(scene, f(estimate), f(surface),
-                                               f(math.atan2(across[1], across[0]) + err))
+                                               f(math.atan2(across[1], across[0]) + err), low)
     samples, compliance = CFG.retrieval.closing_samples, CFG.retrieval.grip_compliance
     assert int(held_object(scene, after, samples, compliance)) == 0
     assert int(held_object(scene, before, samples, compliance)) == NO_ITEM
     assert _fold(float(after.yaw) - math.atan2(across[1], across[0])) < math.radians(5)
     assert float(after.width) == pytest.approx(CFG.grasp.stroke)
-    plain = config_from_dict({}, ["grasp.refine_one_sided=false"])
-    cam_pos, cam_rot = grasp_camera_pose(CFG, f(estimate))
+    plain = config_from_dict({}, ["grasp.refine_one_sided=false", "grasp.view_height=0.3"])
+    cam_pos, cam_rot = grasp_camera_pose(low, f(estimate))
     kept = refine_grasp(plain, INTR, before, index, depth, cam_pos, cam_rot)
     for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(kept)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
@@ -574,9 +577,11 @@ def test_a_retry_takes_the_peak_outside_the_failed_grasps(failed):
     g = plan_grasp(_Maps(), maps, CFG, depth, cam_pos, cam_rot, estimate, avoid=_avoid(*centres))
     for c in centres:
         ok &= np.hypot(p[:, 0] - c[0], p[:, 1] - c[1]) >= R_EX
-    k = int(np.argmax(np.where(ok, q, -np.inf)))
-    assert bool(g.valid) and float(g.quality) == pytest.approx(q[k], abs=1e-5)
-    np.testing.assert_allclose(g.centre[:2], p[k, :2], atol=1e-5)
+    best = np.max(np.where(ok, q, -np.inf))
+    assert bool(g.valid) and float(g.quality) == pytest.approx(best, abs=1e-5)
+    # The bumps are round: pixels on a ring about one tie, so any of the tied maxima will do.
+    tied = np.flatnonzero(ok & (q >= best - 1e-5))
+    assert np.min(np.hypot(*(p[tied, :2] - np.asarray(g.centre[:2])).T)) < 1e-5
     assert min(np.hypot(*(np.asarray(g.centre[:2]) - c[:2])) for c in centres) >= R_EX - 1e-6
 
 
