@@ -256,17 +256,18 @@ def refine_grasp(cfg: Config, intrinsics: Intrinsics, grasp: GraspPose, index: j
     `grasp.refine_angle_step_deg` x (-n..n) about GG-CNN's (n = `grasp.refine_angles`), the
     top item's chord at the grasp's closing height (`closing_chord`: `grasp.refine_samples`
     samples over the reach `grasp_reach` either side). The chords within `FIT_HALF_WIDTH` of
-    the shortest give the across direction (`near_shortest`, `across_angle`); its chord, when ok, is taken (one estimate from every chord, steadier
-    than the shortest of them, which pixel steps blur); else the shortest ok chord among the
-    candidates. The grasp is centred on the chord's midpoint (at GG-CNN's height) and opens
-    chord + `grasp.width_margin`, up to the stroke.
+    the shortest give the across direction (`near_shortest`, `across_angle`); its chord, when
+    ok, is taken (one estimate from several chords, steadier than the shortest of them, which
+    pixel steps blur); else the shortest ok chord among the candidates. The grasp is centred on
+    the chord's midpoint (at GG-CNN's height) and opens chord + `grasp.width_margin`, up to the
+    stroke.
 
     With no ok chord and `grasp.refine_one_sided`, an item that runs off the crop on one side
     (a cover close under the camera) is grasped across its seen edge: the edge's normal from
     the edge's distances along the candidate lines near the shortest (`across_angle` again:
-    d(φ) = h / cos(φ - φ0)); along it, the chord if both ends show and it is ok, else the full stroke with the
-    near fingertip `grasp.width_margin` / 2 beyond the edge (`Chord.hedge`). Otherwise, or
-    when the grasp is invalid, it is returned unchanged.
+    d(φ) = h / cos(φ - φ0)); along it, the chord if both ends show and it is ok, else the full
+    stroke with the near fingertip `grasp.width_margin` / 2 beyond the edge (`Chord.hedge`).
+    Otherwise, or when the grasp is invalid, it is returned unchanged.
     """
     g = cfg.grasp
     chex.assert_shape([depth], (intrinsics.height, intrinsics.width))
