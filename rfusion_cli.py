@@ -227,7 +227,7 @@ def cmd_eval(args) -> int:
         task = bar.add_task("loading")
         result = run_eval(args.policy, banks, methods, args.seed, args.out,
                           tuple(args.overrides), no_vision_policy=args.no_vision_policy,
-                          orientation_scenes=args.orientation_scenes,
+                          orientation_scenes=args.orientation_scenes, episodes=args.episodes,
                           progress=lambda msg: bar.update(task, description=msg))
         if args.retrieval:
             from agents.report import add_retrieval
@@ -329,6 +329,10 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--orientation-scenes", type=int, default=20,
                     help="scenes per bank for Table 1, at each of 6 tag orientations "
                          "(0: skip; default: %(default)s)")
+    ev.add_argument("--episodes", type=int, default=None,
+                    help="evaluate this many episodes of each bank, drawn with the seed "
+                         "(default: all), e.g. 500 of data/train.npz to choose a stopping "
+                         "rule away from the evaluation banks")
     ev.add_argument("--seed", type=int, default=0, help="PRNG seed (default: %(default)s)")
     ev.add_argument("--out", type=Path, required=True, help="output directory")
     ev.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",

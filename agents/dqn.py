@@ -18,6 +18,7 @@ The reward is recomputed from the environment's `info` with the traced weights o
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import Any
 
@@ -158,6 +159,19 @@ def env_sharding(num_envs: int) -> Callable[[Any], Any]:
     return constrain
 
 
+def training_config(cfg: Config) -> Config:
+    """`cfg` with the training episodes' stopping rule (`train.stop_tol`,
+    `train.stop_consecutive`) in place of the deployed one (`localize`, §8.2).
+
+    A stricter rule in training keeps episodes going past the point where the deployed rule
+    would stop, so the policy learns moves that keep buying aperture; deployed under the looser
+    rule it stops sooner (checkpoints/README.md).
+    """
+    t = cfg.train
+    return dataclasses.replace(cfg, localize=dataclasses.replace(
+        cfg.localize, stop_tol=t.stop_tol, stop_consecutive=t.stop_consecutive))
+
+
 def make_train(cfg: Config, tasks: Task, env: SearchEnv | None = None,
                report: Callable[[dict], None] | None = None):
     """Builds `train(key, hparams=None) -> (carry, metrics)` plus `init` and `run` for chunks.
@@ -166,12 +180,13 @@ def make_train(cfg: Config, tasks: Task, env: SearchEnv | None = None,
       cfg: the static config (train section: sizes, schedule; env, rf, fusion ...).
       tasks: every training episode as one `Task` with a leading axis (`Bank.tasks`); each
         reset draws one uniformly.
-      env: the environment (default `SearchEnv(cfg)`).
+      env: the environment (default `SearchEnv(training_config(cfg))`: the training
+        episodes stop under `train.stop_*`).
       report: host callback given the metrics dict every `log_interval` iterations.
 
     The returned `train` has attributes `init(key, hparams)` and `run(carry, n)`.
     """
-    env = env or SearchEnv(cfg)
+    env = env or SearchEnv(training_config(cfg))
     t = cfg.train
     network = QNetwork(env.num_actions, tuple(t.hidden))
     shard = env_sharding(t.num_envs)

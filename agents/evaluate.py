@@ -182,10 +182,24 @@ def concatenate(parts: list):
     return jax.tree.map(lambda *x: np.concatenate(x), *parts)
 
 
+def sample_episodes(tasks: Task, n: int | None, seed: int) -> Task:
+    """`n` of the episodes, drawn without replacement with `seed` and kept in bank order;
+    every episode when `n` is None or not fewer than there are."""
+    total = jax.tree.leaves(tasks)[0].shape[0]
+    if n is None or n >= total:
+        return tasks
+    if n < 1:
+        raise ValueError(f"episodes={n}: must be at least 1")
+    idx = np.sort(np.random.default_rng(seed).choice(total, n, replace=False))
+    return jax.tree.map(lambda x: x[idx], tasks)
+
+
 def run_eval(policy_path, bank_paths, methods, seed: int, out_dir,
              overrides: tuple[str, ...] = (), no_vision_policy=None,
-             orientation_scenes: int = 20, progress: Callable[[str], None] | None = None) -> dict:
-    """Every method on every episode of the banks, paired; the figures and the report.
+             orientation_scenes: int = 20, episodes: int | None = None,
+             progress: Callable[[str], None] | None = None) -> dict:
+    """Every method on every episode of the banks (or on `episodes` of each, drawn with
+    `sample_episodes`), paired; the figures and the report.
 
     The environments are built from the policies' own configs (plus dotted `overrides`).
     Per bank, episode i of every method shares scene, start pose and noise key. With
@@ -224,7 +238,7 @@ def run_eval(policy_path, bank_paths, methods, seed: int, out_dir,
     # All banks in one batch (one compile per method); bank b's episode i has key
     # fold_in(fold_in(seed, b), i) for every method.
     root = jax.random.PRNGKey(seed)
-    per_bank = [bank.tasks(*bank.episodes()) for bank in banks]
+    per_bank = [sample_episodes(bank.tasks(*bank.episodes()), episodes, seed) for bank in banks]
     bank_keys = [episode_keys(jax.random.fold_in(root, b), len(t.tag))
                  for b, t in enumerate(per_bank)]
     tasks, keys = concatenate(per_bank), jnp.concatenate(bank_keys)
@@ -263,7 +277,7 @@ def run_eval(policy_path, bank_paths, methods, seed: int, out_dir,
               "commit": _git_commit(), "config_hash": config_hash(cfg), "seed": seed,
               "policy": str(policy_path), "policy_iteration": header.get("iteration"),
               "no_vision_policy": None if no_vision_policy is None else str(no_vision_policy),
-              "overrides": list(overrides)}
+              "episodes_per_bank": episodes, "overrides": list(overrides)}
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     write_atomic(out / "summary.json", (json.dumps(result, indent=2) + "\n").encode())

@@ -27,6 +27,7 @@ from agents.checkpoint import CheckpointError, load, save
 from agents.dqn import greedy_policy, load_policy, make_train, save_policy
 from agents.evaluate import evaluate, greedy_episode, summary
 from envs.scenes import load_bank
+from envs.search import SearchEnv
 from rfusion_jax.config import Config, config_hash, to_dict
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -61,7 +62,7 @@ def run_training(cfg: Config, out_dir: Path, resume: bool = False,
     bank = load_bank(bank_path(t.bank), expect_category="train")
     tasks = bank.tasks(*bank.episodes())
     train = make_train(cfg, tasks, report=on_progress)
-    env = train.env
+    env = SearchEnv(cfg)  # evaluated under the deployed stopping rule, `localize.stop_*`
     key = jax.random.PRNGKey(t.seed)
     carry = jax.jit(train.init)(key)
     header = {"kind": "train-state", "config": to_dict(cfg), "config_hash": config_hash(cfg)}

@@ -30,6 +30,7 @@ from agents.baselines import array_scan
 from agents.dqn import greedy_policy, make_train
 from agents.evaluate import concatenate, evaluate, greedy_episode
 from envs.scenes import load_bank
+from envs.search import SearchEnv
 from rfusion_jax.config import config_hash, load_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -86,7 +87,7 @@ def main(argv=None) -> dict:
 def to_bar(cfg, train, key, start: float) -> dict:
     """Train from scratch in chunks; evaluate against the array scan after each."""
     tasks, k_eval = _eval_tasks(), jax.random.PRNGKey(1)
-    env = train.env
+    env = SearchEnv(cfg)  # the deployed stopping rule, `localize.stop_*`
     array = evaluate(env, lambda k, t: array_scan(env, k, t), tasks, k_eval)
     a_travel, a_error = np.median(array["travelled"]), np.median(array["error"])
     chunk = cfg.train.checkpoint_interval

@@ -150,6 +150,8 @@ train:  # DQN training
   eval_episodes: 64  # episodes of each periodic evaluation
   log_interval: 100  # iterations between progress reports
   checkpoint_interval: 1000  # iterations between checkpoints (and evaluations)
+  stop_tol: 0.04  # stopping rule of the training episodes (m), §8.2; the trained policy is evaluated and deployed under localize.stop_tol
+  stop_consecutive: 2  # stopping rule of the training episodes: consecutive vantage points (deployed: localize.stop_consecutive)
 
 scenes:  # pile generator and scene banks
   timestep: 0.002  # physics timestep of the settling simulation (s)

@@ -6,7 +6,7 @@
 fusion:
   voxel_size: 0.02
 localize:
-  stop_tol: 0.01  # the (1 cm, 2x) rule of §8.2: 0.37 cm less error than (4 cm, 2x) for 0.2 m more travel
+  stop_tol: 0.01  # deployed under the (1 cm, 2x) rule of §8.2, chosen on 500 training-bank episodes
 env:
   success_radius: 0.02  # pay only fixes within 2 cm: the policy must buy aperture for accuracy
 train:
@@ -22,3 +22,5 @@ train:
   eval_episodes: 128
   log_interval: 100
   checkpoint_interval: 1000
+  stop_tol: 0.02  # trained under the stricter (2 cm, 3x) rule: episodes run past the deployed stop,
+  stop_consecutive: 3  # so the policy learns moves that keep buying aperture (checkpoints/README.md)

@@ -388,6 +388,11 @@ class TrainConfig(_Section):
     log_interval: int = _field(100, "iterations between progress reports", lo=1)
     checkpoint_interval: int = _field(1000, "iterations between checkpoints (and evaluations)",
                                       lo=1)
+    stop_tol: float = _field(0.04, "stopping rule of the training episodes (m), §8.2; the "
+                             "trained policy is evaluated and deployed under localize.stop_tol",
+                             lo=0.0, lo_open=True)
+    stop_consecutive: int = _field(2, "stopping rule of the training episodes: consecutive "
+                                   "vantage points (deployed: localize.stop_consecutive)", lo=2)
 
     def check(self):
         if self.min_buffer > self.buffer_size:

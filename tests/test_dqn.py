@@ -1,6 +1,7 @@
 """The DQN pieces against plain references, the jitted loop end to end, checkpoints, resume."""
 
 import collections
+import dataclasses
 import json
 from pathlib import Path
 
@@ -21,6 +22,7 @@ from agents.dqn import (
     replay_sample,
     save_policy,
     td_loss,
+    training_config,
 )
 from envs.scenes import load_bank
 from envs.search import OBS_SIZE
@@ -99,6 +101,16 @@ def test_train_runs_jitted_and_learns_something(tasks):
     changed = jax.tree.map(lambda a, b: bool(jnp.any(a != b)), carry.params, carry0.params)
     assert any(jax.tree.leaves(changed))  # gradient steps happened after min_buffer
     assert np.isfinite(float(summary["loss"])) and float(summary["episodes"]) > 0
+
+
+def test_training_episodes_stop_under_the_training_rule(tasks):
+    cfg = load_config(ROOT / "configs/smoke.yaml",
+                      ["train.stop_tol=0.02", "train.stop_consecutive=3"])
+    trained = make_train(cfg, tasks).env.cfg
+    assert (trained.localize.stop_tol, trained.localize.stop_consecutive) == (0.02, 3)
+    assert dataclasses.replace(trained, localize=cfg.localize) == cfg  # nothing else differs
+    assert training_config(cfg).localize != cfg.localize
+    assert training_config(CFG) == CFG  # same rule in smoke.yaml: the same environment
 
 
 def test_sweep_over_seeds_and_learning_rates_in_one_compile(tasks):

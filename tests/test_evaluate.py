@@ -12,7 +12,7 @@ import pytest
 from agents.baselines import SQUARE_SIDE, square_points
 from agents.checkpoint import CheckpointError, save
 from agents.dqn import QNetwork, save_policy
-from agents.evaluate import METHODS, STOPPING_CRITERIA, run_eval, stop_index
+from agents.evaluate import METHODS, STOPPING_CRITERIA, run_eval, sample_episodes, stop_index
 from agents.report import bootstrap_ci, render_report
 from envs.scenes import BankError, load_bank
 from envs.search import OBS_SIZE, SearchEnv
@@ -164,6 +164,21 @@ def test_bootstrap_interval_agrees_with_scipy(seed):
                     random_state=seed).confidence_interval
     width = ref.high - ref.low
     assert abs(ours[0] - ref.low) < 0.25 * width and abs(ours[1] - ref.high) < 0.25 * width
+
+
+def test_sample_episodes_draws_distinct_episodes_in_bank_order():
+    bank = load_bank(BANK)
+    tasks = bank.tasks(*bank.episodes())
+    n = len(tasks.tag)
+    few = sample_episodes(tasks, 7, seed=3)
+    rows = [int(np.flatnonzero(np.all(np.asarray(tasks.tag) == t, axis=1))[0])
+            for t in np.asarray(few.tag)]
+    assert len(set(rows)) == 7 and rows == sorted(rows)
+    assert np.array_equal(sample_episodes(tasks, 7, seed=3).tag, few.tag)
+    assert not np.array_equal(sample_episodes(tasks, 7, seed=4).tag, few.tag)
+    assert sample_episodes(tasks, None, 0) is tasks and sample_episodes(tasks, n, 0) is tasks
+    with pytest.raises(ValueError, match="episodes=0"):
+        sample_episodes(tasks, 0, 0)
 
 
 def test_mismatched_inputs_are_refused(tmp_path):
