@@ -2,6 +2,7 @@
 
     python benchmarks/train.py [--config configs/train.yaml] [--set KEY=VALUE ...]
                                [--iterations 200] [--to-bar] [--out FILE]
+    python benchmarks/train.py --policy checkpoints/policy.msgpack [--out FILE]
 
 Throughput: compile time of `init` and of one chunk of `--iterations` training iterations
 (jit of the whole scan: acting, auto-resetting environments, replay, updates), then the
@@ -12,7 +13,9 @@ With `--to-bar` it then trains the config's `train.iterations` in chunks of
 array scan on every `data/eval_*.npz` episode (paired keys): the bar is met when the array's
 median travel is at least 1.9x the policy's and the policy's median error is within 0.5 cm of
 the array's. It reports the first iteration and the wall time (compilation included) at which
-the bar was met, or null. Prints one JSON object (and writes it to `--out`).
+the bar was met, or null. With `--policy FILE` it only checks a saved policy against the bar on
+the same episodes and keys (no training, no timing). Prints one JSON object (and writes it to
+`--out`).
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ import jax
 import numpy as np
 
 from agents.baselines import array_scan
-from agents.dqn import greedy_policy, make_train
+from agents.dqn import greedy_policy, load_policy, make_train
 from agents.evaluate import concatenate, evaluate, greedy_episode
 from envs.scenes import load_bank
 from envs.search import SearchEnv
@@ -48,9 +51,12 @@ def main(argv=None) -> dict:
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     ap.add_argument("--iterations", type=int, default=200, help="iterations per timed chunk")
     ap.add_argument("--to-bar", action="store_true", help="train to the issue-5 bar")
+    ap.add_argument("--policy", type=Path, help="only check this saved policy against the bar")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path)
     args = ap.parse_args(argv)
+    if args.policy:
+        return _emit(check_policy(args.policy), args.out)
     cfg = load_config(args.config, args.overrides)
     bank = load_bank(ROOT / "data/train.npz")
     train = make_train(cfg, bank.tasks(*bank.episodes()))
@@ -77,35 +83,63 @@ def main(argv=None) -> dict:
               "iterations_per_s": round(n / seconds, 2)}
     if args.to_bar:
         result.update(to_bar(cfg, train, key, start))
+    return _emit(result, args.out)
+
+
+def _emit(result: dict, out: Path | None) -> dict:
     text = json.dumps(result, indent=2)
     print(text)
-    if args.out:
-        args.out.write_text(text + "\n")
+    if out:
+        out.write_text(text + "\n")
     return result
+
+
+def _medians(info: dict) -> tuple[float, float]:
+    return float(np.median(info["error"])), float(np.median(info["travelled"]))
+
+
+def _array(env, tasks, key) -> tuple[float, float]:
+    """The 9-point array scan's median error and travel on the bar's episodes."""
+    return _medians(evaluate(env, lambda k, t: array_scan(env, k, t), tasks, key))
+
+
+def bar_point(env, policy, tasks, key, array: tuple[float, float]) -> dict:
+    """The greedy `policy`'s medians on the bar's episodes, and whether it meets the bar
+    against the array scan's `array` (median error, median travel)."""
+    error, travel = _medians(evaluate(env, greedy_episode(env, policy), tasks, key))
+    ratio = array[1] / travel
+    return {"median_error_m": error, "median_travel_m": travel, "travel_ratio": ratio,
+            "bar_met": bool(ratio >= TRAVEL_RATIO_BAR and error - array[0] <= ERROR_GAP_BAR)}
+
+
+def check_policy(path: Path) -> dict:
+    """A saved policy against the bar, in the environment of its own config."""
+    cfg, network, params, header = load_policy(path)
+    env, tasks, k_eval = SearchEnv(cfg), _eval_tasks(), jax.random.PRNGKey(1)
+    array = _array(env, tasks, k_eval)
+    return {"device": jax.devices()[0].device_kind, "backend": jax.default_backend(),
+            "policy": str(path), "policy_iteration": header.get("iteration"),
+            "config_hash": config_hash(cfg), "array_median_error_m": array[0],
+            "array_median_travel_m": array[1],
+            **bar_point(env, greedy_policy(network, params), tasks, k_eval, array)}
 
 
 def to_bar(cfg, train, key, start: float) -> dict:
     """Train from scratch in chunks; evaluate against the array scan after each."""
     tasks, k_eval = _eval_tasks(), jax.random.PRNGKey(1)
     env = SearchEnv(cfg)  # the deployed stopping rule, `localize.stop_*`
-    array = evaluate(env, lambda k, t: array_scan(env, k, t), tasks, k_eval)
-    a_travel, a_error = np.median(array["travelled"]), np.median(array["error"])
+    array = _array(env, tasks, k_eval)
     chunk = cfg.train.checkpoint_interval
     run = jax.jit(train.run, static_argnums=1)
     carry, curve, met = jax.jit(train.init)(key), [], None
     for it in range(chunk, cfg.train.iterations + 1, chunk):
         carry, _ = jax.block_until_ready(run(carry, chunk))
-        info = evaluate(env, greedy_episode(env, greedy_policy(train.network, carry.params)),
-                        tasks, k_eval)
-        travel, error = np.median(info["travelled"]), np.median(info["error"])
-        ok = a_travel / travel >= TRAVEL_RATIO_BAR and error - a_error <= ERROR_GAP_BAR
-        curve.append({"iteration": it, "wall_s": round(time.perf_counter() - start, 1),
-                      "median_error_m": float(error), "median_travel_m": float(travel),
-                      "travel_ratio": float(a_travel / travel), "bar_met": bool(ok)})
+        point = bar_point(env, greedy_policy(train.network, carry.params), tasks, k_eval, array)
+        curve.append({"iteration": it, "wall_s": round(time.perf_counter() - start, 1), **point})
         print(json.dumps(curve[-1]), file=sys.stderr, flush=True)  # survives a timeout
-        if ok and met is None:
+        if point["bar_met"] and met is None:
             met = curve[-1]
-    return {"array_median_error_m": float(a_error), "array_median_travel_m": float(a_travel),
+    return {"array_median_error_m": array[0], "array_median_travel_m": array[1],
             "curve": curve, "bar_met_at": met}
 
 
