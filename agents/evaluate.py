@@ -185,11 +185,11 @@ def concatenate(parts: list):
 def sample_episodes(tasks: Task, n: int | None, seed: int) -> Task:
     """`n` of the episodes, drawn without replacement with `seed` and kept in bank order;
     every episode when `n` is None or not fewer than there are."""
+    if n is not None and n < 1:
+        raise ValueError(f"episodes={n}: must be at least 1")
     total = jax.tree.leaves(tasks)[0].shape[0]
     if n is None or n >= total:
         return tasks
-    if n < 1:
-        raise ValueError(f"episodes={n}: must be at least 1")
     idx = np.sort(np.random.default_rng(seed).choice(total, n, replace=False))
     return jax.tree.map(lambda x: x[idx], tasks)
 
