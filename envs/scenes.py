@@ -51,6 +51,8 @@ from rfusion_jax.types import (
     GEOM_PLANE,
     GEOM_SPHERE,
     Scene,
+    static_slot_types,
+    with_slot_types,
 )
 
 SUPPORTED_GEOMS = (GEOM_PLANE, GEOM_SPHERE, GEOM_CAPSULE, GEOM_ELLIPSOID, GEOM_CYLINDER, GEOM_BOX)
@@ -102,8 +104,9 @@ def scene_from_mujoco(model: mujoco.MjModel, data: mujoco.MjData,
     active = np.zeros(n, bool)
     for j, (gtype, s, p, m) in enumerate(slots):
         geom_type[j], size[j], pos[j], rot[j], active[j] = gtype, s, p, m, True
-    return Scene(geom_type=geom_type, size=size, pos=pos, rot=rot, active=active,
-                 table_active=np.asarray(has_table), table_half=table_half.astype(np.float32))
+    return with_slot_types(Scene(geom_type=geom_type, size=size, pos=pos, rot=rot, active=active,
+                                 table_active=np.asarray(has_table),
+                                 table_half=table_half.astype(np.float32)))
 
 
 # --- The object library ------------------------------------------------------------------------
@@ -666,11 +669,12 @@ def _visibility_fn():
 def target_visibility(scene: Scene, target: int, cams: np.ndarray, rng, cfg) -> np.ndarray:
     """(C, P) bool: from camera c, the ray to interior point p of the target meets the target
     before anything else, within a top-down camera's field of view (at the best yaw)."""
+    import jax
     import jax.numpy as jnp
     local = _interior_points(rng, int(scene.geom_type[target]), np.asarray(scene.size[target]),
                              cfg.scenes.visibility_points)
     points = np.asarray(scene.pos[target]) + local @ np.asarray(scene.rot[target]).T
-    s = Scene(**{f.name: jnp.asarray(getattr(scene, f.name)) for f in dataclasses.fields(Scene)})
+    s = jax.tree.map(jnp.asarray, scene)
     return np.asarray(_visibility_fn()(s, jnp.asarray(target), jnp.asarray(cams, jnp.float32),
                                        jnp.asarray(points, jnp.float32), view_cone_cos(cfg)))
 
@@ -785,11 +789,18 @@ class Bank:
     def max_objects(self) -> int:
         return int(self.active.shape[1])
 
+    @property
+    def slot_types(self) -> tuple[int, ...] | None:
+        """Every scene's geom type per slot, when the bank has one slot layout (it has, from
+        `slot_layout`), as the static `Scene.slot_types` its tasks carry."""
+        return static_slot_types(self.geom_type)
+
     def scene(self, i: int) -> Scene:
         """Scene i (numpy leaves); the table is the unbounded plane z = 0."""
-        return Scene(geom_type=self.geom_type[i], size=self.size[i], pos=self.pos[i],
-                     rot=self.rot[i], active=self.active[i], table_active=np.asarray(True),
-                     table_half=np.zeros(2, np.float32))
+        return with_slot_types(Scene(
+            geom_type=self.geom_type[i], size=self.size[i], pos=self.pos[i], rot=self.rot[i],
+            active=self.active[i], table_active=np.asarray(True),
+            table_half=np.zeros(2, np.float32)))
 
     def episodes(self) -> tuple[np.ndarray, np.ndarray]:
         """(scene index, target slot) of every episode: each active slot of a training scene
@@ -800,6 +811,7 @@ class Bank:
 
     def task(self, i: int, target: int | None = None):
         """`envs.search.Task` of scene i with the tag of slot `target` (default: the scene's)."""
+        import jax
         import jax.numpy as jnp
 
         from envs.search import Task
@@ -808,8 +820,7 @@ class Bank:
             raise ValueError(f"scene {i}: slot {target} is not an active object; "
                              f"active slots: {np.flatnonzero(self.active[i]).tolist()}")
         scene = self.scene(i)
-        return Task(scene=Scene(**{f.name: jnp.asarray(getattr(scene, f.name))
-                                   for f in dataclasses.fields(Scene)}),
+        return Task(scene=jax.tree.map(jnp.asarray, scene),
                     tag=jnp.asarray(self.tag_pos[i, target]),
                     tag_axis=jnp.asarray(self.tag_axis[i, target]))
 
@@ -831,7 +842,8 @@ class Bank:
         scene = Scene(geom_type=jnp.asarray(self.geom_type[idx]),
                       size=jnp.asarray(self.size[idx]), pos=jnp.asarray(self.pos[idx]),
                       rot=jnp.asarray(self.rot[idx]), active=jnp.asarray(self.active[idx]),
-                      table_active=jnp.ones(n, bool), table_half=jnp.zeros((n, 2), jnp.float32))
+                      table_active=jnp.ones(n, bool), table_half=jnp.zeros((n, 2), jnp.float32),
+                      slot_types=self.slot_types)
         return Task(scene=scene, tag=jnp.asarray(self.tag_pos[idx, tgt]),
                     tag_axis=jnp.asarray(self.tag_axis[idx, tgt]))
 

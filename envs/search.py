@@ -32,7 +32,13 @@ import jax
 import jax.numpy as jnp
 
 from rfusion_jax.camera import deproject, intrinsics_from_config, render_depth, top_down_rotation
-from rfusion_jax.cloud import TABLE_PRIOR, carve, fit_table_plane, voxel_grid_from_config
+from rfusion_jax.cloud import (
+    TABLE_PRIOR,
+    carve,
+    fit_table_plane,
+    voxel_centres,
+    voxel_grid_from_config,
+)
 from rfusion_jax.config import Config
 from rfusion_jax.features import displacement, rf_dop, visual_extent
 from rfusion_jax.fusion import masked_kmeans, reading_tolerance
@@ -145,7 +151,6 @@ class SearchEnv:
     def __init__(self, cfg: Config):
         self.cfg = cfg
         self.grid = voxel_grid_from_config(cfg.workspace, cfg.fusion)
-        self.voxel_centres = self.grid.centres()  # (V, 3) numpy, a constant under jit
         self.intrinsics = intrinsics_from_config(cfg.camera)
         self.actions = action_grid(cfg)
         self.num_actions = int(self.actions.shape[0])
@@ -161,7 +166,7 @@ class SearchEnv:
     def candidate_region(self, candidates):
         """The candidates' centre and box (padded by half a voxel, inside the workspace)."""
         cfg = self.cfg
-        pts = jnp.asarray(self.voxel_centres)
+        pts = voxel_centres(self.grid)
         lower, upper = jnp.asarray(cfg.workspace.lower), jnp.asarray(cfg.workspace.upper)
         any_c = jnp.any(candidates)
         centre = _masked_mean(pts, candidates, 0.5 * (lower + upper))
@@ -178,7 +183,7 @@ class SearchEnv:
         k_sample, k_means = jax.random.split(key)
         idx, any_c = stratified_sample(k_sample, candidates, cfg.fusion.cluster_sample)
         centres, centre_valid = masked_kmeans(
-            k_means, jnp.asarray(self.voxel_centres)[idx],
+            k_means, voxel_centres(self.grid)[idx],
             jnp.broadcast_to(any_c, idx.shape), cfg.fusion.k, cfg.fusion.kmeans_iters)
         centre, lo, hi = self.candidate_region(candidates)
         starts = jnp.stack([jnp.clip(jnp.where(s.estimate_ok, s.estimate, centre), lo, hi),
@@ -222,7 +227,7 @@ class SearchEnv:
                 s = s.replace(plane=plane)
             possible = carve(self.grid, possible, depth, self.intrinsics, cam_pos, cam_rot,
                              s.plane)
-        centres_all = jnp.asarray(self.voxel_centres)
+        centres_all = voxel_centres(self.grid)
         shell = jnp.abs(jax.vmap(round_trip_distance, (0, None, None))(centres_all, tx, rx)
                         - reading.round_trip) >= self.tolerance
         violations = s.violations + (shell & reading.valid).astype(jnp.uint8)
@@ -258,7 +263,7 @@ class SearchEnv:
         cfg = self.cfg
         candidates = self.candidates(s)
         centre, _, _ = self.candidate_region(candidates)
-        extent, extent_ok = visual_extent(candidates, jnp.asarray(self.voxel_centres))
+        extent, extent_ok = visual_extent(candidates, voxel_centres(self.grid))
         mids = 0.5 * (s.tx + s.rx)
         sigmas, dop_ok = rf_dop(mids, 0.5 * s.round_trip, centre, s.valid,
                                 cfg.features.dop_cap, cfg.features.singular_tol)

@@ -38,7 +38,8 @@ def intrinsics_from_config(cfg: CameraConfig) -> Intrinsics:
 def pixel_rays(intrinsics: Intrinsics) -> np.ndarray:
     """(H*W, 3) float32 optical-frame rays ((u - cx)/fx, (v - cy)/fy, 1), row-major over (v, u).
 
-    A numpy constant (intrinsics are static), so it folds into the compiled program.
+    A numpy array, for host-side references; jitted code builds the same rays from iotas
+    (`_pixel_ray_xy`), so that no image-sized constant is folded into a compiled program.
     """
     v, u = np.meshgrid(np.arange(intrinsics.height), np.arange(intrinsics.width), indexing="ij")
     rays = np.stack([(u - intrinsics.cx) / intrinsics.fx, (v - intrinsics.cy) / intrinsics.fy,
@@ -46,12 +47,28 @@ def pixel_rays(intrinsics: Intrinsics) -> np.ndarray:
     return rays.reshape(-1, 3).astype(np.float32)
 
 
-# --- Ray-primitive intersection, one ray (o, d) in the geom's own frame; d need not be unit. ---
-# Each returns the smallest t >= 0 with o + t d on the surface, or +inf.
+def _pixel_ray_xy(intrinsics: Intrinsics) -> tuple[jax.Array, jax.Array]:
+    """The optical-frame ray components ((u - cx)/fx, (v - cy)/fy) of every pixel, (H*W,) each,
+    row-major over (v, u); the third component is 1."""
+    p = jnp.arange(intrinsics.height * intrinsics.width)
+    u, v = p % intrinsics.width, p // intrinsics.width
+    return ((u - intrinsics.cx) / intrinsics.fx).astype(jnp.float32), \
+        ((v - intrinsics.cy) / intrinsics.fy).astype(jnp.float32)
 
-def _first(ts: jax.Array, ok: jax.Array) -> jax.Array:
-    """min over the candidate parameters that are accepted and non-negative, else +inf."""
-    return jnp.min(jnp.where(ok & (ts >= 0), ts, _INF))
+
+# --- Ray-primitive intersection in the geom's own frame; d need not be unit. ---------------------
+# Each routine takes the ray by components, o = (ox, oy, oz) and d = (dx, dy, dz), where every
+# component is a scalar (one ray) or an array (many rays, broadcast together), and is written
+# in elementwise operations only, so that a whole image of rays against every slot compiles
+# into one fused loop. Each returns the smallest t >= 0 with o + t d on the surface, or +inf.
+
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _hit(t, ok):
+    """t where the candidate is accepted and t >= 0, else +inf."""
+    return jnp.where(ok & (t >= 0), t, _INF)
 
 
 def _quadratic(a, b, c):
@@ -60,12 +77,12 @@ def _quadratic(a, b, c):
     ok = (det >= _MINVAL) & (a > _MINVAL)
     sq = jnp.sqrt(jnp.where(ok, det, 1.0))
     a_safe = jnp.where(ok, a, 1.0)
-    return jnp.stack([(-b - sq) / a_safe, (-b + sq) / a_safe]), ok
+    return (-b - sq) / a_safe, (-b + sq) / a_safe, ok
 
 
-def _ray_quad_choice(t, ok):
+def _ray_quad_choice(t0, t1, ok):
     """MuJoCo's ray_quad answer: the smaller root if >= 0, else the larger, else none."""
-    return jnp.where(~ok, -1.0, jnp.where(t[0] >= 0, t[0], t[1]))
+    return jnp.where(~ok, -1.0, jnp.where(t0 >= 0, t0, t1))
 
 
 def ray_plane(size, o, d):
@@ -73,101 +90,132 @@ def ray_plane(size, o, d):
     where those are > 0."""
     toward = d[2] < -_MINVAL
     t = -o[2] / jnp.where(toward, d[2], -1.0)
-    p = o + t * d
-    inside = ((size[0] <= 0) | (jnp.abs(p[0]) <= size[0])) & \
-             ((size[1] <= 0) | (jnp.abs(p[1]) <= size[1]))
-    return _first(t[None], (toward & inside)[None])
+    inside = ((size[0] <= 0) | (jnp.abs(o[0] + t * d[0]) <= size[0])) & \
+             ((size[1] <= 0) | (jnp.abs(o[1] + t * d[1]) <= size[1]))
+    return _hit(t, toward & inside)
 
 
 def ray_sphere(size, o, d):
     """Sphere of radius size[0] at the origin."""
-    t, ok = _quadratic(d @ d, o @ d, o @ o - size[0] ** 2)
-    return _first(_ray_quad_choice(t, ok)[None], ok[None])
+    t0, t1, ok = _quadratic(_dot(d, d), _dot(o, d), _dot(o, o) - size[0] ** 2)
+    return _hit(_ray_quad_choice(t0, t1, ok), ok)
 
 
 def ray_ellipsoid(size, o, d):
     """Ellipsoid with semi-axes size (x/a)² + (y/b)² + (z/c)² = 1."""
-    s = 1.0 / size**2
-    t, ok = _quadratic(jnp.sum(s * d * d), jnp.sum(s * d * o), jnp.sum(s * o * o) - 1.0)
-    return _first(_ray_quad_choice(t, ok)[None], ok[None])
+    s = [1.0 / size[k] ** 2 for k in range(3)]
+    t0, t1, ok = _quadratic(_dot(s, [d[k] * d[k] for k in range(3)]),
+                            _dot(s, [d[k] * o[k] for k in range(3)]),
+                            _dot(s, [o[k] * o[k] for k in range(3)]) - 1.0)
+    return _hit(_ray_quad_choice(t0, t1, ok), ok)
 
 
 def _round_side(size, o, d):
     """The side x² + y² = r² between z = ±h: MuJoCo's choice of root, then the height check."""
-    t, ok = _quadratic(d[0] ** 2 + d[1] ** 2, d[0] * o[0] + d[1] * o[1],
-                       o[0] ** 2 + o[1] ** 2 - size[0] ** 2)
-    t_side = _ray_quad_choice(t, ok)
-    return t_side, ok & (jnp.abs(o[2] + t_side * d[2]) <= size[1])
+    t0, t1, ok = _quadratic(d[0] ** 2 + d[1] ** 2, d[0] * o[0] + d[1] * o[1],
+                            o[0] ** 2 + o[1] ** 2 - size[0] ** 2)
+    t = _ray_quad_choice(t0, t1, ok)
+    return _hit(t, ok & (jnp.abs(o[2] + t * d[2]) <= size[1]))
 
 
 def ray_capsule(size, o, d):
     """Capsule of radius size[0] and half-length size[1] along z: side plus two half-spheres."""
-    t_side, ok_side = _round_side(size, o, d)
-    ts, oks = [t_side[None]], [ok_side[None]]
+    t = _round_side(size, o, d)
+    dd = _dot(d, d)
     for sign in (1.0, -1.0):
-        oc = o - jnp.array([0.0, 0.0, sign * size[1]])
-        t, ok = _quadratic(d @ d, d @ oc, oc @ oc - size[0] ** 2)
-        on_cap = sign * (o[2] + t * d[2]) >= size[1]  # the half beyond the side
-        ts.append(t)
-        oks.append(ok & on_cap)
-    return _first(jnp.concatenate(ts), jnp.concatenate(oks))
+        oc = (o[0], o[1], o[2] - sign * size[1])
+        t0, t1, ok = _quadratic(dd, _dot(d, oc), _dot(oc, oc) - size[0] ** 2)
+        for root in (t0, t1):  # either root on the half beyond the side
+            t = jnp.minimum(t, _hit(root, ok & (sign * (o[2] + root * d[2]) >= size[1])))
+    return t
 
 
 def ray_cylinder(size, o, d):
     """Cylinder of radius size[0] and half-height size[1] along z: flat faces plus side."""
-    t_side, ok_side = _round_side(size, o, d)
+    t = _round_side(size, o, d)
     axial = jnp.abs(d[2]) > _MINVAL
     dz = jnp.where(axial, d[2], 1.0)
-    t_cap = (jnp.array([-1.0, 1.0]) * size[1] - o[2]) / dz
-    px, py = o[0] + t_cap * d[0], o[1] + t_cap * d[1]
-    ok_cap = axial & (px**2 + py**2 <= size[0] ** 2)
-    return _first(jnp.concatenate([t_side[None], t_cap]),
-                  jnp.concatenate([ok_side[None], ok_cap]))
+    for sign in (-1.0, 1.0):
+        t_cap = (sign * size[1] - o[2]) / dz
+        px, py = o[0] + t_cap * d[0], o[1] + t_cap * d[1]
+        t = jnp.minimum(t, _hit(t_cap, axial & (px**2 + py**2 <= size[0] ** 2)))
+    return t
 
 
 def ray_box(size, o, d):
     """Box of half-extents size: each of the six faces, accepted inside its rectangle."""
-    axial = jnp.abs(d) > _MINVAL                                        # (3,)
-    d_safe = jnp.where(axial, d, 1.0)
-    t = (jnp.array([[-1.0], [1.0]]) * size - o) / d_safe                # (2 sides, 3 axes)
-    p = o + t[..., None] * d                                            # (2, 3 faces, 3 coords)
-    within = jnp.abs(p) <= size                                         # (2, 3, 3)
-    other = ~jnp.eye(3, dtype=bool)                                     # coords off the face axis
-    ok = axial & jnp.all(within | ~other, axis=-1)                      # (2, 3)
-    return _first(t.reshape(-1), ok.reshape(-1))
+    t = _INF
+    for k in range(3):
+        j, m = (k + 1) % 3, (k + 2) % 3                        # the coordinates off the face axis
+        axial = jnp.abs(d[k]) > _MINVAL
+        dk = jnp.where(axial, d[k], 1.0)
+        for sign in (-1.0, 1.0):
+            t_face = (sign * size[k] - o[k]) / dk
+            inside = (jnp.abs(o[j] + t_face * d[j]) <= size[j]) & \
+                     (jnp.abs(o[m] + t_face * d[m]) <= size[m])
+            t = jnp.minimum(t, _hit(t_face, axial & inside))
+    return t
+
+
+RAY_ROUTINES = {GEOM_PLANE: ray_plane, GEOM_SPHERE: ray_sphere, GEOM_CAPSULE: ray_capsule,
+                GEOM_ELLIPSOID: ray_ellipsoid, GEOM_CYLINDER: ray_cylinder, GEOM_BOX: ray_box}
 
 
 def ray_geom(geom_type, size, o, d):
-    """Ray parameter of the first hit with a primitive of MuJoCo type `geom_type`, or +inf."""
-    ts = jnp.stack([ray_plane(size, o, d), ray_sphere(size, o, d), ray_capsule(size, o, d),
-                    ray_ellipsoid(size, o, d), ray_cylinder(size, o, d), ray_box(size, o, d)])
-    codes = jnp.array([GEOM_PLANE, GEOM_SPHERE, GEOM_CAPSULE, GEOM_ELLIPSOID, GEOM_CYLINDER,
-                       GEOM_BOX])
-    return jnp.min(jnp.where(codes == geom_type, ts, _INF))
+    """Ray parameter of the first hit with a primitive of MuJoCo type `geom_type` (traced), or
+    +inf: every routine is evaluated and the slot's own kept (for a type known statically, call
+    `RAY_ROUTINES[geom_type]` instead)."""
+    t = _INF
+    for code, routine in RAY_ROUTINES.items():
+        t = jnp.where(geom_type == code, routine(size, o, d), t)
+    return t
+
+
+def _in_geom_frame(rot, pos, origin, rays):
+    """A ray bundle from world into a geom's frame: o' = Rᵀ(o − p), d' = Rᵀd, by components
+    (`rays` is the world direction (dx, dy, dz), each component of any shape)."""
+    o = [origin[k] - pos[k] for k in range(3)]
+    col = [rot[:, k] for k in range(3)]
+    return [_dot(c, o) for c in col], [_dot(c, rays) for c in col]
 
 
 def ray_scene(scene: Scene, origin: jax.Array, direction: jax.Array) -> jax.Array:
     """Parameter t of the nearest hit of origin + t·direction (t >= 0) in the scene, or +inf."""
-    return _ray_scene_image(scene, origin, direction[None])[0]
+    return _ray_scene_image(scene, origin, [direction[k] for k in range(3)])
 
 
-def _ray_scene_image(scene: Scene, origin: jax.Array, rays: jax.Array) -> jax.Array:
-    """`ray_scene` for every ray of an image (P, 3) from one origin, as a loop over slots.
+def _ray_scene_image(scene: Scene, origin: jax.Array, rays) -> jax.Array:
+    """`ray_scene` for a bundle of rays from one origin, `rays` = (dx, dy, dz) by components.
 
-    Keeping a running minimum slot by slot, rather than the (P, slots) table of every hit,
-    keeps the working set at one image: 1.4x faster on a CPU and far less memory traffic.
+    With static `scene.slot_types` every slot runs its own routine, unrolled: the whole image
+    against the whole scene is one elementwise expression that XLA fuses into a single loop,
+    with the running minimum in registers (as `mjx.ray` groups geoms by type at trace time, and
+    as MuJoCo Warp's renderer compiles in only the types present). Without, a scan over the
+    slots runs `ray_geom` (every type) and keeps a running minimum.
     """
-    t_table = jax.vmap(ray_plane, (None, None, 0))(
-        jnp.concatenate([scene.table_half, jnp.zeros(1)]), origin, rays)
+    table = jnp.concatenate([scene.table_half, jnp.zeros(1)])
+    t = jnp.where(scene.table_active, ray_plane(table, origin, rays), _INF)
 
-    def slot(t_min, geom):
-        geom_type, size, pos, rot, active = geom
-        t = jax.vmap(ray_geom, (None, None, None, 0))(geom_type, size, rot.T @ (origin - pos),
-                                                      rays @ rot)   # local o = Rᵀ(o - p), d = Rᵀd
-        return jnp.minimum(t_min, jnp.where(active, t, _INF)), None
+    def slot(t_min, geom, routine):
+        size, pos, rot, active = geom
+        o, d = _in_geom_frame(rot, pos, origin, rays)
+        return jnp.minimum(t_min, jnp.where(active, routine(size, o, d), _INF))
 
-    t, _ = jax.lax.scan(slot, jnp.where(scene.table_active, t_table, _INF),
-                        (scene.geom_type, scene.size, scene.pos, scene.rot, scene.active))
+    geoms = (scene.size, scene.pos, scene.rot, scene.active)
+    if scene.slot_types is not None:  # static structure: each type's slots with its routine
+        types = np.asarray(scene.slot_types)
+        for geom_type, routine in RAY_ROUTINES.items():
+            idx = np.flatnonzero(types == geom_type)
+            if idx.size:
+                t, _ = jax.lax.scan(lambda t_min, g: (slot(t_min, g, routine), None), t,
+                                    [x[idx] for x in geoms])
+        return t
+
+    def generic(t_min, typed):
+        geom_type, *geom = typed
+        return slot(t_min, geom, lambda *a: ray_geom(geom_type, *a)), None
+
+    t, _ = jax.lax.scan(generic, t, (scene.geom_type, *geoms))
     return t
 
 
@@ -201,7 +249,8 @@ def render_depth(scene: Scene, cam_pos: jax.Array, cam_rot: jax.Array, intrinsic
     """
     chex.assert_shape([cam_pos], (3,))
     chex.assert_shape([cam_rot], (3, 3))
-    rays = jnp.asarray(pixel_rays(intrinsics)) @ cam_rot.T                   # (P, 3) world
+    a, b = _pixel_ray_xy(intrinsics)
+    rays = [cam_rot[k, 0] * a + cam_rot[k, 1] * b + cam_rot[k, 2] for k in range(3)]  # world
     t = _ray_scene_image(scene, cam_pos, rays)
     hit = jnp.isfinite(t) & (t <= max_range)
     depth = jnp.where(hit, t, 0.0).reshape(intrinsics.height, intrinsics.width)
@@ -221,7 +270,8 @@ def deproject(depth: jax.Array, intrinsics: Intrinsics, cam_pos: jax.Array,
     z = depth.reshape(-1)
     valid = jnp.isfinite(z) & (z > 0)
     z = jnp.where(valid, z, 0.0)
-    points = cam_pos + (jnp.asarray(pixel_rays(intrinsics)) * z[:, None]) @ cam_rot.T
+    a, b = _pixel_ray_xy(intrinsics)
+    points = cam_pos + (jnp.stack([a, b, jnp.ones_like(a)], -1) * z[:, None]) @ cam_rot.T
     return jnp.where(valid[:, None], points, 0.0), valid
 
 

@@ -33,6 +33,16 @@ def voxel_grid_from_config(workspace: WorkspaceConfig, fusion: FusionConfig) -> 
                      resolution=float(fusion.voxel_size))
 
 
+def voxel_centres(grid: VoxelGrid) -> jax.Array:
+    """(V, 3) float32 voxel centres in flat order, built from iotas inside the program rather than
+    folded in as a constant (`VoxelGrid.centres()` is the numpy original, for host code)."""
+    nx, ny, nz = grid.shape
+    flat = jnp.arange(grid.num_voxels)
+    index = (flat // (ny * nz), flat // nz % ny, flat % nz)
+    return jnp.stack([lo + (i + 0.5).astype(jnp.float32) * grid.resolution
+                      for lo, i in zip(grid.bounds[0], index)], axis=-1).astype(jnp.float32)
+
+
 def empty_grid(grid: VoxelGrid) -> jax.Array:
     """The grid state before any view: every voxel possible, (V,) bool."""
     return jnp.ones((grid.num_voxels,), bool)
@@ -118,7 +128,7 @@ def view_keep(grid: VoxelGrid, depth: jax.Array, intrinsics: Intrinsics, cam_pos
     """
     chex.assert_shape([depth], (intrinsics.height, intrinsics.width))
     margin = carve_margin(grid) if margin is None else margin
-    centres = jnp.asarray(grid.centres())
+    centres = voxel_centres(grid)
     local = (centres - cam_pos) @ cam_rot                                 # optical frame, (V, 3)
     z = local[:, 2]
     in_front = z > 1e-6
@@ -140,7 +150,7 @@ def above_plane(grid: VoxelGrid, plane: jax.Array) -> jax.Array:
     The support of a cube of edge h along the unit normal n is h/2 · (|n_x| + |n_y| + |n_z|):
     a cell lies wholly below the plane exactly when its centre is further below than that.
     """
-    centres = jnp.asarray(grid.centres())
+    centres = voxel_centres(grid)
     support = 0.5 * grid.resolution * jnp.sum(jnp.abs(plane[:3]))
     return plane_distance(plane, centres) > -support
 

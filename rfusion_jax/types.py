@@ -11,11 +11,20 @@ T = TypeVar("T")
 
 
 def pytree_dataclass(cls: type[T]) -> type[T]:
-    """A frozen dataclass whose fields are all pytree leaves, with `.replace(**changes)`."""
+    """A frozen dataclass registered with JAX, with `.replace(**changes)`: its fields are pytree
+    leaves, except those declared with `static_field()`, which are static structure (hashable,
+    part of the tree's definition, hence of every trace)."""
     cls = dataclasses.dataclass(frozen=True)(cls)
     cls.replace = dataclasses.replace
-    names = [f.name for f in dataclasses.fields(cls)]
-    return jax.tree_util.register_dataclass(cls, data_fields=names, meta_fields=[])
+    fields = dataclasses.fields(cls)
+    meta = [f.name for f in fields if f.metadata.get("static")]
+    data = [f.name for f in fields if not f.metadata.get("static")]
+    return jax.tree_util.register_dataclass(cls, data_fields=data, meta_fields=meta)
+
+
+def static_field(default=None):
+    """A `pytree_dataclass` field that is static structure rather than a leaf."""
+    return dataclasses.field(default=default, metadata={"static": True})
 
 
 @pytree_dataclass
@@ -66,6 +75,21 @@ class Scene:
     active: jax.Array      # (M,) bool
     table_active: jax.Array  # () bool: the table plane z = 0 is present
     table_half: jax.Array  # (2,) m: table half-extents in x, y; 0 = unbounded
+    slot_types: tuple[int, ...] | None = static_field()  # geom_type, static, where known
+
+
+def static_slot_types(geom_type) -> tuple[int, ...] | None:
+    """The slot layout of a concrete `geom_type` (M,) or (B, M) as a tuple of ints, when every
+    scene of the batch has the same one; else None."""
+    import numpy as np
+
+    types = np.asarray(geom_type).reshape(-1, np.shape(geom_type)[-1])
+    return tuple(int(t) for t in types[0]) if np.all(types == types[:1]) else None
+
+
+def with_slot_types(scene: Scene) -> Scene:
+    """`scene` with `slot_types` read from its concrete `geom_type` (`static_slot_types`)."""
+    return scene.replace(slot_types=static_slot_types(scene.geom_type))
 
 
 @dataclasses.dataclass(frozen=True)

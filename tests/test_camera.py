@@ -240,3 +240,29 @@ def test_scene_from_mujoco_rejects_unsupported_and_overflow():
     model = mujoco.MjModel.from_xml_string(random_mjcf(np.random.default_rng(0), 5))
     with pytest.raises(ValueError, match="max_objects"):
         scene_from_mujoco(model, mujoco.MjData(model), max_objects=3)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_static_slot_types_render_like_types_read_at_run_time(seed):
+    """The per-type path (static `slot_types`, each slot its own routine) and the run-time path
+    (every routine, the slot's own selected) are the same function of the scene."""
+    rng = np.random.default_rng(100 + seed)
+    model = mujoco.MjModel.from_xml_string(random_mjcf(rng, n_objects=12))
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    scene = scene_from_mujoco(model, data, max_objects=16)
+    assert scene.slot_types == tuple(int(t) for t in scene.geom_type)
+    intr = Intrinsics.d415(W, H)
+    for _ in range(2):
+        cam_pos, cam_rot = (jnp.asarray(x, jnp.float32) for x in random_camera(rng))
+        typed = render(scene, cam_pos, cam_rot, intrinsics=intr, max_range=5.0)
+        untyped = render(scene.replace(slot_types=None), cam_pos, cam_rot, intrinsics=intr,
+                         max_range=5.0)
+        np.testing.assert_array_equal(np.asarray(typed), np.asarray(untyped))
+
+
+def test_with_slot_types_needs_one_layout_for_the_whole_batch():
+    from rfusion_jax.types import static_slot_types
+    assert static_slot_types(np.array([[6, 3, 2], [6, 3, 2]])) == (6, 3, 2)
+    assert static_slot_types(np.array([[6, 3, 2], [6, 2, 2]])) is None
+    assert static_slot_types(np.array([5, 5])) == (5, 5)

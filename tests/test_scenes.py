@@ -23,6 +23,7 @@ from envs.scenes import (
     sample_drop,
     save_bank,
     settle,
+    slot_layout,
 )
 from rfusion_jax.config import load_config
 from rfusion_jax.types import GEOM_BOX, GEOM_CAPSULE, GEOM_SPHERE
@@ -201,6 +202,11 @@ def test_bank_round_trip_is_exact_and_tasks_stack_for_vmap(small_bank):
     assert batch.scene.pos.shape == (3, SMALL.scenes.eval_slots, 3) and batch.tag.shape == (3, 3)
     one = loaded.task(1)
     np.testing.assert_array_equal(np.asarray(one.tag), np.asarray(batch.tag[1]))
+    # the bank's one slot layout travels as static structure, so the renderer runs each slot's
+    # own primitive; it is exactly the geom types the arrays hold
+    layout = tuple(int(t) for t in slot_layout(SMALL.scenes.eval_slots))
+    assert batch.scene.slot_types == one.scene.slot_types == loaded.slot_types == layout
+    np.testing.assert_array_equal(np.asarray(batch.scene.geom_type), np.tile(layout, (3, 1)))
     with pytest.raises(ValueError, match="not an active"):
         loaded.task(0, target=int(np.flatnonzero(~loaded.active[0])[0]))
 
