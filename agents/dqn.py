@@ -19,6 +19,7 @@ The reward is recomputed from the environment's `info` with the traced weights o
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -84,16 +85,18 @@ def replay_init(capacity: int) -> Replay:
                   size=jnp.zeros((), jnp.int32))
 
 
-def replay_add(buf: Replay, obs, action, reward, next_obs, done) -> Replay:
-    """Writes a batch of B transitions at the ring's pointer (B <= capacity)."""
+def replay_add(buf: Replay, obs, action, reward, next_obs, done, keep) -> Replay:
+    """Writes the transitions of a batch of B (<= capacity) that `keep` (B,) selects, in order,
+    at the ring's pointer."""
     capacity = buf.obs.shape[0]
-    idx = (buf.ptr + jnp.arange(obs.shape[0])) % capacity
-    return buf.replace(obs=buf.obs.at[idx].set(obs), action=buf.action.at[idx].set(action),
-                       reward=buf.reward.at[idx].set(reward),
-                       next_obs=buf.next_obs.at[idx].set(next_obs),
-                       done=buf.done.at[idx].set(done),
-                       ptr=(buf.ptr + obs.shape[0]) % capacity,
-                       size=jnp.minimum(buf.size + obs.shape[0], capacity))
+    offset = jnp.cumsum(keep) - 1
+    idx = jnp.where(keep, (buf.ptr + offset) % capacity, capacity)  # out of range: dropped
+    write = lambda old, new: old.at[idx].set(new, mode="drop")
+    n = jnp.sum(keep, dtype=jnp.int32)
+    return buf.replace(obs=write(buf.obs, obs), action=write(buf.action, action),
+                       reward=write(buf.reward, reward), next_obs=write(buf.next_obs, next_obs),
+                       done=write(buf.done, done), ptr=(buf.ptr + n) % capacity,
+                       size=jnp.minimum(buf.size + n, capacity))
 
 
 def replay_sample(key: jax.Array, buf: Replay, batch: int):
@@ -159,6 +162,13 @@ def env_sharding(num_envs: int) -> Callable[[Any], Any]:
     return constrain
 
 
+def resets_per_step(cfg: Config) -> int:
+    """Fresh episode starts computed per training iteration: `train.reset_fraction` of the
+    environments, at least one (`envs.search.auto_reset`)."""
+    t = cfg.train
+    return max(1, min(t.num_envs, math.ceil(t.reset_fraction * t.num_envs)))
+
+
 def training_config(cfg: Config) -> Config:
     """`cfg` with the training episodes' stopping rule (`train.stop_tol`,
     `train.stop_consecutive`) in place of the deployed one (`localize`, §8.2).
@@ -191,7 +201,8 @@ def make_train(cfg: Config, tasks: Task, env: SearchEnv | None = None,
     network = QNetwork(env.num_actions, tuple(t.hidden))
     shard = env_sharding(t.num_envs)
     n_tasks = jax.tree.leaves(tasks)[0].shape[0]
-    env_step = auto_reset(env)
+    num_resets = resets_per_step(cfg)
+    env_step = auto_reset(env, num_resets)
 
     def pick_tasks(key, n):
         idx = jax.random.randint(key, (n,), 0, n_tasks)
@@ -220,14 +231,14 @@ def make_train(cfg: Config, tasks: Task, env: SearchEnv | None = None,
         explore = jax.random.uniform(k_eps, (t.num_envs,)) < eps
         random_a = jax.random.randint(k_act, (t.num_envs,), 0, env.num_actions)
         action = jnp.where(explore, random_a, jnp.argmax(q, axis=1)).astype(jnp.int32)
-        env_state, next_obs, _, done, info = shard(jax.vmap(env_step)(
-            jax.random.split(k_env, t.num_envs), c.env_state, action,
-            pick_tasks(k_tasks, t.num_envs)))
+        env_state, next_obs, _, done, info, live = shard(env_step(
+            k_env, c.env_state, action, pick_tasks(k_tasks, num_resets)))
         reward = jnp.where(done, episode_reward(info["success"], info["travelled"],
                                                 info["vantage_points"], hp.zeta, hp.beta,
                                                 hp.eta), 0.0)
-        # The bootstrap target needs the pre-reset observation only when not done.
-        replay = replay_add(c.replay, c.obs, action, reward, next_obs, done)
+        # The bootstrap target needs the pre-reset observation only when not done; an
+        # environment waiting for a fresh start took no step, so it adds no transition.
+        replay = replay_add(c.replay, c.obs, action, reward, next_obs, done, live)
 
         # Learn.
         opt = optimizer(hp)
@@ -253,7 +264,7 @@ def make_train(cfg: Config, tasks: Task, env: SearchEnv | None = None,
         n_done = jnp.sum(done)
         metrics = {"iteration": it, "env_steps": it * t.num_envs, "epsilon": eps,
                    "loss": jnp.where(learn, jnp.mean(losses), jnp.nan),
-                   "episodes": n_done,
+                   "episodes": n_done, "waiting_fraction": jnp.mean(~live),
                    "return_sum": jnp.sum(jnp.where(done, reward, 0.0)),
                    "success_sum": jnp.sum(done & info["success"]),
                    "error_sum": jnp.sum(jnp.where(done, info["error"], 0.0)),
@@ -287,6 +298,7 @@ def summarize(m: dict) -> dict:
             "epsilon": m["epsilon"][-1],
             "loss": jnp.nanmean(jnp.where(jnp.isfinite(loss), loss, jnp.nan)),
             "episodes": jnp.sum(m["episodes"]),
+            "waiting_fraction": jnp.mean(m["waiting_fraction"]),
             "mean_return": jnp.sum(m["return_sum"]) / episodes,
             "success_rate": jnp.sum(m["success_sum"]) / episodes,
             "mean_error": jnp.sum(m["error_sum"]) / episodes,

@@ -139,6 +139,7 @@ train:  # DQN training
   batch_size: 128  # minibatch size
   iterations: 20000  # iterations: one step of every env, then the updates
   updates_per_iteration: 1  # gradient steps per iteration
+  reset_fraction: 0.25  # fresh episode starts computed per iteration, as a fraction of num_envs; a finished episode waits for one (envs.search.auto_reset)
   target_update_interval: 100  # iterations between target-network copies
   double_dqn: true  # double DQN target: online argmax, target value
   eps_start: 1.0  # ε-greedy: initial exploration rate

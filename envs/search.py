@@ -378,18 +378,38 @@ def _masked_mean(x: jax.Array, mask: jax.Array, default: jax.Array) -> jax.Array
     return jnp.where(n > 0, jnp.sum(x * w[:, None], 0) / jnp.maximum(n, 1.0), default)
 
 
-def auto_reset(env: SearchEnv):
-    """A step that starts a new episode on the next task whenever one ends (for training).
+def auto_reset(env: SearchEnv, num_resets: int):
+    """A batched step that restarts finished episodes from `num_resets` fresh starts per step
+    (for training; the optimistic reset of purejaxql / Craftax, made exact).
 
-    `step(key, state, action, next_task) -> (state, obs, reward, done, info)`: when `done`, the
-    returned state and obs are those of `env.reset` on `next_task`, while reward, done and info
-    are the finished episode's.
+    `step(key, states, actions, next_tasks) -> (states, obs, reward, done, info, live)` over a
+    batch of B environments, with `next_tasks` a batch of `num_resets` tasks (static R <= B):
+    every step computes R `env.reset`s, on the given tasks with fresh keys, and hands them to
+    the first R environments whose episode is over, in batch order. An environment whose
+    episode is over and which got no fresh start waits, unchanged, for one in a later step; so
+    every episode still starts on its own uniformly drawn task, start pose and noise, while a
+    step pays R resets rather than B. reward, done and info are those of the step taken:
+    `done` marks the episodes that ended in it, and `live` (B,) bool the environments that were
+    in an episode (a waiting one took no step, so its transition is not one). The returned
+    obs of an environment given a fresh start is its first observation.
     """
-    def step(key, state, action, next_task):
+    def step(key, states, actions, next_tasks):
+        batch, resets = actions.shape[0], jax.tree.leaves(next_tasks)[0].shape[0]
+        if resets != num_resets or resets > batch:
+            raise ValueError(f"{resets} next tasks for {num_resets} resets of {batch} "
+                             f"environments")
         k_step, k_reset = jax.random.split(key)
-        state, obs, reward, done, info = env.step(k_step, state, action)
-        reset_state, reset_obs = env.reset(k_reset, next_task)
-        state = jax.tree.map(lambda r, s: jnp.where(done, r, s), reset_state, state)
-        return state, jnp.where(done, reset_obs, obs), reward, done, info
-    return step
+        live = ~states.done
+        states, obs, reward, over, info = jax.vmap(env.step)(jax.random.split(k_step, batch),
+                                                              states, actions)
+        fresh, fresh_obs = jax.vmap(env.reset)(jax.random.split(k_reset, resets), next_tasks)
+        rank = jnp.cumsum(over) - 1                 # the i-th finished environment takes start i
+        restart = over & (rank < resets)
+        src = jnp.where(restart, rank, 0)
 
+        def take(new, old):
+            pick = restart.reshape(restart.shape + (1,) * (old.ndim - 1))
+            return jnp.where(pick, new[src], old)
+        states = jax.tree.map(take, fresh, states)
+        return states, take(fresh_obs, obs), reward, over & live, info, live
+    return step

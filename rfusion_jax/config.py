@@ -374,6 +374,9 @@ class TrainConfig(_Section):
     batch_size: int = _field(128, "minibatch size", lo=1)
     iterations: int = _field(20_000, "iterations: one step of every env, then the updates", lo=1)
     updates_per_iteration: int = _field(1, "gradient steps per iteration", lo=1)
+    reset_fraction: float = _field(0.25, "fresh episode starts computed per iteration, as a "
+                                   "fraction of num_envs; a finished episode waits for one "
+                                   "(envs.search.auto_reset)", lo=0.0, lo_open=True, hi=1.0)
     target_update_interval: int = _field(100, "iterations between target-network copies", lo=1)
     double_dqn: bool = _field(True, "double DQN target: online argmax, target value")
     eps_start: float = _field(1.0, "ε-greedy: initial exploration rate", lo=0.0, hi=1.0)

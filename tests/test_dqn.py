@@ -36,13 +36,17 @@ def test_replay_is_a_ring_buffer():
     buf = replay_init(5)
     ref = collections.deque(maxlen=5)
     rng = np.random.default_rng(0)
-    for step in range(4):
+    written = 0
+    for step in range(5):
         n = 3
         obs = rng.normal(size=(n, OBS_SIZE)).astype(np.float32)
         act = rng.integers(0, 75, n)
-        buf = replay_add(buf, obs, act, np.full(n, step, np.float32), obs + 1, np.zeros(n, bool))
-        ref.extend(zip(obs, act))
-    assert int(buf.size) == 5 and int(buf.ptr) == 12 % 5
+        keep = rng.uniform(size=n) < 0.7  # waiting environments add nothing
+        buf = replay_add(buf, obs, act, np.full(n, step, np.float32), obs + 1, np.zeros(n, bool),
+                         keep)
+        ref.extend(zip(obs[keep], act[keep]))
+        written += int(keep.sum())
+    assert int(buf.size) == min(written, 5) and int(buf.ptr) == written % 5
     stored = {(tuple(np.round(o, 5)), int(a)) for o, a in zip(np.asarray(buf.obs),
                                                                 np.asarray(buf.action))}
     assert stored == {(tuple(np.round(o, 5)), int(a)) for o, a in ref}
@@ -95,7 +99,10 @@ def test_train_runs_jitted_and_learns_something(tasks):
     jax.effects_barrier()
     assert reports == [5.0, 10.0, 15.0, 20.0]  # progress through jax.debug.callback
     assert int(carry.iteration) == CFG.train.iterations
-    assert int(carry.replay.size) == CFG.train.iterations * CFG.train.num_envs
+    # one transition per environment step, except from environments waiting for a fresh start
+    steps = CFG.train.iterations * CFG.train.num_envs
+    live = steps * (1.0 - float(summary["waiting_fraction"]))
+    assert int(carry.replay.size) == round(live) and int(carry.replay.size) > steps // 2
     for leaf in jax.tree.leaves(carry.params):
         assert np.all(np.isfinite(np.asarray(leaf)))
     changed = jax.tree.map(lambda a, b: bool(jnp.any(a != b)), carry.params, carry0.params)

@@ -179,20 +179,74 @@ def test_stratified_sample_covers_the_mask():
     assert not bool(ok)
 
 
-def test_auto_reset_starts_the_next_task():
+def _auto_reset_run(num_envs: int, num_resets: int, steps: int, seed: int = 0):
+    """Random actions through `auto_reset` over the 16 random tasks, drawn uniformly for each
+    start; per step (states before, states after, obs, reward, done, live, next task indices)."""
     from envs.search import auto_reset
 
-    step = jax.jit(auto_reset(ENV))
-    task0 = jax.tree.map(lambda x: x[0], TASKS)
-    task1 = jax.tree.map(lambda x: x[1], TASKS)
-    state, _ = jax.jit(ENV.reset)(KEYS[0], task0)
-    for i in range(CFG.env.max_vantage_points):
-        state, obs, reward, done, info = step(KEYS[i], state, jnp.int32(37), task1)
-        if bool(done):
-            break
-    assert bool(done)
-    assert int(state.t) == 1 and not bool(state.done)
-    np.testing.assert_array_equal(np.asarray(state.task.tag), np.asarray(task1.tag))
+    step = jax.jit(auto_reset(ENV, num_resets))
+    key = jax.random.PRNGKey(seed)
+    n_tasks = jax.tree.leaves(TASKS)[0].shape[0]
+    pick = lambda k, n: jax.random.randint(k, (n,), 0, n_tasks)
+    idx = pick(key, num_envs)
+    states, _ = jax.jit(jax.vmap(ENV.reset))(jax.random.split(key, num_envs),
+                                             jax.tree.map(lambda x: x[idx], TASKS))
+    trace = []
+    for i in range(steps):
+        k_act, k_task, k_step = jax.random.split(jax.random.fold_in(key, i), 3)
+        nxt = pick(k_task, num_resets)
+        actions = jax.random.randint(k_act, (num_envs,), 0, ENV.num_actions)
+        before = states
+        states, obs, reward, done, info, live = step(k_step, states, actions,
+                                                     jax.tree.map(lambda x: x[nxt], TASKS))
+        trace.append((before, states, obs, reward, done, live, nxt))
+    return trace
+
+
+def _task_of(tags):
+    """Index into TASKS of each tag (rows of TASKS.tag are distinct)."""
+    d = np.linalg.norm(np.asarray(tags)[:, None] - np.asarray(TASKS.tag)[None], axis=-1)
+    assert np.all(d.min(1) < 1e-7)
+    return d.argmin(1)
+
+
+def test_auto_reset_with_a_start_for_every_environment_never_waits():
+    for before, after, obs, reward, done, live, nxt in _auto_reset_run(6, 6, 12):
+        assert np.all(np.asarray(live))  # nobody waits
+        # every episode that ended is restarted at once, on the next tasks in batch order
+        ended = np.flatnonzero(np.asarray(done))
+        assert not np.any(np.asarray(after.done))
+        np.testing.assert_array_equal(np.asarray(after.t)[ended], 1)
+        np.testing.assert_array_equal(_task_of(after.task.tag[ended]),
+                                      np.asarray(nxt)[:len(ended)])
+        np.testing.assert_allclose(np.asarray(obs)[ended],
+                                   np.asarray(jax.vmap(ENV.observation)(after))[ended])
+
+
+def test_auto_reset_with_few_starts_keeps_every_episode_fresh_and_whole():
+    """R = 2 fresh starts per step for 8 environments: episodes wait for a start rather than
+    share one, a waiting environment takes no step, and every episode still starts at its own
+    uniformly drawn task and start pose, runs from t = 1 and ends exactly once."""
+    trace = _auto_reset_run(8, 2, 40, seed=3)
+    started_tasks, waited, starts = [], 0, []
+    for before, after, obs, reward, done, live, nxt in trace:
+        live, done = np.asarray(live), np.asarray(done)
+        np.testing.assert_array_equal(live, ~np.asarray(before.done))
+        waiting = ~live & np.asarray(after.done)  # still without a start
+        waited += int(np.sum(~live))
+        for leaf_b, leaf_a in zip(jax.tree.leaves(before), jax.tree.leaves(after)):
+            np.testing.assert_array_equal(np.asarray(leaf_a)[waiting], np.asarray(leaf_b)[waiting])
+        assert np.all(np.asarray(reward)[~live] == 0) and not np.any(done & ~live)
+        new = np.flatnonzero(np.asarray(after.t) == 1)  # a step in an episode makes t >= 2
+        assert len(new) <= 2
+        np.testing.assert_array_equal(_task_of(after.task.tag[new]), np.asarray(nxt)[:len(new)])
+        started_tasks += list(np.asarray(nxt)[:len(new)])
+        starts += [np.asarray(after.wrists[i, 0]) for i in new]
+    assert waited > 0, "the test needs environments that wait"
+    assert len(started_tasks) >= 20
+    assert len({tuple(np.round(s, 6)) for s in starts}) == len(starts)  # no start is shared
+    lo, hi = np.asarray(CFG.workspace.reach_lower), np.asarray(CFG.workspace.reach_upper)
+    assert np.all((np.stack(starts) >= lo - 1e-6) & (np.stack(starts) <= hi + 1e-6))
 
 
 EVAL_CFG = load_config(ROOT / "configs/default.yaml", ["fusion.voxel_size=0.03",
