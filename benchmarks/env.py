@@ -1,20 +1,29 @@
-"""Search-environment throughput: vectorized JAX steps against a sequential numpy reference.
+"""Search-environment throughput, part by part, against a sequential numpy + MuJoCo reference.
 
-    python benchmarks/env.py [--bank data/train.npz] [--batches 1 16 256 1024] [--out FILE]
-    python benchmarks/env.py --batches 1024 4096 16384 --no-reference     # on a GPU
+    python benchmarks/env.py [--batches 16 256] [--out FILE]                    # CPU
+    python benchmarks/env.py --batches 1024 8192 32768 --out FILE               # a GPU
 
-For each batch size: compile time of `reset` and of `step` (jit of vmap, separately), steps per
-second of a jitted `lax.scan` of `--steps` auto-resetting steps with random actions (warm-up
-excluded, best of `--repeats`), and the bytes of state per environment. Then, in the same run,
-a sequential reference that steps one environment at a time with the same work in plain numpy
-and scipy, rendering with MuJoCo's C ray caster (`mj_multiRay`), as a non-vectorized simulator
-does; the ratio of the two rates is reported. Prints one JSON object.
+For each batch size, every part of a search step as `jit(vmap(...))` over the batch (best of
+`--repeats` calls after a warm-up, blocked on the result): `step` (`SearchEnv.step`), the
+training step `auto_reset` with `train.reset_fraction` fresh starts per step and with one for
+every environment (`full_reset`, what training paid before), `render_depth`, `fuse` (k-means and
+trilateration), `carve`, `observation`, `shell` (Eq. 2 for one reading) and `reading` (the
+range with gripper rotation). Each part reports ms per batch, environments (or images) per
+second, its share of `step`, and XLA's cost analysis per environment (flops, bytes accessed;
+XLA counts a loop body once, so parts with loops undercount) with the fraction of the card's
+peak memory bandwidth that those bytes take at the measured time, where the card is known.
+Compile times of `reset` and `step` are measured on their own. Then, in the same run, a
+sequential reference steps one environment at a time with the same work in plain numpy and
+scipy, rendering with MuJoCo's C ray caster (`mj_multiRay`), as a non-vectorized simulator
+does; the ratio of each batch's `step` and `auto_reset` rates to it is reported. Prints one
+JSON object; paths in it are relative to the repository.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
 from pathlib import Path
 
@@ -24,10 +33,13 @@ import numpy as np
 
 from envs.scenes import load_bank
 from envs.search import SearchEnv, antennas, auto_reset, camera_pose, range_with_rotation
-from rfusion_jax.camera import pixel_rays
+from rfusion_jax.camera import pixel_rays, render_depth
+from rfusion_jax.cloud import carve, voxel_centres
 from rfusion_jax.config import config_hash, load_config
+from rfusion_jax.fusion import add_reading
 
 ROOT = Path(__file__).resolve().parents[1]
+PEAK_BYTES_PER_S = {"NVIDIA H100 80GB HBM3": 3.35e12, "NVIDIA H200": 4.8e12}
 
 
 def state_bytes(state) -> int:
@@ -37,48 +49,90 @@ def state_bytes(state) -> int:
     return sum(x.nbytes for x in leaves) // batch
 
 
-def jax_case(env: SearchEnv, bank, batch: int, steps: int, repeats: int, seed: int) -> dict:
-    key = jax.random.PRNGKey(seed)
+def _time(compiled, args, repeats: int) -> float:
+    jax.block_until_ready(compiled(*args))  # warm-up
+    best = math.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def _cost(compiled, batch: int) -> dict:
+    try:
+        cost = compiled.cost_analysis()
+        cost = cost[0] if isinstance(cost, list) else cost
+    except Exception:  # not every backend reports one
+        return {}
+    return {"xla_flops_per_env": round(cost.get("flops", 0.0) / batch),
+            "xla_bytes_per_env": round(cost.get("bytes accessed", 0.0) / batch)}
+
+
+def parts(env: SearchEnv, bank, batch: int, seed: int):
+    """{part: (function, arguments)} over a batch of reset environments."""
+    cfg = env.cfg
     scenes, targets = bank.episodes()
     rng = np.random.default_rng(seed)
-    pick = lambda: rng.integers(len(scenes), size=batch)
-    tasks = bank.tasks(scenes[(i := pick())], targets[i])
-    next_tasks = bank.tasks(scenes[(j := pick())], targets[j])
-    reset = jax.jit(jax.vmap(env.reset))
-    step = auto_reset(env)
+    pick = lambda n: rng.integers(len(scenes), size=n)
+    tasks = bank.tasks(scenes[(i := pick(batch))], targets[i])
+    keys = jax.random.split(jax.random.PRNGKey(seed), batch)
+    state, _ = jax.jit(jax.vmap(env.reset))(keys, tasks)
+    actions = jnp.asarray(rng.integers(env.num_actions, size=batch), jnp.int32)
+    resets = max(1, min(batch, math.ceil(cfg.train.reset_fraction * batch)))
+    next_tasks = {r: bank.tasks(scenes[(j := pick(r))], targets[j]) for r in {resets, batch}}
+    cam_pos, cam_rot = jax.vmap(lambda w, y: camera_pose(cfg, w, y))(state.wrist, state.yaw)
+    c = cfg.camera
+    render = jax.vmap(lambda s, p, r: render_depth(s, p, r, env.intrinsics, c.max_range))
+    depth = jax.jit(render)(state.task.scene, cam_pos, cam_rot)
+    tx, rx, _ = jax.vmap(lambda w, y: antennas(cfg, w, y))(state.wrist, state.yaw)
+    reading = jax.vmap(lambda s, k: range_with_rotation(k, cfg, s.task.tag, s.task.tag_axis,
+                                                        s.wrist, s.yaw)[0])(state, keys)
+    return {
+        "step": (jax.vmap(env.step), (keys, state, actions)),
+        "auto_reset": (auto_reset(env, resets), (keys[0], state, actions, next_tasks[resets])),
+        "full_reset": (auto_reset(env, batch), (keys[0], state, actions, next_tasks[batch])),
+        "render_depth": (render, (state.task.scene, cam_pos, cam_rot)),
+        "fuse": (jax.vmap(env._fuse), (keys, state)),
+        "carve": (jax.vmap(lambda p, d, cp, cr, pl: carve(env.grid, p, d, env.intrinsics, cp,
+                                                          cr, pl)),
+                  (state.possible, depth, cam_pos, cam_rot, state.plane)),
+        "observation": (jax.vmap(env.observation), (state,)),
+        "shell": (jax.vmap(lambda v, t, r, rd: add_reading(v, voxel_centres(env.grid), t, r, rd,
+                                                           env.tolerance)),
+                  (state.violations, tx, rx, reading)),
+        "reading": (jax.vmap(lambda s, k: range_with_rotation(k, cfg, s.task.tag, s.task.tag_axis,
+                                                              s.wrist, s.yaw)), (state, keys)),
+    }, state, resets
 
-    def run(key, state, tasks_next):
-        def body(state, k):
-            k_act, k_step = jax.random.split(k)
-            actions = jax.random.randint(k_act, (batch,), 0, env.num_actions)
-            state, _, reward, done, _ = jax.vmap(step)(jax.random.split(k_step, batch), state,
-                                                      actions, tasks_next)
-            return state, jnp.sum(done)
-        return jax.lax.scan(body, state, jax.random.split(key, steps))
 
-    run = jax.jit(run)
-    keys = jax.random.split(key, batch)
+def jax_case(env: SearchEnv, bank, batch: int, repeats: int, seed: int) -> dict:
+    fns, state, resets = parts(env, bank, batch, seed)
+    keys = jax.random.split(jax.random.PRNGKey(seed), batch)
     t0 = time.perf_counter()
-    reset_c = reset.lower(keys, tasks).compile()
+    jax.jit(jax.vmap(env.reset)).lower(keys, state.task).compile()
     reset_compile = time.perf_counter() - t0
-    state, _ = reset_c(keys, tasks)
-    one_step = jax.jit(jax.vmap(env.step))
-    t0 = time.perf_counter()
-    one_step.lower(keys, state, jnp.zeros(batch, jnp.int32)).compile()
-    step_compile = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    run_c = run.lower(key, state, next_tasks).compile()
-    run_compile = time.perf_counter() - t0
-    jax.block_until_ready(run_c(key, state, next_tasks))  # warm-up
-    times = []
-    for r in range(repeats):
+    device = jax.devices()[0].device_kind
+    out = {"batch": batch, "resets_per_step": resets, "reset_compile_s": round(reset_compile, 2),
+           "state_bytes_per_env": state_bytes(state), "parts": {}}
+    for name, (fn, args) in fns.items():
         t0 = time.perf_counter()
-        jax.block_until_ready(run_c(jax.random.fold_in(key, r), state, next_tasks))
-        times.append(time.perf_counter() - t0)
-    best = min(times)
-    return {"batch": batch, "steps_per_second": batch * steps / best,
-            "reset_compile_s": round(reset_compile, 2), "step_compile_s": round(step_compile, 2),
-            "scan_compile_s": round(run_compile, 2), "state_bytes_per_env": state_bytes(state)}
+        compiled = jax.jit(fn).lower(*args).compile()
+        compile_s = time.perf_counter() - t0
+        seconds = _time(compiled, args, repeats)
+        part = {"ms": round(1e3 * seconds, 3), "per_s": round(batch / seconds),
+                "compile_s": round(compile_s, 2), **_cost(compiled, batch)}
+        if device in PEAK_BYTES_PER_S and "xla_bytes_per_env" in part:
+            part["bandwidth_fraction"] = round(part["xla_bytes_per_env"] * batch / seconds
+                                               / PEAK_BYTES_PER_S[device], 3)
+        out["parts"][name] = part
+        print(json.dumps({"batch": batch, name: part}), flush=True)
+    step_ms = out["parts"]["step"]["ms"]
+    for part in out["parts"].values():
+        part["share_of_step"] = round(part["ms"] / step_ms, 3)
+    out["step_compile_s"] = out["parts"]["step"]["compile_s"]
+    out["reset_plus_step_compile_s"] = round(reset_compile + out["step_compile_s"], 2)
+    return out
 
 
 class SequentialReference:
@@ -196,39 +250,46 @@ def reference_case(env: SearchEnv, bank, steps: int, seed: int) -> dict:
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--config", default=str(ROOT / "configs/default.yaml"))
-    ap.add_argument("--set", action="append", default=["fusion.voxel_size=0.02"],
-                    metavar="KEY=VALUE", help="(default: fusion.voxel_size=0.02, training's)")
-    ap.add_argument("--bank", default=str(ROOT / "data/train.npz"))
-    ap.add_argument("--batches", type=int, nargs="+", default=[1, 16, 256, 1024])
-    ap.add_argument("--steps", type=int, default=16, help="steps per timed scan")
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--config", default="configs/train.yaml",
+                    help="relative to the repository (default: the training run's)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--bank", default="data/train.npz", help="relative to the repository")
+    ap.add_argument("--batches", type=int, nargs="+", default=[16, 256])
+    ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--reference-steps", type=int, default=30)
     ap.add_argument("--no-reference", action="store_true")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path)
     args = ap.parse_args(argv)
-    cfg = load_config(args.config, args.set)
+    cfg = load_config(ROOT / args.config, args.set)
     env = SearchEnv(cfg)
-    bank = load_bank(args.bank)
+    bank = load_bank(ROOT / args.bank)
     out = {"benchmark": "env", "backend": jax.default_backend(),
-           "device": str(jax.devices()[0]), "config_hash": config_hash(cfg),
+           "device": jax.devices()[0].device_kind, "config": args.config, "overrides": args.set,
+           "bank": args.bank, "config_hash": config_hash(cfg),
            "voxel_size_m": cfg.fusion.voxel_size, "voxels": env.grid.num_voxels,
            "image": [cfg.camera.width, cfg.camera.height], "max_objects": bank.max_objects,
-           "cases": []}
+           "reset_fraction": cfg.train.reset_fraction, "cases": []}
     for batch in args.batches:
-        out["cases"].append(jax_case(env, bank, batch, args.steps, args.repeats, args.seed))
-        print(json.dumps(out["cases"][-1]), flush=True)
+        out["cases"].append(jax_case(env, bank, batch, args.repeats, args.seed))
+        _write(out, args.out)  # partial results survive a timeout
     if not args.no_reference:
-        out["sequential_reference"] = reference_case(env, bank, args.reference_steps, args.seed)
-        best = max(c["steps_per_second"] for c in out["cases"])
-        out["speed_ratio_best_batch_over_reference"] = (
-            best / out["sequential_reference"]["steps_per_second"])
-    text = json.dumps(out, indent=2)
-    if args.out:
-        args.out.write_text(text + "\n")
-    print(text)
+        ref = reference_case(env, bank, args.reference_steps, args.seed)
+        out["sequential_reference"] = ref
+        for case in out["cases"]:
+            case["step_over_reference"] = round(
+                case["parts"]["step"]["per_s"] / ref["steps_per_second"], 2)
+            case["auto_reset_over_reference"] = round(
+                case["parts"]["auto_reset"]["per_s"] / ref["steps_per_second"], 2)
+    print(_write(out, args.out))
     return out
+
+
+def _write(out: dict, path: Path | None) -> str:
+    text = json.dumps(out, indent=2)
+    if path:
+        path.write_text(text + "\n")
+    return text
 
 
 if __name__ == "__main__":

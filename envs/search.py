@@ -41,10 +41,10 @@ from rfusion_jax.cloud import (
 )
 from rfusion_jax.config import Config
 from rfusion_jax.features import displacement, rf_dop, visual_extent
-from rfusion_jax.fusion import masked_kmeans, reading_tolerance
+from rfusion_jax.fusion import add_reading, masked_kmeans, reading_tolerance
 from rfusion_jax.localize import best_estimate, should_stop, trilaterate
 from rfusion_jax.reward import episode_reward
-from rfusion_jax.rf import round_trip_distance, safe_norm, sample_range
+from rfusion_jax.rf import safe_norm, sample_range
 from rfusion_jax.types import RangeReading, Scene, pytree_dataclass
 
 OBS_SIZE = 16
@@ -227,14 +227,12 @@ class SearchEnv:
                 s = s.replace(plane=plane)
             possible = carve(self.grid, possible, depth, self.intrinsics, cam_pos, cam_rot,
                              s.plane)
-        centres_all = voxel_centres(self.grid)
-        shell = jnp.abs(jax.vmap(round_trip_distance, (0, None, None))(centres_all, tx, rx)
-                        - reading.round_trip) >= self.tolerance
-        violations = s.violations + (shell & reading.valid).astype(jnp.uint8)
+        violations = add_reading(s.violations, voxel_centres(self.grid), tx, rx, reading,
+                                 self.tolerance)
         slot = s.t
         s = s.replace(wrist=wrist, yaw=yaw, t=s.t + 1, possible=possible,
                       wrists=s.wrists.at[slot].set(wrist), yaws=s.yaws.at[slot].set(yaw),
-                      violations=jnp.minimum(violations, 250).astype(jnp.uint8),
+                      violations=violations,
                       tx=s.tx.at[slot].set(tx), rx=s.rx.at[slot].set(rx),
                       round_trip=s.round_trip.at[slot].set(reading.round_trip),
                       valid=s.valid.at[slot].set(reading.valid))

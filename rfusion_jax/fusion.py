@@ -28,12 +28,28 @@ def reading_tolerance(delta: float, voxel_size: float) -> float:
     return delta + math.sqrt(3.0) * voxel_size
 
 
+def violates(points: jax.Array, tx: jax.Array, rx: jax.Array, round_trip: jax.Array,
+             tolerance: float) -> jax.Array:
+    """(P,) bool: the points outside one reading's shell, |f(x) − d| >= tolerance (Eq. 2)."""
+    rt = jax.vmap(round_trip_distance, (0, None, None))(points, tx, rx)
+    return jnp.abs(rt - round_trip) >= tolerance
+
+
 def shell_violations(points: jax.Array, tx: jax.Array, rx: jax.Array, readings: RangeReading,
                      tolerance: float) -> jax.Array:
-    """(P,) int32: how many valid readings each point violates (|f_i(x) − d_i| >= tolerance)."""
-    rt = jax.vmap(jax.vmap(round_trip_distance, (None, 0, 0)), (0, None, None))(points, tx, rx)
-    bad = jnp.abs(rt - readings.round_trip) >= tolerance                   # (P, N)
-    return jnp.sum(bad & readings.valid, axis=-1)
+    """(P,) int32: how many valid readings each point violates (`violates`, Eq. 2)."""
+    bad = jax.vmap(violates, (None, 0, 0, 0, None))(points, tx, rx, readings.round_trip,
+                                                    tolerance)     # (N, P)
+    return jnp.sum(bad & readings.valid[:, None], axis=0)
+
+
+def add_reading(violations: jax.Array, points: jax.Array, tx: jax.Array, rx: jax.Array,
+                reading: RangeReading, tolerance: float) -> jax.Array:
+    """Eq. 2 incrementally: the (P,) uint8 count of violated valid readings after one more
+    (saturating at 250), so that a search step costs O(P) whatever the number of readings;
+    `candidate_mask` is the same test over every reading at once."""
+    bad = violates(points, tx, rx, reading.round_trip, tolerance) & reading.valid
+    return jnp.minimum(violations + bad.astype(jnp.uint8), 250).astype(jnp.uint8)
 
 
 def candidate_mask(possible: jax.Array, voxel_centres: jax.Array, tx: jax.Array, rx: jax.Array,

@@ -22,7 +22,13 @@ from test_cloud import (
     voxel_index,
 )
 
-from rfusion_jax.fusion import candidate_mask, fuse, kmeans_inertia, masked_kmeans
+from rfusion_jax.fusion import (
+    add_reading,
+    candidate_mask,
+    fuse,
+    kmeans_inertia,
+    masked_kmeans,
+)
 from rfusion_jax.types import RangeReading, VoxelGrid
 
 DELTA = 0.035
@@ -73,6 +79,27 @@ def test_candidate_mask_matches_float64_eq2():
         assert np.all((ours == ref) | near), m
         sizes.append(ref.sum())
     assert sizes[0] <= sizes[1] <= sizes[2] and 0 < sizes[1] < possible.sum()
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_add_reading_counts_violations_like_float64_eq2(seed):
+    """The environment's incremental Eq. 2 (one reading a step) against a float64 count over
+    every reading at once."""
+    rng = np.random.default_rng(10 + seed)
+    points = rng.uniform([-0.35, -0.5, 0.0], [0.35, 0.5, 0.3], (4000, 3))
+    tx, rx, readings = make_readings(rng, np.array([0.1, 0.0, 0.05]), n_slots=7, n_valid=5,
+                                     n_outliers=2)
+    count = jnp.zeros(len(points), jnp.uint8)
+    add = jax.jit(add_reading, static_argnames="tolerance")
+    for i in range(7):
+        count = add(count, jnp.asarray(points, jnp.float32), tx[i], rx[i],
+                    jax.tree.map(lambda x: x[i], readings), tolerance=DELTA)
+    err = np.abs(round_trip64(points[:, None], np.asarray(tx, np.float64),
+                              np.asarray(rx, np.float64)) - np.asarray(readings.round_trip))
+    valid = np.asarray(readings.valid)
+    ref = np.sum((err >= DELTA) & valid, -1)
+    near = np.any(np.abs(err - DELTA)[:, valid] < 1e-5, -1)
+    assert np.all((np.asarray(count) == ref) | near) and ref.max() >= 2
 
 
 @settings(max_examples=25, deadline=None)
