@@ -55,7 +55,7 @@ SQUARE_SIDE = 0.6  # §9.2b: RFusion (No RL, Vision) visits the corners of a 0.6
 def square_points(env: SearchEnv, state: SearchState) -> jax.Array:
     """(4, 3) corners of the §9.2b square centred (in x-y) on the candidates' mean, at the
     wrist's height, as a tour that starts at the corner nearest the wrist."""
-    centre, _, _ = env.candidate_region(env.candidates(state))
+    centre = env.candidate_region(env.candidates(state))[0]
     corners = centre[:2] + 0.5 * SQUARE_SIDE * jnp.array(
         [[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
     first = jnp.argmin(jnp.sum((corners - state.wrist[:2]) ** 2, axis=-1))

@@ -36,11 +36,12 @@ from rfusion_jax.cloud import (
     TABLE_PRIOR,
     carve,
     fit_table_plane,
+    masked_box,
     voxel_centres,
     voxel_grid_from_config,
 )
 from rfusion_jax.config import Config
-from rfusion_jax.features import displacement, rf_dop, visual_extent
+from rfusion_jax.features import displacement, rf_dop
 from rfusion_jax.fusion import add_reading, masked_kmeans, reading_tolerance
 from rfusion_jax.localize import best_estimate, should_stop, trilaterate
 from rfusion_jax.reward import episode_reward
@@ -164,17 +165,18 @@ class SearchEnv:
         return s.possible & (s.violations <= self.cfg.fusion.max_outlier_readings)
 
     def candidate_region(self, candidates):
-        """The candidates' centre and box (padded by half a voxel, inside the workspace)."""
+        """(centre, lower, upper, extent, any): the candidates' centre and box (padded by half a
+        voxel, inside the workspace; the whole workspace when there is none), their extent
+        (ΔX, ΔY, ΔZ) of Fig. 5 (`features.visual_extent` of the voxel centres), and whether
+        any exists."""
         cfg = self.cfg
-        pts = voxel_centres(self.grid)
         lower, upper = jnp.asarray(cfg.workspace.lower), jnp.asarray(cfg.workspace.upper)
-        any_c = jnp.any(candidates)
-        centre = _masked_mean(pts, candidates, 0.5 * (lower + upper))
+        mean, lo, hi, any_c = masked_box(self.grid, candidates)
         pad = 0.5 * cfg.fusion.voxel_size
-        lo = jnp.min(jnp.where(candidates[:, None], pts, jnp.inf), axis=0) - pad
-        hi = jnp.max(jnp.where(candidates[:, None], pts, -jnp.inf), axis=0) + pad
-        return centre, jnp.where(any_c, jnp.maximum(lo, lower), lower), jnp.where(
-            any_c, jnp.minimum(hi, upper), upper)
+        centre = jnp.where(any_c, mean, 0.5 * (lower + upper))
+        box_lo = jnp.where(any_c, jnp.maximum(lo - pad, lower), lower)
+        box_hi = jnp.where(any_c, jnp.minimum(hi + pad, upper), upper)
+        return centre, box_lo, box_hi, hi - lo, any_c
 
     def _fuse(self, key, s: SearchState):
         """Clusters (fn. 2) and a new estimate (§4.3) from the state's views and readings."""
@@ -185,7 +187,7 @@ class SearchEnv:
         centres, centre_valid = masked_kmeans(
             k_means, voxel_centres(self.grid)[idx],
             jnp.broadcast_to(any_c, idx.shape), cfg.fusion.k, cfg.fusion.kmeans_iters)
-        centre, lo, hi = self.candidate_region(candidates)
+        centre, lo, hi, _, _ = self.candidate_region(candidates)
         starts = jnp.stack([jnp.clip(jnp.where(s.estimate_ok, s.estimate, centre), lo, hi),
                             jnp.clip(centre, lo, hi)])
         est = best_estimate(jax.vmap(lambda p0: trilaterate(
@@ -260,8 +262,7 @@ class SearchEnv:
         """
         cfg = self.cfg
         candidates = self.candidates(s)
-        centre, _, _ = self.candidate_region(candidates)
-        extent, extent_ok = visual_extent(candidates, voxel_centres(self.grid))
+        centre, _, _, extent, extent_ok = self.candidate_region(candidates)
         mids = 0.5 * (s.tx + s.rx)
         sigmas, dop_ok = rf_dop(mids, 0.5 * s.round_trip, centre, s.valid,
                                 cfg.features.dop_cap, cfg.features.singular_tol)
@@ -368,12 +369,6 @@ class SearchEnv:
             info["success"], info["travelled"], new.t, cfg.reward.zeta, cfg.reward.beta,
             cfg.reward.eta), 0.0)
         return new, self.observation(new), reward, new.done, info
-
-
-def _masked_mean(x: jax.Array, mask: jax.Array, default: jax.Array) -> jax.Array:
-    w = mask.astype(x.dtype)
-    n = jnp.sum(w)
-    return jnp.where(n > 0, jnp.sum(x * w[:, None], 0) / jnp.maximum(n, 1.0), default)
 
 
 def auto_reset(env: SearchEnv, num_resets: int):

@@ -33,14 +33,40 @@ def voxel_grid_from_config(workspace: WorkspaceConfig, fusion: FusionConfig) -> 
                      resolution=float(fusion.voxel_size))
 
 
+def _axis_centres(grid: VoxelGrid) -> list[jax.Array]:
+    """The voxel-centre coordinates along each grid axis, (n_x,), (n_y,), (n_z,) float32."""
+    return [lo + (jnp.arange(n) + 0.5).astype(jnp.float32) * grid.resolution
+            for lo, n in zip(grid.bounds[0], grid.shape)]
+
+
 def voxel_centres(grid: VoxelGrid) -> jax.Array:
     """(V, 3) float32 voxel centres in flat order, built from iotas inside the program rather than
     folded in as a constant (`VoxelGrid.centres()` is the numpy original, for host code)."""
+    x, y, z = _axis_centres(grid)
     nx, ny, nz = grid.shape
-    flat = jnp.arange(grid.num_voxels)
-    index = (flat // (ny * nz), flat // nz % ny, flat % nz)
-    return jnp.stack([lo + (i + 0.5).astype(jnp.float32) * grid.resolution
-                      for lo, i in zip(grid.bounds[0], index)], axis=-1).astype(jnp.float32)
+    return jnp.stack([jnp.broadcast_to(x[:, None, None], (nx, ny, nz)),
+                      jnp.broadcast_to(y[None, :, None], (nx, ny, nz)),
+                      jnp.broadcast_to(z[None, None, :], (nx, ny, nz))], -1).reshape(-1, 3)
+
+
+def masked_box(grid: VoxelGrid, mask: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array,
+                                                         jax.Array]:
+    """The mean, lowest and highest centre of the voxels in `mask` (V,), per axis, and whether
+    any is set; read off the grid's per-axis counts rather than the (V, 3) centres, so it costs
+    three reductions of the mask. With an empty mask all three are 0 (finite), flagged."""
+    chex.assert_shape([mask], (grid.num_voxels,))
+    m = mask.reshape(grid.shape)
+    counts = [jnp.sum(m, axis=axes, dtype=jnp.int32) for axes in ((1, 2), (0, 2), (0, 1))]
+    n = jnp.sum(counts[0])
+    ok = n > 0
+    mean, lo, hi = [], [], []
+    for c, count in zip(_axis_centres(grid), counts):
+        seen = count > 0
+        mean.append(jnp.sum(c * count) / jnp.maximum(n, 1))
+        lo.append(jnp.min(jnp.where(seen, c, jnp.inf)))
+        hi.append(jnp.max(jnp.where(seen, c, -jnp.inf)))
+    zero = lambda v: jnp.where(ok, jnp.stack(v), 0.0)
+    return zero(mean), zero(lo), zero(hi), ok
 
 
 def empty_grid(grid: VoxelGrid) -> jax.Array:
