@@ -19,6 +19,8 @@ from rfusion_jax.cloud import (
     carve_margin,
     empty_grid,
     fit_table_plane,
+    masked_box,
+    voxel_centres,
     voxel_grid_from_config,
 )
 from rfusion_jax.config import FusionConfig, WorkspaceConfig
@@ -265,3 +267,22 @@ def test_carve_jit_vmap_agree_and_trace_once():
         p_i, ok_i = fit_table_plane(keys[i], pts[i], val[i])
         np.testing.assert_allclose(np.asarray(planes[i]), np.asarray(p_i), atol=1e-5)
         assert bool(oks[i]) == bool(ok_i)
+
+
+@pytest.mark.parametrize("density", [0.0, 0.001, 0.05, 1.0])
+def test_masked_box_matches_the_centres_of_the_masked_voxels(density):
+    """Mean, lowest and highest centre of the masked voxels from the grid's per-axis counts
+    against float64 reductions over the centres themselves; empty: zeros, flagged."""
+    rng = np.random.default_rng(int(density * 1000))
+    mask = rng.uniform(size=GRID.num_voxels) < density
+    mean, lo, hi, ok = jax.jit(masked_box, static_argnums=0)(GRID, jnp.asarray(mask))
+    centres = GRID.centres().astype(np.float64)
+    np.testing.assert_allclose(np.asarray(jax.jit(voxel_centres, static_argnums=0)(GRID)),
+                               centres, atol=1e-6)
+    assert bool(ok) == mask.any()
+    if mask.any():
+        np.testing.assert_allclose(np.asarray(mean), centres[mask].mean(0), atol=1e-5)
+        np.testing.assert_allclose(np.asarray(lo), centres[mask].min(0), atol=1e-6)
+        np.testing.assert_allclose(np.asarray(hi), centres[mask].max(0), atol=1e-6)
+    else:
+        assert not np.any(np.asarray(mean)) and not np.any(np.asarray(hi))
