@@ -69,6 +69,16 @@ def _jacobian(p, tx, rx, mask):
     return jnp.where(mask[:, None], unit(p - tx) + unit(p - rx), 0.0)
 
 
+def solve_3x3(a: jax.Array, b: jax.Array) -> jax.Array:
+    """x with a x = b for a (3, 3) matrix, by its adjugate (Cramer's rule): elementwise, so the
+    LM steps of a batch fuse instead of calling a batched LU solver every iteration. For the
+    damped, positive definite normal matrices of `_solve`; a singular `a` gives x = 0."""
+    cof = jnp.stack([jnp.cross(a[1], a[2]), jnp.cross(a[2], a[0]), jnp.cross(a[0], a[1])])
+    det = jnp.dot(a[0], cof[0])                          # cof.T is the adjugate: a⁻¹ = cofᵀ / det
+    ok = jnp.abs(det) > 0
+    return jnp.where(ok, cof.T @ b / jnp.where(ok, det, 1.0), 0.0)
+
+
 def _solve(p0, tx, rx, round_trip, mask, lower, upper, params: LocalizeConfig):
     """Fixed-iteration projected LM on the robust cost from p0."""
     s = params.loss_scale
@@ -86,7 +96,7 @@ def _solve(p0, tx, rx, round_trip, mask, lower, upper, params: LocalizeConfig):
         hess = (jac * curv[:, None]).T @ jac
         grad = (jac * jnp.where(mask, rho1, 0.0)[:, None]).T @ r
         damped = hess + lam * jnp.diag(jnp.diag(hess)) + _TINY * jnp.eye(3)
-        step = -jnp.linalg.solve(damped, grad)
+        step = -solve_3x3(damped, grad)
         step = step * jnp.minimum(1.0, params.max_step / jnp.maximum(safe_norm(step), _TINY))
         p_new = jnp.clip(p + step, lower, upper)
         cost_new = _cost(p_new, tx, rx, round_trip, mask, params)
