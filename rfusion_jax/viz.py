@@ -239,7 +239,7 @@ def save_demo_figure(path, seed: int = 0, voxel_size: float = 0.01, width: int =
     import jax.numpy as jnp
 
     from rfusion_jax.camera import deproject, look_at, render_depth
-    from rfusion_jax.cloud import carve, empty_grid, fit_table_plane
+    from rfusion_jax.cloud import carve, empty_grid, fit_table_plane, voxel_centres
     from rfusion_jax.config import RFConfig
     from rfusion_jax.fusion import candidate_mask, cluster_labels, masked_kmeans
     from rfusion_jax.rf import sample_range
@@ -256,9 +256,9 @@ def save_demo_figure(path, seed: int = 0, voxel_size: float = 0.01, width: int =
     rx = wrists - np.array([0.04, 0.0, 0.0], np.float32)
     n = len(wrists)
     k_range, k_depth, k_plane, k_means = jax.random.split(jax.random.key(seed), 4)
-    centres_v = jnp.asarray(grid.centres())
 
     def fuse_stage(possible, readings, used):
+        centres_v = voxel_centres(grid)  # inside the program: no folded (V, 3) constant
         readings = readings.replace(valid=readings.valid & (jnp.arange(n) < used))
         mask = candidate_mask(possible, centres_v, tx, rx, readings, delta=0.035,
                               voxel_size=voxel_size, max_outliers=0)
