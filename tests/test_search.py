@@ -210,19 +210,6 @@ def _task_of(tags):
     return d.argmin(1)
 
 
-def test_auto_reset_with_a_start_for_every_environment_never_waits():
-    for before, after, obs, reward, done, live, nxt in _auto_reset_run(6, 6, 12):
-        assert np.all(np.asarray(live))  # nobody waits
-        # every episode that ended is restarted at once, on the next tasks in batch order
-        ended = np.flatnonzero(np.asarray(done))
-        assert not np.any(np.asarray(after.done))
-        np.testing.assert_array_equal(np.asarray(after.t)[ended], 1)
-        np.testing.assert_array_equal(_task_of(after.task.tag[ended]),
-                                      np.asarray(nxt)[:len(ended)])
-        np.testing.assert_allclose(np.asarray(obs)[ended],
-                                   np.asarray(jax.vmap(ENV.observation)(after))[ended])
-
-
 def test_auto_reset_with_few_starts_keeps_every_episode_fresh_and_whole():
     """R = 2 fresh starts per step for 8 environments: episodes wait for a start rather than
     share one, a waiting environment takes no step, and every episode still starts at its own
@@ -238,8 +225,11 @@ def test_auto_reset_with_few_starts_keeps_every_episode_fresh_and_whole():
             np.testing.assert_array_equal(np.asarray(leaf_a)[waiting], np.asarray(leaf_b)[waiting])
         assert np.all(np.asarray(reward)[~live] == 0) and not np.any(done & ~live)
         new = np.flatnonzero(np.asarray(after.t) == 1)  # a step in an episode makes t >= 2
-        assert len(new) <= 2
+        over = np.asarray(after.done) | (np.asarray(after.t) == 1)
+        assert len(new) == min(int(over.sum()), 2)  # every start is used while any is over
         np.testing.assert_array_equal(_task_of(after.task.tag[new]), np.asarray(nxt)[:len(new)])
+        np.testing.assert_allclose(np.asarray(obs)[new],
+                                   np.asarray(jax.vmap(ENV.observation)(after))[new])
         started_tasks += list(np.asarray(nxt)[:len(new)])
         starts += [np.asarray(after.wrists[i, 0]) for i in new]
     assert waited > 0, "the test needs environments that wait"
