@@ -203,7 +203,9 @@ hardware:  # the robot, its sensors and safety
   rtde_watchdog_hz: 10.0  # the UR controller stops unless kicked this often
   gripper_speed: 128  # Robotiq SPE (0-255)
   gripper_force: 64  # Robotiq FOR (0-255)
-  gripper_stroke: 0.085  # 2F-85 opening at POS 0 (m); POS 255 is closed
+  gripper_stroke: 0.085  # 2F-85 opening at its open end stop (m); 0 at the closed one
+  gripper_open_pos: 0  # POS of the 2F-85's open end stop, measured by rfusion calibrate-gripper
+  gripper_closed_pos: 255  # POS of the 2F-85's closed end stop, measured by rfusion calibrate-gripper
   llrp_freq_start_hz: 902750000.0  # LLRP hop table: channel 1 (Hz, FCC)
   llrp_freq_step_hz: 500000.0  # LLRP hop table: channel spacing (Hz)
   llrp_dwell_s: 1.0  # LLRP: time reads are collected over the hops (s)

@@ -492,8 +492,12 @@ class HardwareConfig(_Section):
                                      lo=0.0, lo_open=True)
     gripper_speed: int = _field(128, "Robotiq SPE (0-255)", lo=0, hi=255)
     gripper_force: int = _field(64, "Robotiq FOR (0-255)", lo=0, hi=255)
-    gripper_stroke: float = _field(0.085, "2F-85 opening at POS 0 (m); POS 255 is closed",
-                                   lo=0.0, lo_open=True)
+    gripper_stroke: float = _field(0.085, "2F-85 opening at its open end stop (m); 0 at the "
+                                   "closed one", lo=0.0, lo_open=True)
+    gripper_open_pos: int = _field(0, "POS of the 2F-85's open end stop, measured by rfusion "
+                                   "calibrate-gripper", lo=0, hi=255)
+    gripper_closed_pos: int = _field(255, "POS of the 2F-85's closed end stop, measured by "
+                                     "rfusion calibrate-gripper", lo=0, hi=255)
     llrp_freq_start_hz: float = _field(902.75e6, "LLRP hop table: channel 1 (Hz, FCC)",
                                        lo=0.0, lo_open=True)
     llrp_freq_step_hz: float = _field(0.5e6, "LLRP hop table: channel spacing (Hz)", lo=0.0,
@@ -520,6 +524,9 @@ class HardwareConfig(_Section):
         if self.acceleration > self.max_acceleration:
             raise ConfigError("acceleration", self.acceleration,
                               f"must not exceed max_acceleration {self.max_acceleration}")
+        if self.gripper_open_pos >= self.gripper_closed_pos:
+            raise ConfigError("gripper_open_pos", self.gripper_open_pos,
+                              f"must be below gripper_closed_pos {self.gripper_closed_pos}")
         if self.epc and not all(c in "0123456789abcdefABCDEF" for c in self.epc):
             raise ConfigError("epc", self.epc, "must be hexadecimal")
 

@@ -36,7 +36,8 @@ def _closed_port() -> int:
 
 
 class _LineServer:
-    """A loopback TCP server answering each request line with `handle(line)`."""
+    """A loopback TCP server answering each request line with the bytes `handle(line)`
+    returns, exactly as returned (None: a stalled device that never answers)."""
 
     def __init__(self, handle):
         self.handle = handle
@@ -46,6 +47,7 @@ class _LineServer:
         self.sock.listen(8)
         self.port = self.sock.getsockname()[1]
         self.lock = threading.Lock()
+        self.conns = []
         threading.Thread(target=self._accept, daemon=True).start()
 
     def _accept(self):
@@ -54,17 +56,29 @@ class _LineServer:
                 conn, _ = self.sock.accept()
             except OSError:
                 return
+            self.conns.append(conn)
             threading.Thread(target=self._serve, args=(conn,), daemon=True).start()
 
     def _serve(self, conn):
-        with conn, conn.makefile("rwb") as f:
-            for raw in f:
-                with self.lock:
-                    reply = self.handle(raw.decode().strip())
-                if reply is None:  # a stalled device: never answers
-                    continue
-                f.write((reply + "\n").encode())
-                f.flush()
+        try:
+            with conn, conn.makefile("rwb") as f:
+                for raw in f:
+                    with self.lock:
+                        reply = self.handle(raw.decode().strip())
+                    if reply is None:
+                        continue
+                    f.write(reply)
+                    f.flush()
+        except OSError:  # the test dropped the connection
+            return
+
+    def drop(self):
+        """Closes every open connection (a link that goes down)."""
+        for c in self.conns:
+            try:
+                c.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
 
     def close(self):
         self.sock.close()
@@ -73,20 +87,29 @@ class _LineServer:
 # --- Robotiq 2F-85 URCap socket --------------------------------------------------------------
 
 class FakeRobotiq:
-    """The URCap's ASCII protocol: SET/GET of ACT GTO POS PRE SPE FOR OBJ STA FLT, fingers
-    that move 255 counts per 0.05 s and stop at `object_at` when closing over an object."""
+    """The URCap's ASCII socket as ur_rtde's clients and Robotiq's URScript expect it
+    (ur_rtde `doc/_static/robotiq_gripper.py`: `_is_ack` is `data == b'ack'`, `_get_var`
+    splits one `VAR value` reply; Robotiq's `rq_set_var` reads exactly 3 bytes): SET is
+    answered by the bare bytes `ack`, GET by `VAR value` (with or without a newline, `get_newline`).
 
-    def __init__(self, object_at=None, fault=0):
-        self.v = {"ACT": 0, "GTO": 0, "POS": 0, "PRE": 0, "SPE": 0, "FOR": 0, "OBJ": 3,
+    The fingers move 255 counts per 0.05 s between mechanical end stops short of POS 0 and 255
+    (`stops`, as a real 2F-85: ur_rtde's `auto_calibrate` measures them), stop at `object_at`
+    when closing over an object (OBJ 2), and report OBJ 3 at the request or an end stop.
+    GTO 0 stops them where they are. `stall` names a variable whose GET is never answered.
+    """
+
+    def __init__(self, object_at=None, fault=0, stops=(3, 228), get_newline=True, stall=None):
+        self.v = {"ACT": 0, "GTO": 0, "POS": stops[0], "PRE": 0, "SPE": 0, "FOR": 0, "OBJ": 3,
                   "STA": 0, "FLT": fault}
-        self.object_at, self.t0, self.start, self.log = object_at, 0.0, 0, []
+        self.object_at, self.stops, self.t0, self.start, self.log = object_at, stops, 0.0, 0, []
+        self.get_newline, self.stall = get_newline, stall
         self.server = _LineServer(self.handle)
 
     def _update(self):
         if self.v["STA"] == 1 and time.monotonic() - self.t0 > 0.02:
             self.v["STA"] = 3
-        if self.v["OBJ"] == 0:
-            goal = self.v["PRE"]
+        if self.v["OBJ"] == 0 and self.v["GTO"] == 1:
+            goal = min(max(self.v["PRE"], self.stops[0]), self.stops[1])
             stop = goal
             if self.object_at is not None and goal > self.start and goal > self.object_at:
                 stop = self.object_at
@@ -101,7 +124,10 @@ class FakeRobotiq:
         self._update()
         words = line.split()
         if words[0] == "GET" and len(words) == 2 and words[1] in self.v:
-            return f"{words[1]} {self.v[words[1]]}"
+            if words[1] == self.stall:
+                return None
+            return f"{words[1]} {self.v[words[1]]}".encode() + (b"\n" if self.get_newline
+                                                                 else b"")
         if words[0] == "SET" and len(words) % 2 == 1:
             pairs = dict(zip(words[1::2], map(int, words[2::2])))
             if pairs.get("ACT") == 0:
@@ -113,43 +139,77 @@ class FakeRobotiq:
                 self.v["PRE"] = pairs["POS"]
             for k in ("SPE", "FOR"):
                 self.v[k] = pairs.get(k, self.v[k])
+            if pairs.get("GTO") == 0:
+                self.v.update(GTO=0, OBJ=3 if self.v["OBJ"] == 0 else self.v["OBJ"])
             if pairs.get("GTO") == 1:
                 self.v.update(GTO=1, OBJ=0)
                 self.start, self.t0 = self.v["POS"], time.monotonic()
-            return "ack"
-        return "?"
+            return b"ack"
+        return b"?"
 
 
-@pytest.mark.parametrize("object_at", [None, 120, 200])
-def test_robotiq_activates_opens_and_closes_on_an_object(object_at):
+def _gripper(fake, **hw):
     from hardware.robotiq import RobotiqGripper
-    fake = FakeRobotiq(object_at)
-    g = RobotiqGripper(_cfg(gripper_host="127.0.0.1", gripper_port=fake.server.port,
-                            gripper_speed=200, gripper_force=30))
+    return RobotiqGripper(_cfg(gripper_host="127.0.0.1", gripper_port=fake.server.port,
+                               gripper_speed=200, gripper_force=30, **hw))
+
+
+@pytest.mark.parametrize("get_newline", [True, False])
+@pytest.mark.parametrize("object_at", [None, 120, 200])
+def test_robotiq_speaks_the_bare_ack_protocol_and_closes_on_an_object(object_at, get_newline):
+    fake = FakeRobotiq(object_at, get_newline=get_newline)
+    g = _gripper(fake, gripper_open_pos=3, gripper_closed_pos=228, call_timeout_s=1.0)
+    t0 = time.monotonic()
     g.activate()
     assert fake.v["STA"] == 3 and "SET ACT 1" in fake.log
     g.open(0.05)
-    want = round(255 * (1 - 0.05 / 0.085))
-    assert fake.v["POS"] == want and g.width() == pytest.approx(0.085 * (255 - want) / 255)
+    want = round(228 - 0.05 / 0.085 * (228 - 3))  # linear between the end stops
+    assert fake.v["POS"] == want and g.width() == pytest.approx(0.05, abs=0.085 / 225)
     assert not g.object_detected()
     g.close()
     assert g.object_detected() == (object_at is not None and object_at > want)
     assert "SET POS 255 SPE 200 FOR 30 GTO 1" in fake.log
+    assert time.monotonic() - t0 < 1.0  # no exchange waited out a timeout
     g.shutdown()
     fake.server.close()
 
 
-def test_robotiq_fault_and_refused_connection_name_the_gripper():
-    from hardware.robotiq import RobotiqGripper
+def test_robotiq_calibration_measures_the_end_stops_and_refuses_a_held_object():
+    fake = FakeRobotiq(stops=(4, 226))
+    g = _gripper(fake, call_timeout_s=1.0)
+    assert g.calibrate() == (4, 226)
+    g.open(0.085)
+    assert fake.v["POS"] == 4 and g.width() == pytest.approx(0.085)
+    fake.object_at = 150
+    with pytest.raises(HardwareError, match=r"Robotiq 2F-85 at .*calibration: the fingers "
+                       r"stopped on something \(OBJ 2\) at POS 150"):
+        g.calibrate()
+    g.shutdown()
+    fake.server.close()
+
+
+def test_robotiq_fault_stall_and_refused_connection_name_the_gripper_and_stop_it():
     fake = FakeRobotiq(fault=7)
-    g = RobotiqGripper(_cfg(gripper_host="127.0.0.1", gripper_port=fake.server.port))
-    with pytest.raises(HardwareError, match=r"Robotiq 2F-85 at 127\.0\.0\.1:\d+: fault FLT 7"):
+    g = _gripper(fake)
+    with pytest.raises(HardwareError, match=r"Robotiq 2F-85 at 127\.0\.0\.1:\d+: fault FLT 7 .*"
+                       r"the fingers were stopped \(GTO 0\)"):
         g.close()
+    assert fake.log[-1] == "SET GTO 0"
+    fake.server.close()
+    # a gripper that stops answering: one deadline for the whole call, then a stop
+    fake = FakeRobotiq(stall="OBJ")
+    g = _gripper(fake, call_timeout_s=0.5)
+    t0 = time.monotonic()
+    with pytest.raises(HardwareError, match=r"no complete answer to 'GET OBJ' in time.*"
+                       r"the fingers were stopped"):
+        g.close()
+    assert time.monotonic() - t0 < 0.5 + 0.5 + 0.2  # the call's budget, then the stop's
+    assert fake.log[-1] == "SET GTO 0"
     fake.server.close()
     port = _closed_port()
     t0 = time.monotonic()
     with pytest.raises(DeviceUnreachable, match=f"Robotiq 2F-85 at 127.0.0.1:{port}"):
-        RobotiqGripper(_cfg(gripper_host="127.0.0.1", gripper_port=port))
+        _gripper(types.SimpleNamespace(server=types.SimpleNamespace(port=port)))
     assert time.monotonic() - t0 < 3.0
 
 
@@ -187,6 +247,9 @@ class FakeController:
         return round((now - self.t0) * 500) / 500
 
     def handle(self, line):
+        return (self.answer(line) + "\n").encode()
+
+    def answer(self, line):
         op, *args = json.loads(line)
         now = self._tick()
         self.commands.append(op)
