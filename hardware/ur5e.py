@@ -2,14 +2,30 @@
 
 World poses (DESIGN §2) are turned into base-frame flange poses with `hardware.world_in_base`
 and `hardware.world_yaw_deg`; the TCP is the flange (the wrist frame of the hand-eye offsets,
-turned half a turn about x). Before every move the safety mode must be normal and the target
-within the controller's safety limits; during a move (asynchronous `moveL`) the driver polls the
-receive stream: a safety mode other than normal or reduced (protective stop, emergency stop,
-fault, ...) stops the move and raises ProtectiveStop; a stream whose timestamp stops advancing
-for `hardware.max_staleness_s` stops it and raises StaleData; a move longer than
-`hardware.move_timeout_s` is stopped and raises DeviceTimeout. The controller's own watchdog
-(`setWatchdog(hardware.rtde_watchdog_hz)`) is kicked by a thread only while the receive stream
-is alive, so the controller halts the arm if this process or its connection dies.
+turned half a turn about x). `setTcp` and `setWatchdog` must succeed at connect.
+
+Time. Every pose and safety state is stamped with the controller's own RTDE `timestamp` (time
+since the controller started), mapped to this host's `time.monotonic()` by the offset measured
+at connect: a stream that stops advancing yields readings that age, and the runner's staleness
+check (`hardware.max_staleness_s`) refuses them.
+
+Moves. Before every move the safety mode must be normal and the target within the controller's
+safety limits. `moveL` is sent asynchronously; the move counts as started only once the async
+operation status (`getAsyncOperationProgressEx`, ur_rtde's `AsyncOperationStatus`: its
+`operationId` increments whenever an async operation starts) shows a new operation, within
+`START_TIMEOUT_S`; it is done when that operation no longer runs and the flange is within
+`hardware.arrive_tolerance` of the target. During a move a safety mode other than normal or
+reduced stops it and raises ProtectiveStop; a stream whose timestamp stops advancing for
+`hardware.max_staleness_s` stops it and raises StaleData; a move longer than
+`hardware.move_timeout_s` is stopped and raises DeviceTimeout; `stop()` or `close()` cancels the
+polling of a move in flight (it returns, sending nothing more).
+
+Links. ur_rtde reconnects a dropped RTDE link on its own and re-uploads its control script,
+which would leave the arm running without the watchdog set here. Any moment either interface
+reports `isConnected()` False is therefore a fault: it is latched, the watchdog is no longer
+kicked (so the controller halts the arm), and every later call raises. The controller's own
+watchdog (`setWatchdog(hardware.rtde_watchdog_hz)`) is kicked by a thread only while the
+receive stream advances and the link has never dropped.
 """
 
 from __future__ import annotations
@@ -39,6 +55,7 @@ SAFETY_MODES = {1: "NORMAL", 2: "REDUCED", 3: "PROTECTIVE_STOP", 4: "RECOVERY",
                 12: "AUTOMATIC_MODE_SAFEGUARD_STOP", 13: "SYSTEM_THREE_POSITION_ENABLING_STOP"}
 OK_MODES = (1, 2)
 POLL_S = 0.005
+START_TIMEOUT_S = 1.0  # the control script picks up a command within a few 2 ms cycles
 STOP_DECELERATION = 2.0  # m/s², stopL's deceleration when a move is aborted
 
 
@@ -96,9 +113,13 @@ class UR5eArm:
                             [math.sin(yaw), math.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
         self._t = np.asarray(hw.world_in_base, np.float64)
         self._lock = threading.Lock()  # the control interface is shared with the kicker
-        self._control("setTcp", [0.0] * 6)
-        self._control("setWatchdog", hw.rtde_watchdog_hz)
-        self._closed = threading.Event()
+        self._fault: str | None = None
+        self._closed, self._cancel = threading.Event(), threading.Event()
+        self._offset = time.monotonic() - float(self._recv.getTimestamp())
+        for method, arg in (("setTcp", [0.0] * 6), ("setWatchdog", hw.rtde_watchdog_hz)):
+            if not self._control(method, arg):
+                raise HardwareError(self.name, self.address, f"{method}({arg}) was refused; "
+                                    "is the RTDE control script running?")
         self._kicker = threading.Thread(target=self._kick, daemon=True, name="ur5e-watchdog")
         self._kicker.start()
 
@@ -106,18 +127,27 @@ class UR5eArm:
         with self._lock:
             return getattr(self._ctrl, method)(*args)
 
+    def _check_link(self) -> None:
+        """Raises (and latches) a fault once either RTDE interface has reported a dropped link."""
+        if self._fault is None and not (self._recv.isConnected() and self._control("isConnected")):
+            self._fault = ("the RTDE link dropped; ur_rtde's reconnect would leave the arm "
+                           "without its watchdog, so the session stops (restart it)")
+        if self._fault is not None:
+            raise HardwareError(self.name, self.address, self._fault)
+
+    def _stamp(self) -> float:
+        """The receive stream's RTDE timestamp as host `time.monotonic()` (module docstring)."""
+        self._check_link()
+        return float(self._recv.getTimestamp()) + self._offset
+
     def _kick(self) -> None:
-        """Kicks the controller's watchdog while the receive stream advances."""
-        last, seen = None, time.monotonic()
+        """Kicks the controller's watchdog while the receive stream advances and the link has
+        never dropped."""
         while not self._closed.wait(0.25 / self.hw.rtde_watchdog_hz):
             try:
-                ts = self._recv.getTimestamp()
-                now = time.monotonic()
-                if ts != last:
-                    last, seen = ts, now
-                if now - seen <= self.hw.max_staleness_s:
+                if time.monotonic() - self._stamp() <= self.hw.max_staleness_s:
                     self._control("kickWatchdog")
-            except Exception:  # a dead connection: stop kicking, the controller halts
+            except Exception:  # a dead or dropped link: stop kicking, the controller halts
                 return
 
     # --- frames ---------------------------------------------------------------------------------
@@ -136,22 +166,36 @@ class UR5eArm:
     # --- the Arm Protocol -----------------------------------------------------------------------
 
     def tool_pose(self) -> Pose:
+        stamp = self._stamp()
         position, rotation = self._from_base(self._recv.getActualTCPPose())
-        return Pose(position, rotation, time.monotonic())
+        return Pose(position, rotation, stamp)
 
     def safety_state(self) -> SafetyState:
+        stamp = self._stamp()
         mode = int(self._recv.getSafetyMode())
-        return SafetyState(SAFETY_MODES.get(mode, f"MODE_{mode}"), mode in OK_MODES,
-                           time.monotonic())
+        return SafetyState(SAFETY_MODES.get(mode, f"MODE_{mode}"), mode in OK_MODES, stamp)
 
     def _halt(self) -> None:
+        if self._closed.is_set():
+            return
         try:
             self._control("stopL", STOP_DECELERATION)
         except Exception:  # reported by the caller's error; the controller stops on its own
             pass
 
+    def _fail(self, cls, why: str):
+        """Stops the arm, then returns the error `cls` naming the arm."""
+        self._halt()
+        return cls(self.name, self.address, why)
+
+    def _operation(self) -> tuple[int, bool]:
+        """(operation id, running) of the controller's async operation status."""
+        status = self._control("getAsyncOperationProgressEx")
+        return int(status.operationId()), bool(status.isAsyncOperationRunning())
+
     def move_linear(self, position, rotation, speed: float, acceleration: float) -> None:
         hw = self.hw
+        self._cancel.clear()
         state = self.safety_state()
         if not state.ok:
             raise ProtectiveStop(self.name, self.address, f"safety mode {state.mode}; clear it "
@@ -160,43 +204,50 @@ class UR5eArm:
         if not self._control("isPoseWithinSafetyLimits", target):
             raise SafetyLimit(self.name, self.address, f"base pose {np.round(target, 4).tolist()}"
                               " is outside the controller's safety limits")
+        before, _ = self._operation()
         if not self._control("moveL", target, float(speed), float(acceleration), True):
             raise HardwareError(self.name, self.address, "moveL was refused (is the RTDE "
                                 "control script running?)")
         start = time.monotonic()
-        last_ts, seen = self._recv.getTimestamp(), start
+        started = False
         goal = np.asarray(target[:3])
+        where = f"the move to {np.round(np.asarray(position), 3).tolist()} (world)"
         while True:
             time.sleep(POLL_S)
+            if self._cancel.is_set():
+                return  # stop() or close() took over; nothing more is sent from here
             now = time.monotonic()
+            try:
+                stamp = self._stamp()
+            except HardwareError as e:
+                raise self._fail(HardwareError, f"{e.why} during {where}") from None
             mode = int(self._recv.getSafetyMode())
             if mode not in OK_MODES:
-                self._halt()
-                raise ProtectiveStop(self.name, self.address, f"safety mode "
-                                     f"{SAFETY_MODES.get(mode, mode)} during the move to "
-                                     f"{np.round(np.asarray(position), 3).tolist()} (world)")
-            ts = self._recv.getTimestamp()
-            if ts != last_ts:
-                last_ts, seen = ts, now
-            elif now - seen > hw.max_staleness_s:
-                self._halt()
-                raise StaleData(self.name, self.address, f"the RTDE stream stalled for "
-                                f"{now - seen:.2f} s during a move (limit "
-                                f"hardware.max_staleness_s = {hw.max_staleness_s:g} s)")
-            arrived = np.linalg.norm(np.asarray(self._recv.getActualTCPPose())[:3] - goal) <= \
-                hw.arrive_tolerance
-            if arrived and not self._control("getAsyncOperationProgressEx"
-                                             ).isAsyncOperationRunning():
+                raise self._fail(ProtectiveStop, f"safety mode {SAFETY_MODES.get(mode, mode)} "
+                                 f"during {where}")
+            if now - stamp > hw.max_staleness_s:
+                raise self._fail(StaleData, f"the RTDE stream stalled for {now - stamp:.2f} s "
+                                 f"during {where} (limit hardware.max_staleness_s = "
+                                 f"{hw.max_staleness_s:g} s)")
+            op, running = self._operation()
+            started = started or op != before
+            if not started and now - start > START_TIMEOUT_S:
+                raise self._fail(HardwareError, f"the controller did not start {where} within "
+                                 f"{START_TIMEOUT_S:g} s (async operation id stayed {before})")
+            if started and not running and np.linalg.norm(
+                    np.asarray(self._recv.getActualTCPPose())[:3] - goal) <= hw.arrive_tolerance:
                 return
             if now - start > hw.move_timeout_s:
-                self._halt()
-                raise DeviceTimeout(self.name, self.address, f"the move did not finish within "
-                                    f"hardware.move_timeout_s = {hw.move_timeout_s:g} s")
+                raise self._fail(DeviceTimeout, f"{where} did not finish within "
+                                 f"hardware.move_timeout_s = {hw.move_timeout_s:g} s")
 
     def stop(self) -> None:
+        """Stops the arm and cancels the polling of a move in flight."""
+        self._cancel.set()
         self._control("stopL", STOP_DECELERATION)
 
     def close(self) -> None:
+        self._cancel.set()
         self._closed.set()
         for fn in (self._ctrl.stopScript, self._ctrl.disconnect, self._recv.disconnect):
             try:

@@ -216,30 +216,55 @@ def test_robotiq_fault_stall_and_refused_connection_name_the_gripper_and_stop_it
 # --- UR5e behind fake ur-rtde modules talking to a fake controller on loopback ----------------
 
 class FakeController:
-    """A UR controller on loopback: a 500 Hz state clock, linear moves at the commanded speed,
-    and on request a protective stop, or a stalled stream, once a move is `at` done."""
+    """A UR e-Series controller on loopback, as ur_rtde exposes it.
+
+    - RTDE `timestamp`: seconds since the controller started, on a 500 Hz frame clock
+      (RTDE guide: output `timestamp`; ur_rtde `getTimestamp`).
+    - `moveL(..., asynchronous=True)` returns at once; the control script starts the operation
+      `START_DELAY` s later, and only then does the async status word change: ur_rtde's
+      `AsyncOperationStatus` (rtde_control_interface.h) packs the operation id in bits 24-30
+      (incremented whenever an async operation starts) and the running flag in bit 15.
+    - Linear moves at the commanded speed; the rotation turns with the position.
+    - `failure` once a move is `at` done: "protective_stop" (safety mode 3), "stall" (the
+      timestamp stops advancing), "drop" (the link goes down for `DROP_S` and comes back, as
+      ur_rtde's reconnect brings it back: `isConnected()` is False meanwhile), "no_start" (the
+      command is accepted but never started); "refuse_watchdog": `setWatchdog` returns False.
+    """
+
+    START_DELAY, DROP_S = 0.02, 0.3
 
     def __init__(self, base_pose, failure=None, at=0.3):
         self.pose = np.array(base_pose, float)
         self.mode, self.failure, self.at = 1, failure, at
-        self.move, self.stalled_ts, self.commands = None, None, []
+        self.move, self.pending, self.stalled_ts, self.down_until = None, None, None, 0.0
+        self.op_id, self.commands = 0, []
         self.t0 = time.monotonic()
         self.server = _LineServer(self.handle)
 
     def _tick(self):
         now = time.monotonic()
+        if self.pending is not None and now >= self.pending[-1] + self.START_DELAY \
+                and self.failure != "no_start":
+            self.move, self.pending = self.pending, None
+            self.op_id = (self.op_id + 1) % 128
         if self.move is not None:
             start, goal, speed, t_start = self.move
-            dist = np.linalg.norm(goal[:3] - start[:3])
-            frac = min(1.0, speed * (now - t_start) / max(dist, 1e-9))
-            if self.failure and frac >= self.at:
+            dist = max(np.linalg.norm(goal[:3] - start[:3]), 1e-3)  # a turn in place: 1 mm
+            frac = min(1.0, speed * (now - t_start - self.START_DELAY) / dist)
+            if self.failure in ("protective_stop", "stall", "drop") and frac >= self.at:
                 frac = self.at
                 if self.failure == "protective_stop":
                     self.mode, self.move = 3, None
-                elif self.stalled_ts is None:
+                elif self.failure == "stall" and self.stalled_ts is None:
                     self.stalled_ts = self._ts(now)
-            self.pose = np.concatenate([start[:3] + frac * (goal[:3] - start[:3]), goal[3:]])
+                elif self.failure == "drop" and not self.down_until:
+                    self.down_until = now + self.DROP_S
+            rot = Rotation.from_rotvec([start[3:], goal[3:]])
+            turn = (rot[1] * rot[0].inv()).as_rotvec() * frac
+            self.pose = np.concatenate([start[:3] + frac * (goal[:3] - start[:3]),
+                                        (Rotation.from_rotvec(turn) * rot[0]).as_rotvec()])
             if frac >= 1.0:
+                self.pose[3:] = goal[3:]
                 self.move = None
         return now
 
@@ -248,6 +273,9 @@ class FakeController:
 
     def handle(self, line):
         return (self.answer(line) + "\n").encode()
+
+    def status_word(self):
+        return (self.op_id << 24) | (0x8000 if self.move is not None else 0)
 
     def answer(self, line):
         op, *args = json.loads(line)
@@ -259,18 +287,23 @@ class FakeController:
             return json.dumps(self.mode)
         if op == "timestamp":
             return json.dumps(self.stalled_ts if self.stalled_ts is not None else self._ts(now))
+        if op == "connected":
+            return json.dumps(not self.down_until or now >= self.down_until)
         if op == "moveL":
-            self.move = (self.pose.copy(), np.array(args[0], float), args[1], now)
+            self.pending = (self.pose.copy(), np.array(args[0], float), args[1], now)
             return "true"
         if op == "stopL":
-            self.move = None
+            self.move = self.pending = None
             return "true"
-        if op == "running":
-            return json.dumps(self.move is not None)
-        return "true"  # setTcp, setWatchdog, kickWatchdog, limits, stopScript, disconnect
+        if op == "status":
+            return json.dumps(self.status_word())
+        if op == "setWatchdog":
+            return json.dumps(self.failure != "refuse_watchdog")
+        return "true"  # setTcp, kickWatchdog, limits, stopScript, disconnect
 
 
 def _fake_rtde(monkeypatch, port):
+    """ur_rtde's Python modules as the driver uses them, talking to a FakeController."""
     class Client:
         def __init__(self, host, *a, **k):
             self.sock = socket.create_connection((host, port), timeout=2.0)
@@ -282,6 +315,9 @@ def _fake_rtde(monkeypatch, port):
                 self.f.write((json.dumps(call) + "\n").encode())
                 self.f.flush()
                 return json.loads(self.f.readline())
+
+        def isConnected(self):
+            return self.rpc("connected")
 
     class Receive(Client):
         def getActualTCPPose(self):
@@ -296,12 +332,15 @@ def _fake_rtde(monkeypatch, port):
         def disconnect(self):
             self.sock.close()
 
-    class Status:
-        def __init__(self, running):
-            self.running = running
+    class AsyncOperationStatus:  # ur_rtde rtde_control_interface.h: the status word's bits
+        def __init__(self, value):
+            self.status = value
 
         def isAsyncOperationRunning(self):
-            return self.running
+            return bool(self.status & 0x8000)
+
+        def operationId(self):
+            return (self.status >> 24) & 0x7F
 
     class Control(Client):
         def moveL(self, pose, speed=0.25, acceleration=1.2, asynchronous=False):
@@ -311,7 +350,7 @@ def _fake_rtde(monkeypatch, port):
             return self.rpc("stopL", a)
 
         def getAsyncOperationProgressEx(self):
-            return Status(self.rpc("running"))
+            return AsyncOperationStatus(self.rpc("status"))
 
         def __getattr__(self, name):  # setTcp, setWatchdog, kickWatchdog, ...
             return lambda *a: self.rpc(name, *a)
@@ -330,11 +369,27 @@ def _ur_cfg(port, **more):
 BASE_START = [0.5, 0.0, 0.4, math.pi, 0.0, 0.0]  # world (0, 0, 0.4), yaw 0, looking down
 
 
-def test_ur5e_moves_in_world_coordinates_and_reports_the_pose(monkeypatch):
-    from hardware.ur5e import UR5eArm
-    fake = FakeController(BASE_START)
-    _fake_rtde(monkeypatch, fake.server.port)
-    arm = UR5eArm(_ur_cfg(fake.server.port, world_yaw_deg=30.0))
+@pytest.fixture
+def controller(monkeypatch):
+    """make(failure, at, **hardware) -> (fake, arm); every arm and fake is closed afterwards."""
+    fakes, arms = [], []
+
+    def make(failure=None, at=0.3, **hw):
+        from hardware.ur5e import UR5eArm
+        fakes.append(FakeController(BASE_START, failure=failure, at=at))
+        _fake_rtde(monkeypatch, fakes[-1].server.port)
+        arms.append(UR5eArm(_ur_cfg(fakes[-1].server.port, **hw)))
+        return fakes[-1], arms[-1]
+
+    yield make
+    for arm in arms:
+        arm.close()
+    for fake in fakes:
+        fake.server.close()
+
+
+def test_ur5e_moves_in_world_coordinates_and_reports_the_pose(controller):
+    fake, arm = controller(world_yaw_deg=30.0)
     target, yaw = np.array([0.05, -0.03, 0.35]), 0.4
     arm.move_linear(target, wrist_rotation(yaw), 0.25, 0.5)
     pose = arm.tool_pose()
@@ -347,24 +402,64 @@ def test_ur5e_moves_in_world_coordinates_and_reports_the_pose(monkeypatch):
     want = r30 * Rotation.from_euler("z", yaw) * Rotation.from_euler("x", 180, degrees=True)
     assert (Rotation.from_rotvec(sent[3:]) * want.inv()).magnitude() < 1e-9
     assert arm.safety_state().ok and "kickWatchdog" in fake.commands
-    arm.close()
-    fake.server.close()
+
+
+def test_ur5e_turn_in_place_returns_only_after_the_controller_ran_it(controller):
+    """In place the flange is at the target before the move starts: only the async operation
+    status tells the move apart from done."""
+    fake, arm = controller()
+    arm.move_linear(np.array([0.0, 0.0, 0.4]), wrist_rotation(0.5), 0.25, 0.5)
+    assert fake.op_id == 1 and fake.move is None
+    np.testing.assert_allclose(arm.tool_pose().rotation, wrist_rotation(0.5), atol=1e-9)
 
 
 @pytest.mark.parametrize("failure,error,message", [
     ("protective_stop", ProtectiveStop, "safety mode PROTECTIVE_STOP during the move"),
-    ("stall", StaleData, "RTDE stream stalled")])
-def test_ur5e_stops_the_move_on_a_protective_stop_or_a_stalled_stream(monkeypatch, failure,
+    ("stall", StaleData, "RTDE stream stalled"),
+    ("drop", HardwareError, "the RTDE link dropped; ur_rtde's reconnect would leave"),
+    ("no_start", HardwareError, r"the controller did not start the move .* within 1 s")])
+def test_ur5e_stops_the_move_on_a_stop_a_stall_a_reconnect_or_no_start(controller, failure,
                                                                       error, message):
-    from hardware.ur5e import UR5eArm
-    fake = FakeController(BASE_START, failure=failure)
-    _fake_rtde(monkeypatch, fake.server.port)
-    arm = UR5eArm(_ur_cfg(fake.server.port))
+    fake, arm = controller(failure)
     with pytest.raises(error, match=f"UR5e arm at 127.0.0.1:{fake.server.port}: .*{message}"):
         arm.move_linear(np.array([0.1, 0.05, 0.35]), wrist_rotation(0.0), 0.25, 0.5)
     assert "stopL" in fake.commands
+    if failure == "drop":  # latched: the link came back, the session does not
+        time.sleep(FakeController.DROP_S)
+        kicks = fake.commands.count("kickWatchdog")
+        with pytest.raises(HardwareError, match="RTDE link dropped"):
+            arm.tool_pose()
+        time.sleep(0.1)
+        assert fake.commands.count("kickWatchdog") == kicks  # the controller will halt
+
+
+def test_ur5e_stamps_readings_with_the_controllers_clock(controller):
+    """A stream whose timestamps stop yields readings that age, whenever they are read."""
+    fake, arm = controller()
+    assert time.monotonic() - arm.tool_pose().stamp < 0.05
+    fake.stalled_ts = fake._ts(time.monotonic())
+    time.sleep(0.3)
+    assert time.monotonic() - arm.tool_pose().stamp > 0.25
+    assert time.monotonic() - arm.safety_state().stamp > 0.25
+
+
+def test_ur5e_refused_watchdog_fails_at_connect(controller):
+    with pytest.raises(HardwareError, match=r"UR5e arm at .*: setWatchdog\(10\.0\) was refused"):
+        controller("refuse_watchdog")
+
+
+def test_ur5e_stop_cancels_the_move_in_flight_and_close_sends_nothing_more(controller):
+    fake, arm = controller()
+    mover = threading.Thread(target=arm.move_linear, args=(
+        np.array([0.1, 0.1, 0.35]), wrist_rotation(0.0), 0.25, 0.5))
+    mover.start()
+    time.sleep(0.1)
+    arm.stop()
+    mover.join(0.1)
+    assert not mover.is_alive()
     arm.close()
-    fake.server.close()
+    time.sleep(0.1)
+    assert fake.commands.count("stopL") == 1
 
 
 def test_ur5e_unreachable_fails_within_the_connect_timeout():
