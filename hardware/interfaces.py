@@ -4,7 +4,8 @@ Every pose here is in the world frame of DESIGN §2 (table top z = 0) and descri
 the flange centre, with the wrist frame of the hand-eye calibration (x forward, z up, so a
 top-down gripper has rotation `yaw_matrix(yaw)`). Drivers convert to their own frames (the UR
 base, the flange's z-down axes). Every reading carries `stamp`, the host's `time.monotonic()`
-when it arrived, so that the runner can refuse stale data.
+when the device measured it (drivers map the device's own clock onto `time.monotonic()`), so
+that the runner can refuse stale data.
 
 Drivers import their hardware libraries lazily: this module and the runner import none.
 """
@@ -134,6 +135,9 @@ class Gripper(Protocol):
 
     def close(self) -> None:
         """Closes until the fingers stop (on an object or fully closed)."""
+
+    def stop(self) -> None:
+        """Stops the fingers where they are."""
 
     def width(self) -> float: ...
 

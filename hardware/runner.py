@@ -268,6 +268,7 @@ class Runner:
         self.key, self.dry_run, self.planner, self.log = jax.random.PRNGKey(seed), dry_run, \
             planner, log
         self.travelled = 0.0
+        self.commanded: tuple[np.ndarray, float] | None = None  # the last move's (position, yaw)
 
     # --- guarded device access ----------------------------------------------------------------
 
@@ -286,7 +287,9 @@ class Runner:
         return np.asarray(p.position, np.float64), wrist_yaw(p.rotation)
 
     def move(self, position, yaw: float, why: str) -> tuple[np.ndarray, float]:
-        """Checks, records, sends (unless dry run) a linear move; returns the pose reached."""
+        """Checks, records, sends (unless dry run) a linear move; returns the pose reached,
+        which must be within `hardware.arrive_tolerance` and `arrive_yaw_tolerance_deg` of the
+        commanded one (kept as `self.commanded`, the anchor of a turn in place)."""
         hw = self.cfg.hardware
         position = np.asarray(position, np.float64)
         rotation = wrist_rotation(yaw)
@@ -301,24 +304,29 @@ class Runner:
             raise _DryRunDone
         start, _ = self.pose()
         self.backend.call("arm", "move_linear", position, rotation, hw.speed, hw.acceleration)
+        self.commanded = (position, yaw)
         reached, reached_yaw = self.pose()
-        miss = float(np.linalg.norm(reached - position))
-        if miss > hw.arrive_tolerance:
-            raise HardwareError(*self.backend.address("arm"), f"stopped {100 * miss:.1f} cm "
-                                f"from the target of '{why}'")
+        miss, turn = float(np.linalg.norm(reached - position)), abs(_wrap(reached_yaw - yaw))
+        if miss > hw.arrive_tolerance or turn > math.radians(hw.arrive_yaw_tolerance_deg):
+            raise HardwareError(*self.backend.address("arm"), f"stopped {100 * miss:.1f} cm and "
+                                f"{math.degrees(turn):.1f}° from the target of '{why}' "
+                                f"(hardware.arrive_tolerance = {hw.arrive_tolerance:g} m, "
+                                f"arrive_yaw_tolerance_deg = {hw.arrive_yaw_tolerance_deg:g})")
         self.travelled += float(np.linalg.norm(reached - start))
         return reached, reached_yaw
 
     def read_range(self, wrist: np.ndarray, yaw: float):
-        """A reading at `wrist`, rotating by `env.rotation_step_deg` while it is invalid (§4.3;
-        `envs.search.range_with_rotation`). Returns (reading, wrist, yaw) of the kept try."""
+        """A reading at the wrist pose (`wrist`, `yaw`) reached, turning the gripper by
+        `env.rotation_step_deg` in place about the commanded pose (`self.commanded`) while it
+        is invalid (§4.3; `envs.search.range_with_rotation`). Returns (reading, wrist, yaw) of
+        the kept try."""
         env = self.cfg.env
-        yaw0 = yaw
+        anchor, yaw0 = self.commanded
         for r in range(env.max_rotations + 1):
             if r:
-                wrist, yaw = self.move(wrist, _wrap(yaw0 + math.radians(env.rotation_step_deg) * r),
-                                       f"rotate the gripper {env.rotation_step_deg:g}° in place "
-                                       "(§4.3)")
+                wrist, yaw = self.move(anchor, _wrap(yaw0 + math.radians(env.rotation_step_deg)
+                                                     * r), f"rotate the gripper "
+                                       f"{env.rotation_step_deg:g}° in place (§4.3)")
             reading = to_range_reading(self.cfg, self._fresh("ranger", "read",
                                                              self.cfg.hardware.epc))
             if bool(reading.valid):
@@ -340,6 +348,7 @@ class Runner:
         if np.any(wrist < lo - tol) or np.any(wrist > hi + tol):
             raise SafetyLimit(*self.backend.address("arm"), f"the start pose {_xyz(wrist)} m is "
                               f"outside the reach box {_xyz(lo)}-{_xyz(hi)}; jog the arm into it")
+        self.commanded = (np.clip(wrist, lo, hi), yaw)
         s = pipe.blank(wrist, yaw)
         for t in range(cfg.env.max_vantage_points):
             reading, wrist, yaw = self.read_range(wrist, yaw)
@@ -443,14 +452,20 @@ class Runner:
         return Outcome(status, vps, estimate, self.travelled, session)
 
     def safe_stop(self) -> str:
-        """Stops the arm (nothing to stop in a dry run); says whether that worked."""
+        """Stops the arm, then the gripper (nothing to stop in a dry run); says whether that
+        worked."""
         if self.dry_run:
             return "dry run: nothing was sent"
         try:
             self.backend.call("arm", "stop")
-            return "the arm was stopped"
+            note = "the arm was stopped"
         except Exception as e:  # the stop itself failed: the operator must act
-            return f"stopping the arm FAILED too ({e}); use the emergency stop"
+            note = f"stopping the arm FAILED too ({e}); use the emergency stop"
+        try:
+            self.backend.call("gripper", "stop")
+        except Exception as e:
+            note += f"; stopping the gripper failed too ({e})"
+        return note
 
 
 def _wrap(angle: float, period: float = 2 * math.pi) -> float:

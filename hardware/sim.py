@@ -172,6 +172,9 @@ class SimGripper:
     def close(self) -> None:
         self.world.grasp()
 
+    def stop(self) -> None:
+        pass
+
     def width(self) -> float:
         return float(self.world.opening)
 

@@ -478,8 +478,10 @@ class HardwareConfig(_Section):
     max_acceleration: float = _field(0.8, "cap on any commanded tool acceleration (m/s²)",
                                      lo=0.0, lo_open=True, hi=3.0)
     min_fingertip_z: float = _field(0.01, "fingertips never go below this height (m)", lo=0.0)
-    arrive_tolerance: float = _field(0.005, "a move has arrived within this distance (m)",
-                                     lo=0.0, lo_open=True)
+    arrive_tolerance: float = _field(0.005, "a move has arrived within this distance of the "
+                                     "commanded position (m)", lo=0.0, lo_open=True)
+    arrive_yaw_tolerance_deg: float = _field(0.5, "a move has arrived within this angle of the "
+                                             "commanded yaw (deg)", lo=0.0, lo_open=True)
     connect_timeout_s: float = _field(3.0, "an unreachable device fails within this (s)",
                                       lo=0.0, lo_open=True, hi=30.0)
     call_timeout_s: float = _field(5.0, "watchdog on every device call but moves (s)",

@@ -13,7 +13,7 @@ import pytest
 
 from envs.retrieval import held_object
 from envs.scenes import load_bank
-from hardware.interfaces import DepthFrame, SafetyLimit, wrist_rotation
+from hardware.interfaces import DepthFrame, SafetyLimit, wrist_rotation, wrist_yaw
 from hardware.recording import MemoryRecorder, Recorder, decode, encode, read_session
 from hardware.runner import (
     Live,
@@ -27,6 +27,7 @@ from hardware.runner import (
     robot_config,
 )
 from hardware.safety import check_move, wrist_box
+from hardware.sim import SimRanger
 from rfusion_jax.config import load_config
 from rfusion_jax.types import GraspPose, Intrinsics
 
@@ -318,3 +319,36 @@ def test_a_grasp_beyond_the_reach_box_is_not_attempted(cfg, pipeline):
     assert out.status == "grasp out of reach"
     opened = [e["args"] for e in rec.events if e["kind"] == "call" and e["method"] == "open"]
     assert opened == [[None]]  # only the opening at the start; the grasp sent nothing
+
+
+@pytest.mark.parametrize("turns,error", [(True, None), (False, r"stopped 0\.0 cm and 45\.0° "
+                                                              r"from the target of 'rotate")])
+def test_a_turn_in_place_at_a_box_face_is_checked_against_the_commanded_pose(cfg, pipeline,
+                                                                            turns, error):
+    """A real arm stops micrometres beyond a clipped face of the reach box: the turn in place
+    is commanded at the commanded pose (inside) and the pose reached is judged against it."""
+    devices = make_devices(cfg, "sim", seed=5)
+    world, arm, ranger = devices["arm"].world, devices["arm"], devices["ranger"]
+    world.position[2] = cfg.workspace.reach_upper[2] + 2e-6
+    reads = []
+
+    def read(epc):  # the first reading is invalid: the runner turns the gripper (§4.3)
+        r = SimRanger.read(ranger, epc)
+        reads.append(r)
+        return r if len(reads) > 1 else type(r)(**{**r.__dict__, "valid": False})
+
+    def move_linear(position, rotation, speed, acceleration):  # overshoots the top face
+        yaw = wrist_yaw(rotation) if turns else world.yaw
+        world.move_to(np.asarray(position) + [0.0, 0.0, 2e-6], yaw)
+
+    ranger.read, arm.move_linear = read, move_linear
+    rec = MemoryRecorder()
+    runner = Runner(cfg, Live(cfg, devices, rec), pipeline, rec, 5, log=lambda m: None)
+    if error is None:
+        runner.run()
+        turn = next(e for e in rec.events if e["kind"] == "command")
+        assert turn["why"].startswith("rotate the gripper") and decode(turn["position"])[2] == \
+            cfg.workspace.reach_upper[2]
+    else:
+        with pytest.raises(RunAborted, match=error):
+            runner.run()
