@@ -6,6 +6,16 @@ from __future__ import annotations
 from pathlib import Path
 
 MAX_CAMERA_TILT_DEG = 3.0  # beyond this the top-down camera model of training no longer holds
+XLA_CACHE = Path("~/.cache/rfusion-jax/xla")  # compiled programs kept between runs
+
+
+def use_compilation_cache() -> None:
+    """Keeps compiled programs between runs in `XLA_CACHE` (DESIGN §5: a second compile of
+    the same program takes seconds, not tens), unless a cache directory is set already."""
+    import jax
+    if not jax.config.jax_compilation_cache_dir:
+        jax.config.update("jax_compilation_cache_dir", str(XLA_CACHE.expanduser()))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
 def add_commands(sub, root: Path) -> None:
@@ -53,6 +63,7 @@ def add_commands(sub, root: Path) -> None:
 
 def cmd_run(args) -> int:
     from hardware.runner import run_robot
+    use_compilation_cache()
     print(f"rfusion run --robot {args.robot}{' (dry run)' if args.dry_run else ''}: "
           f"policy {args.policy}, seed {args.seed}", flush=True)
     out = run_robot(args.robot, args.config, args.overrides, args.policy, args.seed, args.out,
@@ -67,6 +78,7 @@ def cmd_run(args) -> int:
 
 def cmd_replay(args) -> int:
     from hardware.runner import replay_session
+    use_compilation_cache()
     r = replay_session(args.session, log=lambda m: None)
     if r["identical"]:
         print(f"replay of {r['session']}: all {r['decisions']} decisions and commands "

@@ -221,6 +221,7 @@ def probe(device: str, host: str, port: int, timeout: float) -> None:
         with socket.create_connection((host, port), timeout=timeout):
             pass
     except OSError as e:
-        why = "no answer" if isinstance(e, TimeoutError) else (e.strerror or str(e))
-        raise DeviceUnreachable(device, f"{host}:{port}", f"unreachable ({why} within "
-                                f"{timeout:g} s); check the cable, power and address") from None
+        why = f"no answer within {timeout:g} s" if isinstance(e, TimeoutError) else (
+            e.strerror or str(e))
+        raise DeviceUnreachable(device, f"{host}:{port}", f"unreachable ({why}); check the "
+                                "cable, power and address") from None

@@ -69,10 +69,10 @@ class RobotiqGripper:
             self._sock = socket.create_connection((self.host, self.port),
                                                   timeout=hw.connect_timeout_s)
         except OSError as e:
-            why = "no answer" if isinstance(e, TimeoutError) else (e.strerror or str(e))
-            raise DeviceUnreachable(self.name, self.address, f"unreachable ({why} within "
-                                    f"{hw.connect_timeout_s:g} s); is the URCap installed and "
-                                    "the gripper powered?") from None
+            why = f"no answer within {hw.connect_timeout_s:g} s" if isinstance(
+                e, TimeoutError) else (e.strerror or str(e))
+            raise DeviceUnreachable(self.name, self.address, f"unreachable ({why}); is the URCap "
+                                    "installed and the gripper powered?") from None
         self._buffer = b""
 
     # --- the protocol ---------------------------------------------------------------------------

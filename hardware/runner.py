@@ -479,19 +479,24 @@ def _xyz(v) -> str:
 
 # --- devices, sessions, the two commands ---------------------------------------------------------
 
+def check_robot(cfg: Config, robot: str) -> None:
+    """Refuses, before anything connects or compiles, a config that `robot` cannot run."""
+    if robot not in ("sim", "ur5e"):
+        raise ValueError(f"--robot must be 'sim' or 'ur5e', got {robot!r}")
+    if robot == "ur5e" and not cfg.hardware.epc:
+        raise ValueError("hardware.epc is empty: give the target tag's EPC, e.g. --set "
+                         "hardware.epc=E2801160600002084A3F1A2B")
+
+
 def make_devices(cfg: Config, robot: str, seed: int) -> dict[str, Any]:
     """The four devices of `robot` ('sim' or 'ur5e'), connected; unreachable ones fail within
     `hardware.connect_timeout_s` naming themselves and their address."""
+    check_robot(cfg, robot)
     if robot == "sim":
         from hardware.sim import SimArm, SimCamera, SimGripper, SimRanger, SimWorld
         world = SimWorld(cfg, jax.random.fold_in(jax.random.PRNGKey(seed), 1))
         return {"arm": SimArm(world), "gripper": SimGripper(world), "camera": SimCamera(world),
                 "ranger": SimRanger(world)}
-    if robot != "ur5e":
-        raise ValueError(f"--robot must be 'sim' or 'ur5e', got {robot!r}")
-    if not cfg.hardware.epc:
-        raise ValueError("hardware.epc is empty: give the target tag's EPC, e.g. --set "
-                         "hardware.epc=E2801160600002084A3F1A2B")
     from hardware.realsense import RealSenseCamera
     from hardware.robotiq import RobotiqGripper
     from hardware.ur5e import UR5eArm
@@ -533,20 +538,29 @@ def robot_config(policy_cfg: Config, robot_cfg: Config, overrides=()) -> Config:
                          ("workspace", "wrist", "grasp", "retrieval", "hardware"), overrides)
 
 
+def policy_config(policy_path) -> Config:
+    """The config a policy was trained with, from its header alone: building its network
+    (`agents.dqn.load_policy`, seconds) waits until the devices answer. A header whose config
+    does not parse is left to `load_policy`, which names the field."""
+    from agents.checkpoint import read_header
+    from agents.dqn import load_policy
+    from rfusion_jax.config import ConfigError, config_from_dict
+    header, _ = read_header(policy_path)
+    try:
+        return config_from_dict(header["config"])
+    except (KeyError, ConfigError):
+        return load_policy(policy_path)[0]
+
+
 def run_robot(robot: str, config_path, overrides, policy_path, seed: int, out_dir,
               dry_run: bool = False, grasp: bool = True, planner=None,
               log: Callable[[str], None] = print) -> Outcome:
-    """`rfusion run`: connect, run the loop once, record it; returns the outcome."""
-    from agents.dqn import load_policy
+    """`rfusion run`: check the config, connect every device, then compile and run the loop
+    once, recording it; returns the outcome. A bad config or an unreachable device fails
+    before the (tens of seconds of) compiling."""
     from rfusion_jax.config import load_config, to_dict
-    policy_cfg, _, _, _ = load_policy(policy_path)
-    cfg = robot_config(policy_cfg, load_config(config_path), overrides)
-    if grasp and planner is None:
-        planner = load_planner(cfg)
-    pipeline = load_pipeline(cfg, policy_path)
-    if not dry_run:  # a dry run sends no move, so a pause to compile harms nothing
-        log("compiling the pipeline ...")
-        pipeline.warm_up()
+    cfg = robot_config(policy_config(policy_path), load_config(config_path), overrides)
+    check_robot(cfg, robot)
     stamp = time.strftime("%Y%m%d-%H%M%S")
     path = Path(out_dir) / f"session-{stamp}-{robot}-seed{seed}.jsonl"
     n = 1
@@ -557,11 +571,19 @@ def run_robot(robot: str, config_path, overrides, policy_path, seed: int, out_di
                                "policy_sha256": file_hash(policy_path), "seed": seed,
                                "robot": robot, "dry_run": dry_run, "grasp": grasp,
                                "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+    devices: dict[str, Any] = {}
     try:
         log(f"connecting to the {robot} devices ...")
         devices = make_devices(cfg, robot, seed)
-    except Exception as e:
+        if grasp and planner is None:
+            planner = load_planner(cfg)
+        pipeline = load_pipeline(cfg, policy_path)
+        if not dry_run:  # a dry run sends no move, so a pause to compile harms nothing
+            log("compiling the pipeline ...")
+            pipeline.warm_up()
+    except BaseException as e:
         recorder.write("error", type=type(e).__name__, message=str(e), stop="nothing was moving")
+        close_devices(devices)
         recorder.close()
         raise
     try:

@@ -352,3 +352,32 @@ def test_a_turn_in_place_at_a_box_face_is_checked_against_the_commanded_pose(cfg
     else:
         with pytest.raises(RunAborted, match=error):
             runner.run()
+
+
+def test_rfusion_run_against_an_unreachable_robot_exits_within_10_s_in_one_line(tmp_path):
+    """Config checks and connections come before the compile: a closed port on loopback (and,
+    alongside, a missing EPC) end `rfusion run --robot ur5e` within seconds, in one line."""
+    import socket
+    import subprocess
+    import sys
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    base = [sys.executable, str(ROOT / "rfusion_cli.py"), "run", "--robot", "ur5e", "--out",
+            str(tmp_path), "--set", "hardware.host=127.0.0.1"]
+    t0 = time.monotonic()
+    runs = [subprocess.Popen(base + extra, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             text=True, cwd=ROOT)
+            for extra in (["--set", f"hardware.rtde_port={port}", "--set", "hardware.epc=E280"],
+                          [])]
+    unreachable, no_epc = [(p.wait(timeout=30), time.monotonic() - t0, p.stderr.read())
+                           for p in runs]
+    print(f"unreachable robot: exit {unreachable[0]} after {unreachable[1]:.2f} s")
+    assert unreachable[0] != 0 and unreachable[1] < 10.0
+    assert unreachable[2].strip().splitlines() == [
+        f"rfusion run: error: UR5e arm at 127.0.0.1:{port}: unreachable (Connection refused); "
+        "check the cable, power and address"]
+    assert no_epc[0] != 0 and no_epc[1] < 10.0
+    assert [line for line in no_epc[2].strip().splitlines()] == [
+        "rfusion run: error: hardware.epc is empty: give the target tag's EPC, e.g. --set "
+        "hardware.epc=E2801160600002084A3F1A2B"]
