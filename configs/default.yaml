@@ -207,10 +207,13 @@ hardware:  # the robot, its sensors and safety
   gripper_stroke: 0.085  # 2F-85 opening at its open end stop (m); 0 at the closed one
   gripper_open_pos: 0  # POS of the 2F-85's open end stop, measured by rfusion calibrate-gripper
   gripper_closed_pos: 255  # POS of the 2F-85's closed end stop, measured by rfusion calibrate-gripper
-  llrp_freq_start_hz: 902750000.0  # LLRP hop table: channel 1 (Hz, FCC)
-  llrp_freq_step_hz: 500000.0  # LLRP hop table: channel spacing (Hz)
-  llrp_dwell_s: 1.0  # LLRP: time reads are collected over the hops (s)
+  llrp_freq_start_hz: 902750000.0  # unused: channels map through the reader's hop table (kept so older checkpoints load)
+  llrp_freq_step_hz: 500000.0  # unused: channels map through the reader's hop table (kept so older checkpoints load)
+  llrp_dwell_s: 1.0  # LLRP: shortest time reads are collected over the hops (s)
+  llrp_channel_time_s: 0.4  # LLRP: longest a hopping reader stays on one channel (s), FCC 15.247: 0.4
   llrp_min_channels: 8  # LLRP: channels needed for a phase-slope range
+  llrp_phase_calibration: ""  # LLRP per-channel phase offsets written by rfusion calibrate-llrp, relative to the repository; empty: none
+  max_round_trip: 3.0  # round trips longer than this (m) are refused as implausible
   noise_floor_dbm: -80.0  # receiver noise floor: SNR = RSSI - this (dBm)
   range_offset: 0.0  # system delay (cables) subtracted from round trips (m)
   bladerf_reader_serial: ""  # BladeRF running the Gen2 reader at 910 MHz

@@ -24,13 +24,8 @@ def add_commands(sub, root: Path) -> None:
                          "(or its simulation), recording the session")
     run.add_argument("--robot", required=True, choices=["sim", "ur5e"],
                      help="'sim': the simulated stand-ins; 'ur5e': the real robot of §6.1")
-    run.add_argument("--config", type=Path, default=root / "configs" / "default.yaml",
-                     help="the robot's config: its workspace, wrist, retrieval and hardware "
-                          "sections are used, the rest comes from the policy (default: "
-                          "%(default)s)")
-    run.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                     help="override one config value, e.g. --set hardware.host=192.168.1.10 "
-                          "(repeatable)")
+    _robot_config_args(run, root, "the robot's config: its workspace, wrist, grasp, retrieval "
+                       "and hardware sections are used, the rest comes from the policy")
     run.add_argument("--policy", type=Path, default=root / "checkpoints" / "policy.msgpack",
                      help="policy file (default: the shipped one)")
     run.add_argument("--seed", type=int, default=0,
@@ -59,6 +54,31 @@ def add_commands(sub, root: Path) -> None:
                      choices=["tsai", "park", "horaud", "andreff", "daniilidis"],
                      help="OpenCV hand-eye method (default: %(default)s)")
     cal.set_defaults(func=cmd_calibrate)
+
+    grip = sub.add_parser("calibrate-gripper", help="measure the Robotiq 2F-85's open and "
+                          "closed end stops (POS) for hardware.gripper_open_pos/closed_pos")
+    _robot_config_args(grip, root)
+    grip.set_defaults(func=cmd_calibrate_gripper)
+
+    llrp = sub.add_parser("calibrate-llrp", help="measure the LLRP reader's phase offset on "
+                          "every channel from a tag at a measured round trip")
+    _robot_config_args(llrp, root)
+    llrp.add_argument("--round-trip", type=float, required=True,
+                      help="‖tag − tx‖ + ‖tag − rx‖ of the tag as it is held (m), measured")
+    llrp.add_argument("--dwells", type=int, default=10,
+                      help="read dwells to average; every channel must be read (default: "
+                           "%(default)s)")
+    llrp.add_argument("--out", type=Path, required=True,
+                      help="JSON table to write; name it in hardware.llrp_phase_calibration")
+    llrp.set_defaults(func=cmd_calibrate_llrp)
+
+
+def _robot_config_args(p, root: Path, what: str = "the robot's config") -> None:
+    p.add_argument("--config", type=Path, default=root / "configs" / "default.yaml",
+                   help=f"{what} (default: %(default)s)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one config value, e.g. --set hardware.host=192.168.1.10 "
+                        "(repeatable)")
 
 
 def cmd_run(args) -> int:
@@ -104,3 +124,31 @@ def cmd_calibrate(args) -> int:
     print(f"wrote {out}: its wrist section goes into the robot's --config file")
     return 0
 
+
+
+def cmd_calibrate_gripper(args) -> int:
+    from hardware.robotiq import RobotiqGripper
+    from rfusion_jax.config import load_config
+    gripper = RobotiqGripper(load_config(args.config, args.overrides))
+    try:
+        open_pos, closed_pos = gripper.calibrate()
+    finally:
+        gripper.shutdown()
+    print(f"end stops: open POS {open_pos}, closed POS {closed_pos}; put them in the robot's "
+          f"config: --set hardware.gripper_open_pos={open_pos} --set "
+          f"hardware.gripper_closed_pos={closed_pos}")
+    return 0
+
+
+def cmd_calibrate_llrp(args) -> int:
+    from hardware.llrp_ranger import calibrate_reader
+    from rfusion_jax.config import load_config
+    if not 0.0 < args.round_trip <= 10.0:
+        raise ValueError(f"--round-trip must be in (0, 10] m, got {args.round_trip:g}")
+    if args.dwells < 1:
+        raise ValueError(f"--dwells must be at least 1, got {args.dwells}")
+    out, channels = calibrate_reader(load_config(args.config, args.overrides), args.round_trip,
+                                     args.out, args.dwells)
+    print(f"wrote {out}: phase offsets of {channels} channels; set "
+          f"hardware.llrp_phase_calibration to it (and hardware.range_offset to 0)")
+    return 0

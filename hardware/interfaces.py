@@ -162,10 +162,11 @@ class DepthCamera(Protocol):
 
 @runtime_checkable
 class Ranger(Protocol):
-    """An RFID ranger on the wrist antennas (an LLRP reader or the BladeRF pair, §6.1)."""
+    """An RFID ranger on the wrist antennas (an LLRP reader, §6.1)."""
 
     name: str
     address: str
+    dwell_s: float  # how long one read listens (s); its watchdog allows for it
 
     def read(self, epc: str) -> TagReading: ...
 

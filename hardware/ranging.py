@@ -13,9 +13,17 @@ in frequency order.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 C = 299_792_458.0  # m/s
+
+
+def plausible(round_trip: float, hw) -> bool:
+    """A measured round trip is usable: finite, positive and at most `hw.max_round_trip`
+    (a negative slope or a path beyond the workspace is a failed fit, not a range)."""
+    return math.isfinite(round_trip) and 0.0 < round_trip <= hw.max_round_trip
 
 
 def phase_slope_round_trip(frequencies: np.ndarray, phases: np.ndarray, pi_ambiguous: bool,

@@ -197,7 +197,8 @@ class Live:
 
     def call(self, device: str, method: str, *args) -> tuple[Any, float]:
         dev, hw = self.devices[device], self.cfg.hardware
-        timeout = hw.call_timeout_s + (hw.move_timeout_s if method == "move_linear" else 0.0)
+        timeout = hw.call_timeout_s + (hw.move_timeout_s if method == "move_linear" else
+                                       dev.dwell_s if method == "read" else 0.0)
         try:
             result = with_watchdog(dev.name, dev.address, method, timeout, getattr(dev, method),
                                    *args)

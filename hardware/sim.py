@@ -207,7 +207,7 @@ class SimCamera:
 class SimRanger:
     """The ranger stand-in: one `sample_range` of the target's tag from the wrist antennas."""
 
-    name, address = "sim ranger", ADDRESS
+    name, address, dwell_s = "sim ranger", ADDRESS, 0.0
 
     def __init__(self, world: SimWorld):
         self.world = world

@@ -500,13 +500,22 @@ class HardwareConfig(_Section):
                                    "calibrate-gripper", lo=0, hi=255)
     gripper_closed_pos: int = _field(255, "POS of the 2F-85's closed end stop, measured by "
                                      "rfusion calibrate-gripper", lo=0, hi=255)
-    llrp_freq_start_hz: float = _field(902.75e6, "LLRP hop table: channel 1 (Hz, FCC)",
-                                       lo=0.0, lo_open=True)
-    llrp_freq_step_hz: float = _field(0.5e6, "LLRP hop table: channel spacing (Hz)", lo=0.0,
+    llrp_freq_start_hz: float = _field(902.75e6, "unused: channels map through the reader's "
+                                       "hop table (kept so older checkpoints load)", lo=0.0,
+                                       lo_open=True)
+    llrp_freq_step_hz: float = _field(0.5e6, "unused: channels map through the reader's hop "
+                                      "table (kept so older checkpoints load)", lo=0.0,
                                       lo_open=True)
-    llrp_dwell_s: float = _field(1.0, "LLRP: time reads are collected over the hops (s)",
-                                 lo=0.0, lo_open=True)
+    llrp_dwell_s: float = _field(1.0, "LLRP: shortest time reads are collected over the hops "
+                                 "(s)", lo=0.0, lo_open=True)
+    llrp_channel_time_s: float = _field(0.4, "LLRP: longest a hopping reader stays on one "
+                                        "channel (s), FCC 15.247: 0.4", lo=0.0, lo_open=True)
     llrp_min_channels: int = _field(8, "LLRP: channels needed for a phase-slope range", lo=2)
+    llrp_phase_calibration: str = _field("", "LLRP per-channel phase offsets written by rfusion "
+                                         "calibrate-llrp, relative to the repository; empty: "
+                                         "none")
+    max_round_trip: float = _field(3.0, "round trips longer than this (m) are refused as "
+                                   "implausible", lo=0.0, lo_open=True)
     noise_floor_dbm: float = _field(-80.0, "receiver noise floor: SNR = RSSI - this (dBm)")
     range_offset: float = _field(0.0, "system delay (cables) subtracted from round trips (m)")
     bladerf_reader_serial: str = _field("", "BladeRF running the Gen2 reader at 910 MHz")

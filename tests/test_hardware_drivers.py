@@ -530,68 +530,196 @@ def test_phase_slope_removes_the_system_delay_and_needs_two_frequencies():
     assert math.isnan(phase_slope_round_trip(freqs[:1], wrapped[:1], False)[0])
 
 
-def _fake_sllurp(monkeypatch, reports):
-    seen = {}
-
-    class LLRPReaderConfig:
-        def __init__(self, d):
-            seen["config"] = d
-
-    class LLRPReaderClient:
-        def __init__(self, host, port, config, timeout=5.0):
-            self.callbacks, self.stop = [], threading.Event()
-
-        def add_tag_report_callback(self, cb):
-            self.callbacks.append(cb)
-
-        def connect(self):
-            def loop():
-                while not self.stop.wait(0.002):
-                    for cb in self.callbacks:
-                        cb(self, reports())
-            threading.Thread(target=loop, daemon=True).start()
-
-        def disconnect(self, timeout=0):
-            self.stop.set()
-
-    llrp = types.SimpleNamespace(LLRPReaderClient=LLRPReaderClient,
-                                 LLRPReaderConfig=LLRPReaderConfig)
-    monkeypatch.setitem(sys.modules, "sllurp", types.SimpleNamespace(llrp=llrp))
-    monkeypatch.setitem(sys.modules, "sllurp.llrp", llrp)
-    return seen
+FCC_CHANNELS = 902.75e6 + 0.5e6 * np.arange(50)
 
 
-@pytest.mark.parametrize("seed", range(3))
-def test_llrp_ranger_ranges_one_epc_from_impinj_phase_reports(monkeypatch, seed):
-    from hardware.llrp_ranger import LLRPRanger
-    rng = np.random.default_rng(seed)
-    target, other = "e2801160600002084a3f1a2b", "e28011606000020800000000"
-    d_true, noise = rng.uniform(0.4, 1.5), 0.05
+class FakeReader:
+    """An FCC Impinj reader as sllurp 3.0.5 (llrp.py, llrp_proto.py) presents it.
 
-    def report(epc, d):
-        ch = int(rng.integers(1, 51))
-        f = 902.75e6 + 0.5e6 * (ch - 1)
-        phi = (2 * np.pi * f * d / C + 1.0 + np.pi * rng.integers(0, 2)
-               + noise * rng.normal()) % (2 * np.pi)
-        return {"EPC": epc.encode(), "ChannelIndex": ch,
+    - `llrp.capabilities`: the decoded GET_READER_CAPABILITIES_RESPONSE, with
+      RegulatoryCapabilities.UHFBandCapabilities.FrequencyInformation = {"Hopping": True,
+      "FrequencyHopTable": [{"HopTableId": 1, "NumHops": n, "Frequency": [kHz, ...]}]}
+      (`decode_FrequencyInformation`, `decode_FrequencyHopTable`): the FCC channels in a
+      pseudo-random order, as readers hop them.
+    - `add_state_callback(state, cb)`: cb(client, state) on entering a state
+      (`_on_llrp_state_changed`); inventory starts (STATE_INVENTORYING) unless `starts` is off.
+    - `add_tag_report_callback(cb)`: cb(client, [TagReportData dicts]) with 'EPC' (hexlified
+      bytes, `decode_EPC96`), 'ChannelIndex' (1-based into the hop table), 'LastSeenTimestampUTC'
+      (µs, the reader's clock: `lag` s behind the host's), 'ImpinjRFPhaseAngle' (0-4095),
+      'ImpinjPeakRSSI' (dBm × 100).
+    - The reader hops along its table every `channel_time` s; the tag's phase on a channel is
+      2π f d / c + that channel's `offsets` (cables, the reader's chain) + a random π (the
+      tag's two states) + noise; a second tag answers at 3 m unless the reader filters it.
+    """
+
+    def __init__(self, round_trip, channels=50, offsets=None, channel_time=0.01, noise=0.05,
+                 starts=True, seed=0):
+        self.rng = np.random.default_rng(seed)
+        self.table = self.rng.permutation(FCC_CHANNELS)[:channels]
+        self.offsets = np.zeros(channels) if offsets is None else np.asarray(offsets)
+        self.d, self.channel_time, self.noise, self.starts = round_trip, channel_time, noise, \
+            starts
+        self.lag, self.seen = 0.0, {}
+
+    def report(self, epc, d, k):
+        f = self.table[k]
+        phi = (2 * np.pi * f * d / C + self.offsets[k] + np.pi * self.rng.integers(0, 2)
+               + self.noise * self.rng.normal()) % (2 * np.pi)
+        return {"EPC": epc.encode(), "ChannelIndex": k + 1,
                 "ImpinjRFPhaseAngle": int(phi / (2 * np.pi) * 4096) % 4096,
-                "ImpinjPeakRSSI": -5500}
+                "ImpinjPeakRSSI": -5500, "AntennaID": 1,
+                "LastSeenTimestampUTC": int((time.time() - self.lag) * 1e6)}
 
-    seen = _fake_sllurp(monkeypatch, lambda: [report(target, d_true), report(other, 3.0)])
-    with socket.socket() as listener:  # the reader's LLRP port, for the reachability probe
+    def install(self, monkeypatch, target, other="e28011606000020800000000"):
+        reader = self
+
+        class LLRPReaderState:
+            STATE_CONNECTED, STATE_INVENTORYING = 3, 18
+
+        class LLRPReaderConfig:
+            def __init__(self, d):
+                reader.seen["config"] = d
+
+        class LLRPReaderClient:
+            def __init__(self, host, port, config, timeout=5.0):
+                self.callbacks, self.states, self.stop = [], {}, threading.Event()
+                self.llrp = types.SimpleNamespace(state=1, capabilities={})
+
+            def add_tag_report_callback(self, cb):
+                self.callbacks.append(cb)
+
+            def add_state_callback(self, state, cb):
+                self.states.setdefault(state, []).append(cb)
+
+            def connect(self):
+                def loop():
+                    self.llrp.state = LLRPReaderState.STATE_CONNECTED
+                    self.llrp.capabilities = {"RegulatoryCapabilities": {"UHFBandCapabilities": {
+                        "FrequencyInformation": {"Hopping": True, "FrequencyHopTable": [
+                            {"HopTableId": 1, "NumHops": len(reader.table),
+                             "Frequency": [int(f / 1e3) for f in reader.table]}]}}}}
+                    if not reader.starts:
+                        return
+                    self.llrp.state = LLRPReaderState.STATE_INVENTORYING
+                    for cb in self.states.get(self.llrp.state, []):
+                        cb(self, self.llrp.state)
+                    t0 = time.monotonic()
+                    while not self.stop.wait(0.002):
+                        k = int((time.monotonic() - t0) / reader.channel_time) % len(reader.table)
+                        for cb in self.callbacks:
+                            cb(self, [reader.report(target, reader.d, k),
+                                      reader.report(other, 3.0, k)])
+                threading.Thread(target=loop, daemon=True).start()
+
+            def disconnect(self, timeout=0):
+                self.stop.set()
+
+        llrp = types.SimpleNamespace(LLRPReaderClient=LLRPReaderClient,
+                                     LLRPReaderConfig=LLRPReaderConfig,
+                                     LLRPReaderState=LLRPReaderState)
+        monkeypatch.setitem(sys.modules, "sllurp", types.SimpleNamespace(llrp=llrp))
+        monkeypatch.setitem(sys.modules, "sllurp.llrp", llrp)
+
+
+TARGET_EPC = "e2801160600002084a3f1a2b"
+
+
+@pytest.fixture
+def reader_port():
+    """A listening socket standing for the reader's LLRP port (the reachability probe)."""
+    with socket.socket() as listener:
         listener.bind(("127.0.0.1", 0))
-        listener.listen(1)
-        ranger = LLRPRanger(_cfg(reader_host="127.0.0.1", reader_port=listener.getsockname()[1],
-                                 epc=target.upper(), llrp_dwell_s=0.3, noise_floor_dbm=-80.0))
-        reading = ranger.read(target.upper())
-        ranger.close()
-    assert seen["config"]["tag_filter_mask"] == [target]
+        listener.listen(8)
+        yield listener.getsockname()[1]
+
+
+def _llrp_cfg(port, **more):
+    return _cfg(reader_host="127.0.0.1", reader_port=port, epc=TARGET_EPC.upper(),
+                llrp_dwell_s=0.05, llrp_channel_time_s=0.01, noise_floor_dbm=-80.0,
+                connect_timeout_s=0.5, **more)
+
+
+def _slope_sigma(noise, freqs):
+    """σ of the phase-slope round trip for phase noise `noise` (doubled phases, module
+    docstring of hardware/ranging.py) over the channels `freqs`."""
+    return C / (4 * np.pi) * 2 * noise / (np.sqrt(len(freqs)) * np.std(freqs))
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_llrp_maps_channel_indices_through_the_readers_pseudo_random_hop_table(
+        monkeypatch, reader_port, seed):
+    from hardware.llrp_ranger import LLRPRanger
+    d = np.random.default_rng(seed).uniform(0.4, 1.5)
+    fake = FakeReader(d, seed=seed)
+    fake.install(monkeypatch, TARGET_EPC)
+    ranger = LLRPRanger(_llrp_cfg(reader_port))
+    reading = ranger.read(TARGET_EPC.upper())
+    ranger.close()
+    assert fake.seen["config"]["tag_filter_mask"] == [TARGET_EPC]
+    assert fake.seen["config"]["tag_content_selector"]["EnableLastSeenTimestamp"]
+    assert ranger.dwell_s == pytest.approx((8 + 1) * 0.01)  # min channels + 1, 10 ms each
     assert reading.valid and reading.snr_db == pytest.approx(25.0)
-    assert len(reading.frequencies) == len(reading.channel) >= 8
-    # the slope's σ for 2φ noise 2σ over the channels seen, doubled phases (module docstring)
-    sigma = C / (4 * np.pi) * 2 * noise / (np.sqrt(len(reading.frequencies))
-                                           * np.std(reading.frequencies))
-    assert abs(reading.round_trip - d_true) < 6 * sigma
+    assert set(reading.frequencies) <= set(FCC_CHANNELS) and len(reading.frequencies) >= 8
+    assert abs(reading.round_trip - d) < 6 * _slope_sigma(0.05, reading.frequencies)
+    assert time.monotonic() - reading.stamp < 0.05
+
+
+def test_llrp_phase_calibration_removes_each_channels_offset(monkeypatch, reader_port,
+                                                             tmp_path):
+    from hardware.llrp_ranger import LLRPRanger, calibrate_reader
+    offsets = np.random.default_rng(3).normal(0.0, 0.6, 50)  # not linear in frequency
+    fake = FakeReader(1.0, offsets=offsets, noise=0.005, seed=3)
+    fake.install(monkeypatch, TARGET_EPC)
+    table, channels = calibrate_reader(_llrp_cfg(reader_port), 1.0, tmp_path / "phase.json",
+                                       dwells=8)
+    assert channels == 50
+    fake.d = 0.7
+    ranger = LLRPRanger(_llrp_cfg(reader_port, llrp_phase_calibration=str(table)))
+    calibrated = ranger.read(TARGET_EPC)
+    ranger.close()
+    ranger = LLRPRanger(_llrp_cfg(reader_port))
+    raw = ranger.read(TARGET_EPC)
+    ranger.close()
+    # 6 σ of the fit (the calibration's own noise is smaller: every channel read ~7 times)
+    assert calibrated.valid and abs(calibrated.round_trip - 0.7) < 6 * _slope_sigma(
+        0.005, calibrated.frequencies)
+    assert not raw.valid or abs(raw.round_trip - 0.7) > 0.1
+
+
+@pytest.mark.parametrize("fake,message", [
+    (dict(starts=False), r"inventory did not start within 0\.5 s"),
+    (dict(channels=4), r"hop table 1 has 4 channels, hardware\.llrp_min_channels needs 8")])
+def test_llrp_refuses_a_reader_that_cannot_range_at_connect(monkeypatch, reader_port, fake,
+                                                            message):
+    from hardware.llrp_ranger import LLRPRanger
+    FakeReader(1.0, **fake).install(monkeypatch, TARGET_EPC)
+    t0 = time.monotonic()
+    with pytest.raises(HardwareError, match=f"LLRP reader at 127.0.0.1:{reader_port}: {message}"):
+        LLRPRanger(_llrp_cfg(reader_port))
+    assert time.monotonic() - t0 < 1.0
+
+
+def test_llrp_readings_carry_the_readers_timestamp(monkeypatch, reader_port):
+    """Reports the reader delivers late (buffered) make a stale reading the runner refuses."""
+    from hardware.llrp_ranger import LLRPRanger
+    fake = FakeReader(0.9)
+    fake.install(monkeypatch, TARGET_EPC)
+    ranger = LLRPRanger(_llrp_cfg(reader_port))
+    assert time.monotonic() - ranger.read(TARGET_EPC).stamp < 0.05
+    fake.lag = 2.0
+    assert time.monotonic() - ranger.read(TARGET_EPC).stamp > 1.9
+    ranger.close()
+
+
+@pytest.mark.parametrize("d,valid", [(-0.4, False), (0.0, False), (1.2, True), (3.5, False)])
+def test_llrp_refuses_a_negative_or_implausible_round_trip(d, valid):
+    from hardware.llrp_ranger import reading_from_reports
+    hw = _cfg(max_round_trip=3.0).hardware
+    freqs = np.repeat(FCC_CHANNELS[:20], 3)
+    phases = (2 * np.pi * freqs * d / C) % np.pi
+    r = reading_from_reports(hw, "e2", freqs, phases, np.full(freqs.shape, -50.0), 0.0)
+    assert r.valid == valid and (r.round_trip == pytest.approx(d, abs=1e-6) if valid else
+                                 r.round_trip == 0.0)
 
 
 def test_bladerf_hops_and_two_state_channel_estimate():
