@@ -184,10 +184,11 @@ hardware:  # the robot, its sensors and safety
   reader_port: 5084  # LLRP port
   epc: ""  # EPC of the target tag (hex); required on the robot
   camera_serial: ""  # RealSense serial number; empty: the only one connected
-  camera_width: 1280  # D415 depth stream width (px)
-  camera_height: 720  # D415 depth stream height (px)
+  camera_width: 848  # D415 depth stream width (px): nearest depth 0.29 m at 848, 0.44 m at 1280
+  camera_height: 480  # D415 depth stream height (px)
   camera_fps: 30  # D415 depth stream frame rate
-  depth_filters: true  # apply the spatial, temporal and hole-filling filters
+  camera_near_m: 0.3  # the camera must measure depth from this near (m): the pile is 0.3-0.5 m below it
+  depth_filters: false  # apply the spatial filter (temporal and hole filling are never used: they mix poses and invent depth)
   world_in_base: [0.5, 0.0, 0.0]  # world origin (table centre) in the UR base frame (m)
   world_yaw_deg: 0.0  # world x axis about base z (deg)
   speed: 0.1  # tool speed of linear moves (m/s)

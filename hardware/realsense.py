@@ -1,11 +1,21 @@
 """RealSense D415 depth through pyrealsense2 (`pip install -e '.[realsense]'`; the wheel needs
 libusb-1.0 on the host).
 
+Range. A D4 camera matches at most 126 disparities (Intel's depth-camera tuning guide: MinZ =
+focal length (px) × baseline / 126), so its nearest depth grows with the image width: with the
+D415's 55 mm baseline and 65° field of view, about 0.44 m at 1280×720, 0.29 m at 848×480 (the
+default here) and 0.22 m at 640×360. The camera works 0.3-0.5 m above the pile (the grasp view
+is 0.4 m above the estimate), so the connection is refused when the stream's own focal length
+puts MinZ beyond `hardware.camera_near_m`; the far end (several metres) is never the limit.
+
 The depth stream (z16) is scaled to metres with the sensor's depth scale; the intrinsics are
-the stream's (OpenCV convention: fx, fy, ppx, ppy); optionally the spatial, temporal and
-hole-filling post-processing filters run on each frame (`hardware.depth_filters`). A recording
-(`.db3` from librealsense 2.57 on, `.bag` before) plays back through the same pipeline with
-`playback=PATH` (tests, offline bring-up).
+the stream's (OpenCV convention: fx, fy, ppx, ppy). With `hardware.depth_filters` the spatial
+(edge-preserving) filter runs on each frame; the temporal filter (which blends a vantage
+point's frame with the previous pose's) and hole filling (which invents depth where training
+uses 0 = invalid) are never used. Each frame is stamped with its own timestamp: host-clock
+domains (global or system time, ms since the epoch) are mapped onto `time.monotonic()`, the
+camera's hardware clock by the offset at the first frame. A recording (`.db3` from librealsense
+2.57 on, `.bag` before) plays back through the same pipeline with `playback=PATH`.
 """
 
 from __future__ import annotations
@@ -14,9 +24,17 @@ import time
 
 import numpy as np
 
-from hardware.interfaces import DepthFrame, DeviceTimeout, DeviceUnreachable
+from hardware.interfaces import DepthFrame, DeviceTimeout, DeviceUnreachable, HardwareError
 from rfusion_jax.config import Config
 from rfusion_jax.types import Intrinsics
+
+D415_BASELINE_M = 0.055
+MAX_DISPARITY = 126  # D4 vision processor, disparity shift 0
+
+
+def min_depth(fx: float) -> float:
+    """The nearest depth (m) a D415 measures at focal length `fx` (px): fx · baseline / 126."""
+    return fx * D415_BASELINE_M / MAX_DISPARITY
 
 
 def _rs():
@@ -34,7 +52,7 @@ class RealSenseCamera:
     name = "RealSense D415"
 
     def __init__(self, cfg: Config, playback: str | None = None):
-        rs = _rs()
+        rs = self._rs = _rs()
         hw = self.hw = cfg.hardware
         self.address = f"file {playback}" if playback else f"USB serial {hw.camera_serial or 'any'}"
         self._pipeline = rs.pipeline()
@@ -58,11 +76,26 @@ class RealSenseCamera:
         i = profile.get_stream(rs.stream.depth).as_video_stream_profile().get_intrinsics()
         self._intrinsics = Intrinsics(int(i.width), int(i.height), float(i.fx), float(i.fy),
                                       float(i.ppx), float(i.ppy))
-        self._filters = [rs.spatial_filter(), rs.temporal_filter(),
-                         rs.hole_filling_filter()] if hw.depth_filters else []
+        if not playback and min_depth(i.fx) > hw.camera_near_m:
+            self.close()
+            raise HardwareError(self.name, self.address, f"at {i.width}x{i.height} (fx "
+                                    f"{i.fx:.0f} px) the nearest depth is "
+                                f"{min_depth(i.fx):.2f} m, beyond hardware.camera_near_m = "
+                                f"{hw.camera_near_m:g} m: stream 848x480 or lower")
+        self._filters = [rs.spatial_filter()] if hw.depth_filters else []
+        self._clock: float | None = None  # monotonic minus the hardware clock (s)
 
     def intrinsics(self) -> Intrinsics:
         return self._intrinsics
+
+    def _stamp(self, frame) -> float:
+        """The frame's own timestamp (ms) on this host's `time.monotonic()`."""
+        ts = frame.get_timestamp() / 1000.0
+        if frame.get_frame_timestamp_domain() != self._rs.timestamp_domain.hardware_clock:
+            return time.monotonic() - (time.time() - ts)  # a host-clock domain
+        if self._clock is None:
+            self._clock = time.monotonic() - ts
+        return ts + self._clock
 
     def frame(self) -> DepthFrame:
         timeout_ms = int(1000 * self.hw.call_timeout_s)
@@ -72,10 +105,11 @@ class RealSenseCamera:
             raise DeviceTimeout(self.name, self.address, f"no frame within {timeout_ms} ms "
                                 f"({e})") from None
         depth = frames.get_depth_frame()
+        stamp = self._stamp(depth)
         for f in self._filters:
             depth = f.process(depth)
         image = np.asanyarray(depth.get_data()).astype(np.float32) * self.scale
-        return DepthFrame(image, self._intrinsics, time.monotonic())
+        return DepthFrame(image, self._intrinsics, stamp)
 
     def close(self) -> None:
         try:

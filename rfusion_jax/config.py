@@ -463,10 +463,14 @@ class HardwareConfig(_Section):
     reader_port: int = _field(5084, "LLRP port", lo=1, hi=65535)
     epc: str = _field("", "EPC of the target tag (hex); required on the robot")
     camera_serial: str = _field("", "RealSense serial number; empty: the only one connected")
-    camera_width: int = _field(1280, "D415 depth stream width (px)", lo=1)
-    camera_height: int = _field(720, "D415 depth stream height (px)", lo=1)
+    camera_width: int = _field(848, "D415 depth stream width (px): nearest depth 0.29 m at 848, "
+                               "0.44 m at 1280", lo=1)
+    camera_height: int = _field(480, "D415 depth stream height (px)", lo=1)
     camera_fps: int = _field(30, "D415 depth stream frame rate", lo=1)
-    depth_filters: bool = _field(True, "apply the spatial, temporal and hole-filling filters")
+    camera_near_m: float = _field(0.3, "the camera must measure depth from this near (m): the "
+                                  "pile is 0.3-0.5 m below it", lo=0.0, lo_open=True)
+    depth_filters: bool = _field(False, "apply the spatial filter (temporal and hole filling "
+                                 "are never used: they mix poses and invent depth)")
     world_in_base: Vec3 = _field((0.5, 0.0, 0.0), "world origin (table centre) in the UR base "
                                  "frame (m)")
     world_yaw_deg: float = _field(0.0, "world x axis about base z (deg)", lo=-180.0, hi=180.0)

@@ -789,6 +789,90 @@ def test_realsense_plays_back_a_software_device_recording(tmp_path):
     cam.close()
 
 
+def _fake_pyrealsense2(monkeypatch, domain="global_time", age_s=0.0):
+    """pyrealsense2 as librealsense's Python wrapper documents it (wrappers/python: pipeline,
+    config.enable_stream(stream, width, height, format, fps), profile.get_stream(stream)
+    .as_video_stream_profile().get_intrinsics(), wait_for_frames(timeout_ms), frame
+    .get_timestamp() in ms and get_frame_timestamp_domain(): global_time and system_time on the
+    host's clock since the epoch, hardware_clock the camera's own). Intrinsics follow the
+    stream's size at the D415's 65° horizontal field of view; frames are `age_s` old."""
+    seen = {"filters": []}
+
+    class Domain:
+        hardware_clock, system_time, global_time = "hardware_clock", "system_time", "global_time"
+
+    class Frame:
+        def __init__(self, w, h):
+            self.w, self.h, self.t = w, h, (time.time() - age_s) * 1000.0
+
+        def get_data(self):
+            return np.full((self.h, self.w), 400, np.uint16)  # 0.4 m at 1 mm units
+
+        def get_timestamp(self):
+            return self.t if domain != "hardware_clock" else 5000.0 + 1000 * time.monotonic()
+
+        def get_frame_timestamp_domain(self):
+            return getattr(Domain, domain)
+
+    class Pipeline:
+        def start(self, config):
+            w, h = config.size
+            fx = w / 2 / math.tan(math.radians(32.5))
+            intr = types.SimpleNamespace(width=w, height=h, fx=fx, fy=fx, ppx=w / 2, ppy=h / 2)
+            stream = types.SimpleNamespace(as_video_stream_profile=lambda: types.SimpleNamespace(
+                get_intrinsics=lambda: intr))
+            sensor = types.SimpleNamespace(get_depth_scale=lambda: 0.001)
+            device = types.SimpleNamespace(first_depth_sensor=lambda: sensor)
+            self.size = (w, h)
+            return types.SimpleNamespace(get_device=lambda: device, get_stream=lambda s: stream)
+
+        def wait_for_frames(self, timeout_ms):
+            return types.SimpleNamespace(get_depth_frame=lambda: Frame(*self.size))
+
+        def stop(self):
+            pass
+
+    class Config:
+        def enable_stream(self, stream, width, height, fmt, fps):
+            seen["stream"] = (stream, width, height, fmt, fps)
+            self.size = (width, height)
+
+    def named_filter(name):
+        return lambda: seen["filters"].append(name) or types.SimpleNamespace(
+            process=lambda f: f)
+
+    rs = types.SimpleNamespace(
+        pipeline=Pipeline, config=Config, timestamp_domain=Domain,
+        stream=types.SimpleNamespace(depth="depth"), format=types.SimpleNamespace(z16="z16"),
+        spatial_filter=named_filter("spatial"), temporal_filter=named_filter("temporal"),
+        hole_filling_filter=named_filter("hole_filling"))
+    monkeypatch.setitem(sys.modules, "pyrealsense2", rs)
+    return seen
+
+
+@pytest.mark.parametrize("domain", ["global_time", "hardware_clock"])
+def test_realsense_streams_848x480_with_no_pose_mixing_filters_and_frame_timestamps(
+        monkeypatch, domain):
+    from hardware.realsense import RealSenseCamera
+    seen = _fake_pyrealsense2(monkeypatch, domain, age_s=1.0)
+    cam = RealSenseCamera(_cfg())
+    assert seen["stream"] == ("depth", 848, 480, "z16", 30) and seen["filters"] == []
+    frame = cam.frame()
+    np.testing.assert_allclose(frame.depth, 0.4)
+    age = time.monotonic() - frame.stamp
+    assert age == pytest.approx(1.0, abs=0.05) if domain == "global_time" else age < 0.05
+    assert RealSenseCamera(_cfg(depth_filters=True)) and seen["filters"] == ["spatial"]
+
+
+def test_realsense_refuses_a_stream_too_coarse_to_see_the_pile(monkeypatch):
+    from hardware.realsense import RealSenseCamera
+    _fake_pyrealsense2(monkeypatch)
+    with pytest.raises(HardwareError, match=r"RealSense D415 at USB serial any: at 1280x720 "
+                       r"\(fx 1005 px\) the nearest depth is 0\.44 m, beyond "
+                       r"hardware\.camera_near_m = 0\.3 m"):
+        RealSenseCamera(_cfg(camera_width=1280, camera_height=720))
+
+
 # --- Hand-eye calibration -----------------------------------------------------------------------
 
 @pytest.mark.parametrize("seed", range(3))
