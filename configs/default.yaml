@@ -179,7 +179,7 @@ hardware:  # the robot, its sensors and safety
   rtde_port: 30004  # RTDE port, probed before ur-rtde connects
   gripper_host: ""  # Robotiq 2F-85 URCap address; empty: the same as host
   gripper_port: 63352  # Robotiq URCap ASCII socket port
-  ranger: llrp  # RFID ranger: an LLRP reader (phase slope) or two BladeRFs (§6.1)
+  ranger: llrp  # RFID ranger: an LLRP reader (phase slope); bladerf (the two radios of §6.1) is experimental and refused
   reader_host: 192.168.1.20  # LLRP reader address
   reader_port: 5084  # LLRP port
   epc: ""  # EPC of the target tag (hex); required on the robot
@@ -217,12 +217,12 @@ hardware:  # the robot, its sensors and safety
   max_round_trip: 3.0  # round trips longer than this (m) are refused as implausible
   noise_floor_dbm: -80.0  # receiver noise floor: SNR = RSSI - this (dBm)
   range_offset: 0.0  # system delay (cables) subtracted from round trips (m)
-  bladerf_reader_serial: ""  # BladeRF running the Gen2 reader at 910 MHz
-  bladerf_hopper_serial: ""  # BladeRF that hops 950-1200 MHz (§6.1)
-  bladerf_sample_rate: 4000000.0  # BladeRF sample rate (Hz)
-  bladerf_samples: 60000  # samples captured per hop (15 ms at 4 MHz)
-  bladerf_max_low_snr: 10  # repeat a sweep with more hops below the SNR threshold than this (§6.1)
-  bladerf_retries: 4  # most repeats of a sweep (§6.1)
+  bladerf_reader_serial: ""  # experimental, unused: BladeRF running the Gen2 reader
+  bladerf_hopper_serial: ""  # experimental, unused: BladeRF that hops (§6.1)
+  bladerf_sample_rate: 4000000.0  # experimental, unused: BladeRF sample rate (Hz)
+  bladerf_samples: 60000  # experimental, unused: BladeRF samples per hop
+  bladerf_max_low_snr: 10  # experimental, unused: repeat a BladeRF sweep with more hops below the SNR threshold (§6.1)
+  bladerf_retries: 4  # experimental, unused: most repeats of a BladeRF sweep
   sim_bank: data/eval_nlos_one_pile.npz  # scene bank of the sim robot
   sim_scene: 0  # scene of `sim_bank` the sim robot runs
   ggcnn: checkpoints/ggcnn.msgpack  # GG-CNN weights of the grasp stage

@@ -1,35 +1,38 @@
-"""The paper's wideband ranger on two BladeRF 2.0 micro radios (§6.1, [30]).
+"""The paper's wideband ranger on two BladeRF 2.0 micro radios (§6.1, [30]): EXPERIMENTAL, the
+robot refuses it (`hardware.ranger: bladerf` stops `rfusion run` before anything connects).
 
-The first radio runs the EPC Gen2 reader at 910 MHz that powers and singulates the tag (a
-separate Gen2 reader program, e.g. the RFind/gr-rfid implementation [30], selecting the target's
-EPC); the second, clock-synchronized to the first (its reference clock out to the second's
-clock in), transmits a low-power tone hopping 950-1200 MHz in 27 MHz steps, and the first's
+The set-up: the first radio runs the EPC Gen2 reader at 910 MHz that powers and singulates the
+tag (a separate Gen2 reader program, e.g. the RFind/gr-rfid implementation [30]); the second,
+clocked from the first, transmits a low-power tone hopping 950-1200 MHz in 27 MHz steps, and a
 receive chain captures the tag's backscatter of that tone at each hop. The tag switches between
 two reflection states, so the captured tone takes two complex values; their difference is the
 tag's channel at that frequency (`tag_channel`), its spread the noise. Which state is which is
 not known without decoding the tag's bits, so the channel is known up to its sign, and the
-round trip follows from the slope of its π-ambiguous phase over the hops
-(`ranging.phase_slope_round_trip`): with 27 MHz hops that leaves air paths up to c / (4 · 27
-MHz) ≈ 2.8 m unambiguous, after the cables' delay (`hardware.range_offset`) is removed. As in
-§6.1, hops below the SNR threshold are discarded, and a sweep with more than
-`hardware.bladerf_max_low_snr` of them is repeated up to `hardware.bladerf_retries` times (the
-paper's "more than 10" with its 10 hops never repeats; lower it to use the rule).
+round trip follows from the slope of its π-ambiguous phase over the hops (`sweep_reading`,
+`ranging.phase_slope_round_trip`): with 27 MHz hops that leaves air paths up to c / (4 · 27 MHz)
+≈ 2.8 m unambiguous, after the cables' delay (`hardware.range_offset`) is removed.
 
-Bindings: Nuand's Python bindings of libbladeRF, from Debian/Ubuntu (`sudo apt install
-python3-bladerf libbladerf2`; with a venv, create it with `--system-site-packages`) or built
-from the bladeRF repository (`host/libraries/libbladeRF_bindings/python`). Imported lazily.
+Only this per-hop processing is here, tested on synthetic captures. A radio driver must solve
+four problems before it can range (issue 18), and none has been shown on recorded samples:
+1. libbladeRF's sync interface transmits nothing until a whole buffer is filled: a burst
+   shorter than `buffer_size` must be padded (or the tone streamed continuously);
+2. the clock sharing must be configured (`clock_output` on the reader radio, `clock_select`
+   external on the hopper), or the radios drift apart;
+3. every retune gives the local oscillators a random phase, so each hop's channel needs a
+   reference (e.g. the direct leakage path, or a calibration tag) before phases can be
+   compared across hops;
+4. the radio that the Gen2 reader program owns cannot also be opened and retuned here: the
+   capture must come from that program, or from a third receiver.
 """
 
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 
-from hardware.interfaces import DeviceUnreachable, HardwareError, TagReading
-from hardware.ranging import phase_slope_round_trip
-from rfusion_jax.config import Config
+from hardware.interfaces import TagReading
+from hardware.ranging import phase_slope_round_trip, plausible
 
 HOP_START_HZ, HOP_STOP_HZ, HOP_STEP_HZ = 950e6, 1200e6, 27e6  # §6.1
 KMEANS_ITERS = 10
@@ -73,78 +76,7 @@ def sweep_reading(hw, epc: str, freqs: np.ndarray, channels: np.ndarray, snrs: n
     good = snrs >= snr_threshold_db
     round_trip, _, used = phase_slope_round_trip(freqs[good], -np.angle(channels[good]),
                                                  pi_ambiguous=True, offset=hw.range_offset)
-    valid = used >= 3 and math.isfinite(round_trip)
+    valid = used >= 3 and plausible(round_trip, hw)
     snr = float(np.median(snrs[good])) if np.any(good) else float(np.max(snrs))
     return TagReading(epc, round_trip if valid else 0.0, snr, bool(valid), stamp, freqs,
                       channels)
-
-
-class BladeRFRanger:
-    """The `Ranger` Protocol on the two-BladeRF set-up (module docstring)."""
-
-    name = "BladeRF pair"
-
-    def __init__(self, cfg: Config):
-        hw = self.hw = cfg.hardware
-        self.threshold = cfg.rf.snr_threshold_db
-        self.address = f"reader {hw.bladerf_reader_serial or 'any'}, hopper " \
-                       f"{hw.bladerf_hopper_serial or 'any'}"
-        try:
-            from bladerf import _bladerf
-        except ImportError:
-            raise ImportError("the BladeRF ranger needs libbladeRF's Python bindings: sudo apt "
-                              "install python3-bladerf (see hardware/bladerf_ranger.py)") from None
-        self._b = _bladerf
-        try:
-            self.reader = _bladerf.BladeRF(f"*:serial={hw.bladerf_reader_serial}"
-                                           if hw.bladerf_reader_serial else None)
-            self.hopper = _bladerf.BladeRF(f"*:serial={hw.bladerf_hopper_serial}"
-                                           if hw.bladerf_hopper_serial else None)
-        except Exception as e:
-            raise DeviceUnreachable(self.name, self.address, f"cannot open both radios ({e})") \
-                from None
-        self.rx = self.reader.Channel(_bladerf.CHANNEL_RX(0))
-        self.tx = self.hopper.Channel(_bladerf.CHANNEL_TX(0))
-        for ch in (self.rx, self.tx):
-            ch.sample_rate = int(hw.bladerf_sample_rate)
-            ch.bandwidth = int(hw.bladerf_sample_rate / 2)
-        self.reader.sync_config(layout=_bladerf.ChannelLayout.RX_X1,
-                                fmt=_bladerf.Format.SC16_Q11, num_buffers=16, buffer_size=8192,
-                                num_transfers=8, stream_timeout=int(1000 * hw.call_timeout_s))
-        self.hopper.sync_config(layout=_bladerf.ChannelLayout.TX_X1,
-                                fmt=_bladerf.Format.SC16_Q11, num_buffers=16, buffer_size=8192,
-                                num_transfers=8, stream_timeout=int(1000 * hw.call_timeout_s))
-        self.rx.enable = self.tx.enable = True
-
-    def _capture(self, freq: float) -> np.ndarray:
-        """Tunes both radios to `freq` and captures `bladerf_samples` complex samples."""
-        n = self.hw.bladerf_samples
-        self.tx.frequency = self.rx.frequency = int(freq)
-        tone = np.full(8192, 2047 // 8, np.int16)  # I at 1/8 scale, Q 0: a low-power carrier
-        tone[1::2] = 0
-        self.hopper.sync_tx(tone.tobytes(), len(tone) // 2)
-        buf = bytearray(4 * n)
-        self.reader.sync_rx(buf, n)
-        iq = np.frombuffer(bytes(buf), np.int16).astype(np.float64) / 2048.0
-        return iq[0::2] + 1j * iq[1::2]
-
-    def read(self, epc: str) -> TagReading:
-        hw, freqs = self.hw, hop_frequencies()
-        for _ in range(hw.bladerf_retries + 1):
-            try:
-                est = [tag_channel(self._capture(f)) for f in freqs]
-            except Exception as e:
-                raise HardwareError(self.name, self.address, f"capture failed: {e}") from None
-            channels = np.array([h for h, _ in est])
-            snrs = np.array([s for _, s in est])
-            if np.sum(snrs < self.threshold) <= hw.bladerf_max_low_snr:
-                break
-        return sweep_reading(hw, epc, freqs, channels, snrs, self.threshold, time.monotonic())
-
-    def close(self) -> None:
-        for dev in (getattr(self, "reader", None), getattr(self, "hopper", None)):
-            if dev is not None:
-                try:
-                    dev.close()
-                except Exception:  # closing is best effort
-                    pass

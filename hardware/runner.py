@@ -484,6 +484,11 @@ def check_robot(cfg: Config, robot: str) -> None:
     """Refuses, before anything connects or compiles, a config that `robot` cannot run."""
     if robot not in ("sim", "ur5e"):
         raise ValueError(f"--robot must be 'sim' or 'ur5e', got {robot!r}")
+    if robot == "ur5e" and cfg.hardware.ranger == "bladerf":
+        raise ValueError("hardware.ranger = bladerf: the BladeRF ranger is experimental and "
+                         "refused until a test on recorded samples shows a sane round trip "
+                         "(hardware/bladerf_ranger.py lists what it lacks); use "
+                         "hardware.ranger=llrp")
     if robot == "ur5e" and not cfg.hardware.epc:
         raise ValueError("hardware.epc is empty: give the target tag's EPC, e.g. --set "
                          "hardware.epc=E2801160600002084A3F1A2B")
@@ -498,17 +503,14 @@ def make_devices(cfg: Config, robot: str, seed: int) -> dict[str, Any]:
         world = SimWorld(cfg, jax.random.fold_in(jax.random.PRNGKey(seed), 1))
         return {"arm": SimArm(world), "gripper": SimGripper(world), "camera": SimCamera(world),
                 "ranger": SimRanger(world)}
+    from hardware.llrp_ranger import LLRPRanger
     from hardware.realsense import RealSenseCamera
     from hardware.robotiq import RobotiqGripper
     from hardware.ur5e import UR5eArm
-    if cfg.hardware.ranger == "llrp":
-        from hardware.llrp_ranger import LLRPRanger as RangerClass
-    else:
-        from hardware.bladerf_ranger import BladeRFRanger as RangerClass
     devices: dict[str, Any] = {}
     try:
         for name, cls in (("arm", UR5eArm), ("gripper", RobotiqGripper),
-                          ("camera", RealSenseCamera), ("ranger", RangerClass)):
+                          ("camera", RealSenseCamera), ("ranger", LLRPRanger)):
             devices[name] = cls(cfg)
     except BaseException:
         close_devices(devices)

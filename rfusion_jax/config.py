@@ -457,8 +457,9 @@ class HardwareConfig(_Section):
     rtde_port: int = _field(30004, "RTDE port, probed before ur-rtde connects", lo=1, hi=65535)
     gripper_host: str = _field("", "Robotiq 2F-85 URCap address; empty: the same as host")
     gripper_port: int = _field(63352, "Robotiq URCap ASCII socket port", lo=1, hi=65535)
-    ranger: str = _field("llrp", "RFID ranger: an LLRP reader (phase slope) or two BladeRFs "
-                         "(§6.1)", choices=("llrp", "bladerf"))
+    ranger: str = _field("llrp", "RFID ranger: an LLRP reader (phase slope); bladerf (the two "
+                         "radios of §6.1) is experimental and refused", choices=("llrp",
+                                                                                 "bladerf"))
     reader_host: str = _field("192.168.1.20", "LLRP reader address")
     reader_port: int = _field(5084, "LLRP port", lo=1, hi=65535)
     epc: str = _field("", "EPC of the target tag (hex); required on the robot")
@@ -522,13 +523,14 @@ class HardwareConfig(_Section):
                                    "implausible", lo=0.0, lo_open=True)
     noise_floor_dbm: float = _field(-80.0, "receiver noise floor: SNR = RSSI - this (dBm)")
     range_offset: float = _field(0.0, "system delay (cables) subtracted from round trips (m)")
-    bladerf_reader_serial: str = _field("", "BladeRF running the Gen2 reader at 910 MHz")
-    bladerf_hopper_serial: str = _field("", "BladeRF that hops 950-1200 MHz (§6.1)")
-    bladerf_sample_rate: float = _field(4e6, "BladeRF sample rate (Hz)", lo=0.0, lo_open=True)
-    bladerf_samples: int = _field(60_000, "samples captured per hop (15 ms at 4 MHz)", lo=64)
-    bladerf_max_low_snr: int = _field(10, "repeat a sweep with more hops below the SNR "
-                                      "threshold than this (§6.1)", lo=0)
-    bladerf_retries: int = _field(4, "most repeats of a sweep (§6.1)", lo=0)
+    bladerf_reader_serial: str = _field("", "experimental, unused: BladeRF running the Gen2 reader")
+    bladerf_hopper_serial: str = _field("", "experimental, unused: BladeRF that hops (§6.1)")
+    bladerf_sample_rate: float = _field(4e6, "experimental, unused: BladeRF sample rate (Hz)", lo=0.0, lo_open=True)
+    bladerf_samples: int = _field(60_000, "experimental, unused: BladeRF samples per hop", lo=64)
+    bladerf_max_low_snr: int = _field(10, "experimental, unused: repeat a BladeRF sweep with "
+                                      "more hops below the SNR threshold (§6.1)", lo=0)
+    bladerf_retries: int = _field(4, "experimental, unused: most repeats of a BladeRF sweep",
+                                  lo=0)
     sim_bank: str = _field("data/eval_nlos_one_pile.npz", "scene bank of the sim robot")
     sim_scene: int = _field(0, "scene of `sim_bank` the sim robot runs", lo=0)
     ggcnn: str = _field("checkpoints/ggcnn.msgpack", "GG-CNN weights of the grasp stage")

@@ -247,6 +247,8 @@ def test_an_unreachable_robot_fails_within_seconds_naming_it_and_its_address(cfg
     assert time.monotonic() - t0 < 2.0
     with pytest.raises(ValueError, match="hardware.epc is empty"):
         make_devices(cfg, "ur5e", seed=0)
+    with pytest.raises(ValueError, match="the BladeRF ranger is experimental and refused"):
+        make_devices(robot_config(bad, bad, ["hardware.ranger=bladerf"]), "ur5e", seed=0)
 
 
 def test_dry_run_reads_the_devices_prints_the_move_and_sends_none(cfg, pipeline, tmp_path):
