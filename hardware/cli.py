@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 MAX_CAMERA_TILT_DEG = 3.0  # beyond this the top-down camera model of training no longer holds
+MAX_CAMERA_ROLL_DEG = 3.0  # likewise for an image turned about the optical axis
 XLA_CACHE = Path("~/.cache/rfusion-jax/xla")  # compiled programs kept between runs
 
 
@@ -117,10 +118,15 @@ def cmd_calibrate(args) -> int:
     from rfusion_jax.config import load_config
     cal, out = run_calibration(args.poses, args.out, args.method, load_config(args.config).wrist)
     print(f"camera_offset ({', '.join(f'{x:+.4f}' for x in cal.camera_offset)}) m in the wrist "
-          f"frame; optical axes {cal.tilt_deg:.2f}° from the flange's")
+          f"frame; optical axis tilted {cal.tilt_deg:.2f}°, rolled {cal.roll_deg:.2f}° about "
+          f"itself; residual {1000 * cal.residual_m:.1f} mm, {cal.residual_deg:.2f}° over the "
+          f"poses; conditioning {cal.conditioning:.2f}")
     if cal.tilt_deg > MAX_CAMERA_TILT_DEG:
         print(f"warning: more than {MAX_CAMERA_TILT_DEG:g}° of tilt: re-mount the camera "
               "square to the flange (the pipeline assumes it looks straight down)")
+    if abs(cal.roll_deg) > MAX_CAMERA_ROLL_DEG:
+        print(f"warning: more than {MAX_CAMERA_ROLL_DEG:g}° of roll: turn the camera on its "
+              "mount until its image rows run along the wrist's y axis")
     print(f"wrote {out}: its wrist section goes into the robot's --config file")
     return 0
 

@@ -875,6 +875,55 @@ def test_realsense_refuses_a_stream_too_coarse_to_see_the_pile(monkeypatch):
 
 # --- Hand-eye calibration -----------------------------------------------------------------------
 
+def _hand_eye_poses(rng, x_rot, x_t, n=12, tilt=0.4, yaw_only=False):
+    """Flange-in-base and board-in-camera pose pairs of a board fixed on the table, seen
+    through a camera at (x_rot, x_t) in the flange: board in camera = X⁻¹ · G⁻¹ · board."""
+    board = (Rotation.from_rotvec(rng.normal(scale=0.2, size=3)), np.array([0.5, 0.1, 0.0]))
+    poses = []
+    for _ in range(n):
+        turn = [0.0, 0.0, rng.normal(scale=tilt)] if yaw_only else rng.normal(scale=tilt, size=3)
+        g_rot = Rotation.from_rotvec(turn) * Rotation.from_euler("x", 180, degrees=True)
+        g_t = np.array([0.5, 0.1, 0.45]) + rng.normal(scale=0.05, size=3)
+        cam_rot = x_rot.inv() * g_rot.inv() * board[0]
+        cam_t = x_rot.inv().apply(g_rot.inv().apply(board[1] - g_t) - x_t)
+        poses.append({"flange_in_base": {"position": g_t.tolist(),
+                                         "rotation": g_rot.as_matrix().tolist()},
+                      "target_in_camera": {"position": cam_t.tolist(),
+                                           "rotation": cam_rot.as_matrix().tolist()}})
+    return poses
+
+
+def _swing_twist(rot: Rotation) -> tuple[float, float]:
+    """(twist about z, tilt of z) in degrees: the shortest turn taking z to rot·z, then the
+    rest, which turns about z (an independent scipy reference for roll_and_tilt)."""
+    z = rot.apply([0.0, 0.0, 1.0])
+    axis = np.cross([0.0, 0.0, 1.0], z)
+    tilt = math.atan2(np.linalg.norm(axis), z[2])
+    swing = Rotation.from_rotvec(axis / max(np.linalg.norm(axis), 1e-15) * tilt)
+    twist = (swing.inv() * rot).as_rotvec()
+    return math.degrees(twist[2]), math.degrees(tilt)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_camera_roll_is_told_apart_from_its_tilt(seed):
+    from hardware.calibrate import roll_and_tilt
+    rng = np.random.default_rng(seed)
+    rot = Rotation.from_rotvec([*rng.normal(scale=0.05, size=2), 0.0]) * Rotation.from_euler(
+        "z", rng.uniform(-20, 20), degrees=True)
+    assert roll_and_tilt(rot.as_matrix()) == pytest.approx(_swing_twist(rot), abs=1e-6)
+
+
+def test_calibrate_refuses_a_yaw_only_pose_set(tmp_path):
+    from hardware.calibrate import run_calibration
+    src = tmp_path / "poses.json"
+    poses = _hand_eye_poses(np.random.default_rng(0), Rotation.identity(),
+                            np.array([0.05, 0.0, 0.03]), yaw_only=True)
+    src.write_text(json.dumps({"poses": poses}))
+    with pytest.raises(ValueError, match=r"nearly degenerate: the flange turned about one axis "
+                       r"only \(conditioning 0\.0\d\d < 0\.2\)"):
+        run_calibration(src, tmp_path / "wrist.yaml")
+
+
 @pytest.mark.parametrize("seed", range(3))
 def test_calibrate_recovers_the_camera_offset_from_synthetic_poses(tmp_path, seed):
     pytest.importorskip("cv2", reason="rfusion calibrate needs the [calibrate] extra")
@@ -884,28 +933,20 @@ def test_calibrate_recovers_the_camera_offset_from_synthetic_poses(tmp_path, see
     rng = np.random.default_rng(seed)
     x_rot = Rotation.from_rotvec(rng.normal(scale=0.03, size=3))   # camera in flange, ~2°
     x_t = rng.uniform(-0.08, 0.08, 3)
-    board = (Rotation.from_rotvec(rng.normal(scale=0.2, size=3)), np.array([0.5, 0.1, 0.0]))
-    poses = []
-    for _ in range(12):
-        g_rot = Rotation.from_rotvec(rng.normal(scale=0.4, size=3)) * Rotation.from_euler(
-            "x", 180, degrees=True)
-        g_t = np.array([0.5, 0.1, 0.45]) + rng.normal(scale=0.05, size=3)
-        # board in camera = X⁻¹ · G⁻¹ · board-in-base
-        cam_rot = x_rot.inv() * g_rot.inv() * board[0]
-        cam_t = x_rot.inv().apply(g_rot.inv().apply(board[1] - g_t) - x_t)
-        poses.append({"flange_in_base": {"position": g_t.tolist(),
-                                         "rotation": g_rot.as_matrix().tolist()},
-                      "target_in_camera": {"position": cam_t.tolist(),
-                                           "rotation": cam_rot.as_matrix().tolist()}})
+    poses = _hand_eye_poses(rng, x_rot, x_t)
     src = tmp_path / "poses.json"
     src.write_text(json.dumps({"poses": poses}))
     cal, out = run_calibration(src, tmp_path / "wrist.yaml", wrist=WristConfig())
     # the wrist frame is the flange turned half a turn about x
     np.testing.assert_allclose(cal.camera_offset, x_t * [1, -1, -1], atol=1e-6)
-    assert cal.tilt_deg == pytest.approx(np.degrees(x_rot.magnitude()), abs=1e-4)
+    assert (cal.roll_deg, cal.tilt_deg) == pytest.approx(_swing_twist(x_rot), abs=1e-4)
+    assert cal.residual_m < 1e-6 and cal.residual_deg < 1e-4 and cal.conditioning > 0.2
     written = config_from_dict(yaml.safe_load(out.read_text())).wrist  # a valid config section
     np.testing.assert_allclose(written.camera_offset, cal.camera_offset, atol=1e-5)
     assert written.tx_offset == WristConfig().tx_offset
+    poses[0]["target_in_camera"]["position"][0] += 0.005  # one board detection 5 mm off
+    src.write_text(json.dumps({"poses": poses}))
+    assert run_calibration(src, tmp_path / "wrist.yaml")[0].residual_m > 0.001
     with pytest.raises(ValueError, match=r"poses\[0\]\.flange_in_base"):
         bad = tmp_path / "bad.json"
         bad.write_text(json.dumps({"poses": [{"flange_in_base": {"position": [0, 0]}}] * 3}))
