@@ -198,6 +198,7 @@ hardware:  # the robot, its sensors and safety
   min_fingertip_z: 0.01  # fingertips never go below this height (m)
   arrive_tolerance: 0.005  # a move has arrived within this distance of the commanded position (m)
   arrive_yaw_tolerance_deg: 0.5  # a move has arrived within this angle of the commanded yaw (deg)
+  set_aside_position: [0.3, -0.45, 0.25]  # wrist position (world, m) where a wrong item is put down (§5): a clear corner of the reach box, away from the piles
   connect_timeout_s: 3.0  # an unreachable device fails within this (s)
   call_timeout_s: 5.0  # watchdog on every device call but moves (s)
   move_timeout_s: 30.0  # watchdog on a move: stopped if longer (s)

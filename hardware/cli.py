@@ -91,7 +91,7 @@ def cmd_run(args) -> int:
                     dry_run=args.dry_run, grasp=args.grasp,
                     log=lambda m: print(m, flush=True))
     print(f"{out.status}: {out.vantage_points} vantage points, estimate "
-          f"({', '.join(f'{x:+.3f}' for x in out.estimate)}) m, travelled "
+          f"({', '.join(f'{x:+.3f}' for x in out.estimate)}) m, {out.picks} picks, travelled "
           f"{out.travelled:.2f} m")
     print(f"session: {out.session}")
     return 0

@@ -70,7 +70,8 @@ DEVICES = ("arm", "gripper", "camera", "ranger")
 RECORDED_TYPES = {c.__name__: c for c in (Pose, SafetyState, DepthFrame, TagReading, Intrinsics)}
 ERRORS = {c.__name__: c for c in (HardwareError, DeviceUnreachable, DeviceTimeout, StaleData,
                                   ProtectiveStop, SafetyLimit)}
-DECISION_KINDS = ("decision", "command", "grasp", "verify", "outcome")
+DECISION_KINDS = ("decision", "command", "grasp", "verify", "set_aside", "rerange", "localize",
+                  "outcome")
 
 
 class RunAborted(RuntimeError):
@@ -175,13 +176,13 @@ def load_pipeline(cfg: Config, policy) -> Pipeline:
 
 @functools.lru_cache(maxsize=4)
 def load_planner(cfg: Config) -> Callable[..., GraspPose]:
-    """GG-CNN (`hardware.ggcnn`) and `agents.grasp.plan_grasp`, jitted once per config:
-    `planner(depth, cam_pos, cam_rot, estimate) -> GraspPose`."""
+    """GG-CNN (`hardware.ggcnn`) with the RF attention mask, the planner of the simulated loop
+    (`agents.retrieve.grasp_planner`), jitted once per config: `planner(depth, cam_pos,
+    cam_rot, estimate, avoid) -> GraspPose` (`envs.retrieval.Plan`)."""
     from agents.ggcnn import load_ggcnn
-    from agents.grasp import plan_grasp
+    from agents.retrieve import grasp_planner
     network, params, _ = load_ggcnn(ROOT / cfg.hardware.ggcnn, cfg)
-    return jax.jit(lambda depth, cam_pos, cam_rot, estimate: plan_grasp(
-        network, params, cfg, depth, cam_pos, cam_rot, estimate))
+    return grasp_planner(cfg, network, params)[1]
 
 
 class Live:
@@ -250,9 +251,10 @@ def _brief(args: Any) -> str:
 
 @dataclasses.dataclass(frozen=True)
 class Outcome:
-    status: str  # retrieved, wrong item, empty grasp, no grasp, grasp out of reach, localized,
+    status: str  # retrieved, aborted after N empty grasps, gave up after N grasps, localized,
     #              dry run
-    vantage_points: int
+    picks: int               # grasps that lifted an item
+    vantage_points: int      # of the first localization round
     estimate: list[float]
     travelled: float         # m the wrist moved in straight lines, every move included
     session: str | None
@@ -264,12 +266,14 @@ class Runner:
     def __init__(self, cfg: Config, backend, pipeline: Pipeline, recorder, seed: int = 0,
                  dry_run: bool = False, planner: Callable[..., GraspPose] | None = None,
                  log: Callable[[str], None] = print):
-        """`planner(depth, cam_pos, cam_rot, estimate) -> GraspPose`; None: search only."""
+        """`planner(depth, cam_pos, cam_rot, estimate, avoid) -> GraspPose` (`load_planner`);
+        None: search only."""
         self.cfg, self.backend, self.pipe, self.rec = cfg, backend, pipeline, recorder
         self.key, self.dry_run, self.planner, self.log = jax.random.PRNGKey(seed), dry_run, \
             planner, log
         self.travelled = 0.0
         self.commanded: tuple[np.ndarray, float] | None = None  # the last move's (position, yaw)
+        self.rounds = 0  # localization rounds so far
 
     # --- guarded device access ----------------------------------------------------------------
 
@@ -350,11 +354,13 @@ class Runner:
             raise SafetyLimit(*self.backend.address("arm"), f"the start pose {_xyz(wrist)} m is "
                               f"outside the reach box {_xyz(lo)}-{_xyz(hi)}; jog the arm into it")
         self.commanded = (np.clip(wrist, lo, hi), yaw)
+        key = jax.random.fold_in(self.key, self.rounds)  # each localization round its own
+        self.rounds += 1
         s = pipe.blank(wrist, yaw)
         for t in range(cfg.env.max_vantage_points):
             reading, wrist, yaw = self.read_range(wrist, yaw)
             depth = self.read_depth(pipe.env.intrinsics)
-            s, obs, action = pipe.decide(s, jax.random.fold_in(self.key, t),
+            s, obs, action = pipe.decide(s, jax.random.fold_in(key, t),
                                          jnp.asarray(wrist, jnp.float32),
                                          jnp.asarray(yaw, jnp.float32), jnp.asarray(depth),
                                          reading, fit_plane=t == 0)
@@ -363,7 +369,7 @@ class Runner:
                            valid=np.asarray(reading.valid), estimate=np.asarray(s.estimate),
                            estimate_ok=np.asarray(s.estimate_ok), done=np.asarray(s.done),
                            obs=np.asarray(obs), action=np.asarray(action))
-            rt = f"{float(reading.round_trip):.3f} m" if bool(reading.valid) else "no read"
+            rt = _rt(reading)
             est = _xyz(np.asarray(s.estimate)) if bool(s.estimate_ok) else "none yet"
             self.log(f"  vp {t + 1:2d}  wrist {_xyz(wrist)}  round trip {rt:>9}  estimate "
                      f"{est}{'  (stop)' if bool(s.done) else ''}")
@@ -373,11 +379,14 @@ class Runner:
                                    f"vantage point {t + 2} (action {int(action)})")
         return s
 
-    def grasp(self, estimate: np.ndarray) -> str:
-        """View, plan, grasp and verify once above `estimate` (§5); returns the status."""
+    # --- retrieval (§5) ------------------------------------------------------------------------
+
+    def grasp_once(self, estimate: np.ndarray, avoid) -> tuple[GraspPose, bool]:
+        """View from above `estimate`, plan away from the grasps that just failed (`avoid`:
+        centres (K, 3), valid (K,)), and unless the plan is invalid or out of reach, open,
+        descend, close and lift; returns (grasp, whether the gripper holds something)."""
         from agents.grasp import grasp_camera_pose, grasp_intrinsics
-        from rfusion_jax.verify import any_hold_verified
-        cfg, r = self.cfg, self.cfg.retrieval
+        cfg = self.cfg
         view_pos, view_rot = grasp_camera_pose(cfg, jnp.asarray(estimate, jnp.float32))
         view_yaw = wrist_yaw(np.asarray(view_rot) @ np.diag([1.0, -1.0, -1.0]))
         view_wrist = np.clip(np.asarray(view_pos) - wrist_rotation(view_yaw) @ np.asarray(
@@ -386,47 +395,144 @@ class Runner:
         cam_pos, cam_rot = camera_pose(cfg, jnp.asarray(wrist, jnp.float32),
                                        jnp.asarray(yaw, jnp.float32))
         depth = self.read_depth(grasp_intrinsics(cfg))
-        g = jax.tree.map(np.asarray, self.planner(jnp.asarray(depth), cam_pos, cam_rot,
-                                                  jnp.asarray(estimate, jnp.float32)))
+        g = jax.tree.map(np.asarray, self.planner(depth, cam_pos, cam_rot, estimate, avoid))
         self.rec.write("grasp", centre=g.centre, yaw=g.yaw, width=g.width, quality=g.quality,
                        valid=g.valid)
         self.log(f"  grasp at {_xyz(g.centre)} m, yaw {math.degrees(float(g.yaw)):.0f}°, width "
                  f"{100 * float(g.width):.1f} cm, quality {float(g.quality):.2f}")
         if not bool(g.valid):
-            return "no grasp"
-        g_yaw = _wrap(float(g.yaw), math.pi)  # yaw and yaw + π are the same grasp
-        at = np.asarray(g.centre, np.float64) - wrist_rotation(g_yaw) @ np.asarray(
-            r.fingertip_offset)
-        above = at + np.array([0.0, 0.0, r.lift_height])
-        above[2] = min(above[2], cfg.workspace.reach_upper[2])
+            return g, False
+        at, above = self.grasp_wrist(g)
         lo, hi = wrist_box(cfg)
         if np.any(at < lo) or np.any(at > hi):  # e.g. a pixel past the table's edge
             self.log(f"  the grasp needs the wrist at {_xyz(at)} m, outside the reach box")
-            return "grasp out of reach"
+            return g, False
+        g_yaw = _wrap(float(g.yaw), math.pi)
         self.backend.call("gripper", "open", float(g.width))
         self.move(above, g_yaw, "above the grasp")
         self.move(at, g_yaw, "descend to the grasp (§5)")
         self.backend.call("gripper", "close")
-        wrist, yaw = self.move(above, g_yaw, "lift")
+        self.move(above, g_yaw, "lift")
         detected, _ = self.backend.call("gripper", "object_detected")
-        readings = [to_range_reading(cfg, self._fresh("ranger", "read", cfg.hardware.epc))
-                    for _ in range(r.verify_readings)]
-        readings = jax.tree.map(lambda *x: jnp.stack(x), *readings)
-        tx, rx, _ = antennas(cfg, jnp.asarray(wrist, jnp.float32), jnp.asarray(yaw, jnp.float32))
-        fingertip = wrist + wrist_rotation(yaw) @ np.asarray(r.fingertip_offset)
-        _, verified = any_hold_verified(readings, jnp.asarray(fingertip, jnp.float32), tx, rx,
+        return g, bool(detected)
+
+    def grasp_wrist(self, g: GraspPose) -> tuple[np.ndarray, np.ndarray]:
+        """(at, above): the wrist with the fingertips at the grasp centre, and lifted by
+        `retrieval.lift_height` (at most to the top of the reach box). Yaw and yaw + π are
+        the same grasp."""
+        r = self.cfg.retrieval
+        at = np.asarray(g.centre, np.float64) - wrist_rotation(_wrap(float(g.yaw), math.pi)) @ \
+            np.asarray(r.fingertip_offset)
+        above = at + np.array([0.0, 0.0, r.lift_height])
+        above[2] = min(above[2], self.cfg.workspace.reach_upper[2])
+        return at, above
+
+    def _geometry(self, wrist: np.ndarray, yaw: float):
+        """(fingertip, tx, rx) of the wrist pose (`wrist`, `yaw`), as jax arrays."""
+        tx, rx, _ = antennas(self.cfg, jnp.asarray(wrist, jnp.float32),
+                             jnp.asarray(yaw, jnp.float32))
+        fingertip = wrist + wrist_rotation(yaw) @ np.asarray(self.cfg.retrieval.fingertip_offset)
+        return jnp.asarray(fingertip, jnp.float32), tx, rx
+
+    def verify_hold(self, estimate: np.ndarray) -> bool:
+        """Whether the lifted item is the target (§5 Grasping Verification): one of
+        `retrieval.verify_readings` readings from the lifted wrist matches the fingertips
+        (`rfusion_jax.verify.any_hold_verified`); when none reads, the wrist holds the item
+        beside the pile (`retrieval.absent_offset` towards the workspace centre, then a
+        quarter turn about the estimate, `envs.retrieval.BESIDE_TURNS`) and the first reading
+        there decides (`rfusion_jax.verify.hold_decided`)."""
+        from envs.retrieval import BESIDE_TURNS
+        from rfusion_jax.verify import any_hold_verified, hold_decided
+        cfg, r = self.cfg, self.cfg.retrieval
+        wrist, yaw = self.pose()
+        readings = _stack([to_range_reading(cfg, self._fresh("ranger", "read", cfg.hardware.epc))
+                           for _ in range(r.verify_readings)])
+        _, verified = any_hold_verified(readings, *self._geometry(wrist, yaw),
                                         r.verify_tolerance)
+        beside = []
+        if not bool(jnp.any(readings.valid)):  # the held tag is unreadable: is it held?
+            for turn in BESIDE_TURNS:
+                self.move(beside_wrist(cfg, estimate, turn), yaw, "hold the item beside the "
+                          "pile to range it (§5)")
+                reading, at, at_yaw = self.read_range(*self.pose())
+                beside.append((reading, *self._geometry(at, at_yaw)))
+            _, verified = hold_decided(*(_stack(list(x)) for x in zip(*beside)),
+                                       r.verify_tolerance)
         verified = bool(verified)
-        self.rec.write("verify", detected=bool(detected), verified=verified,
-                       round_trip=np.asarray(readings.round_trip),
-                       valid=np.asarray(readings.valid))
-        if not detected:
-            return "empty grasp"
-        return "retrieved" if verified else "wrong item"
+        self.rec.write("verify", verified=verified, round_trip=np.asarray(readings.round_trip),
+                       valid=np.asarray(readings.valid), beside=len(beside))
+        return verified
+
+    def set_aside(self) -> None:
+        """Puts the held item down at `hardware.set_aside_position`: across at the current
+        height, down, open, and back up to the top of the reach box."""
+        hw, top = self.cfg.hardware, self.cfg.workspace.reach_upper[2]
+        wrist, yaw = self.pose()
+        place = np.asarray(hw.set_aside_position, np.float64)
+        self.move(np.array([place[0], place[1], wrist[2]]), yaw, "carry the wrong item aside")
+        self.move(place, yaw, "put the wrong item down (§5)")
+        self.backend.call("gripper", "open", None)
+        self.move(np.array([place[0], place[1], top]), yaw, "rise from the set-aside place")
+        self.rec.write("set_aside", position=place)
+        self.log(f"  not the target: set aside at {_xyz(place)} m")
+
+    def rerange(self, estimate: np.ndarray, yaw: float) -> bool:
+        """A reading from the pre-grasp pose above `estimate` before a retry; whether it says
+        the target moved (§5 Recovering from Errors, `rfusion_jax.verify.target_moved`)."""
+        from rfusion_jax.verify import target_moved
+        cfg = self.cfg
+        pregrasp = np.clip(np.asarray(estimate) + [0.0, 0.0, cfg.env.pregrasp_height],
+                           cfg.workspace.reach_lower, cfg.workspace.reach_upper)
+        self.move(pregrasp, yaw, "re-range above the estimate before a retry (§5)")
+        reading, wrist, at_yaw = self.read_range(*self.pose())
+        _, tx, rx = self._geometry(wrist, at_yaw)
+        moved = bool(target_moved(reading, jnp.asarray(estimate, jnp.float32), tx, rx,
+                                  cfg.retrieval.relocalize_tolerance))
+        self.rec.write("rerange", round_trip=np.asarray(reading.round_trip),
+                       valid=np.asarray(reading.valid), moved=moved)
+        self.log(f"  re-range: {_rt(reading)} -> "
+                 f"{'the target moved: localize again' if moved else 'still there'}")
+        return moved
+
+    def retrieve(self, estimate: np.ndarray) -> tuple[str, int]:
+        """The §5 loop from a localized estimate (as `envs.retrieval.run_retrieval`): grasp
+        there, away from the grasps that just lifted nothing; a lifted item is verified by
+        ranging: the target ends the loop, a wrong one is set aside. Before each retry the tag
+        is re-ranged and, if it moved, localized again (at most `retrieval.max_localizations`
+        rounds in all, which also forgets the failed grasps). `retrieval.max_empty_grasps`
+        consecutive empty grasps abort; `retrieval.max_picks` grasps give up. Returns
+        (status, picks)."""
+        r = self.cfg.retrieval
+        avoid = _no_avoid(r.max_empty_grasps)
+        picks = attempts = empty = 0
+        localizations = 1
+        while True:
+            g, held = self.grasp_once(estimate, avoid)
+            attempts += 1
+            if not held:
+                empty += 1
+                if bool(g.valid):  # the newest first; the oldest drops out
+                    avoid = (np.concatenate([np.asarray(g.centre, np.float32)[None],
+                                             avoid[0][:-1]]),
+                             np.concatenate([[True], avoid[1][:-1]]))
+                if empty >= r.max_empty_grasps:
+                    return f"aborted after {empty} empty grasps", picks
+            else:
+                picks, empty, avoid = picks + 1, 0, _no_avoid(r.max_empty_grasps)
+                if self.verify_hold(estimate):
+                    return "retrieved", picks
+                self.set_aside()
+            if attempts >= r.max_picks:
+                return f"gave up after {attempts} grasps", picks
+            _, yaw = self.pose()
+            if self.rerange(estimate, yaw) and localizations < r.max_localizations:
+                estimate = np.asarray(self.search().estimate, np.float64)
+                localizations, avoid = localizations + 1, _no_avoid(r.max_empty_grasps)
+                self.rec.write("localize", estimate=estimate)
 
     def run(self, session: str | None = None) -> Outcome:
-        """Search, then grasp; stops the arm on any error (RunAborted says what happened)."""
-        s = None
+        """Search, then retrieve; stops the arm on any error (RunAborted says what happened)."""
+        s, picks = None, 0
         try:
             state, _ = self.backend.call("arm", "safety_state")
             if not state.ok:
@@ -439,7 +545,7 @@ class Runner:
             est = np.asarray(s.estimate, np.float64)
             status = "localized"
             if self.planner is not None:
-                status = self.grasp(est)
+                status, picks = self.retrieve(est)
         except _DryRunDone:
             status = "dry run"
         except BaseException as e:
@@ -448,9 +554,9 @@ class Runner:
             raise RunAborted(f"{e}; {note}") from e
         vps = int(s.t) if s is not None else 0
         estimate = [float(x) for x in np.asarray(s.estimate)] if s is not None else []
-        self.rec.write("outcome", status=status, vantage_points=vps, estimate=estimate,
-                       travelled=self.travelled)
-        return Outcome(status, vps, estimate, self.travelled, session)
+        self.rec.write("outcome", status=status, picks=picks, vantage_points=vps,
+                       estimate=estimate, travelled=self.travelled)
+        return Outcome(status, picks, vps, estimate, self.travelled, session)
 
     def safe_stop(self) -> str:
         """Stops the arm, then the gripper (nothing to stop in a dry run); says whether that
@@ -467,6 +573,31 @@ class Runner:
         except Exception as e:
             note += f"; stopping the gripper failed too ({e})"
         return note
+
+
+def beside_wrist(cfg: Config, estimate: np.ndarray, turn: float) -> np.ndarray:
+    """Where an unreadable hold is ranged from (as `envs.retrieval.RetrievalEnv.absent`):
+    `retrieval.absent_offset` from above the estimate towards the workspace centre, turned by
+    `turn` about z, at the pre-grasp height, inside the reach box."""
+    xy = -np.asarray(estimate[:2], np.float64)
+    toward = xy / np.linalg.norm(xy) if np.linalg.norm(xy) > 1e-6 else np.array([1.0, 0.0])
+    toward = wrist_rotation(turn)[:2, :2] @ toward
+    offset = np.array([*(cfg.retrieval.absent_offset * toward), cfg.env.pregrasp_height])
+    return np.clip(np.asarray(estimate, np.float64) + offset, cfg.workspace.reach_lower,
+                   cfg.workspace.reach_upper)
+
+
+def _stack(readings: list[RangeReading]) -> RangeReading:
+    return jax.tree.map(lambda *x: jnp.stack(x), *readings)
+
+
+def _no_avoid(k: int) -> tuple[np.ndarray, np.ndarray]:
+    """An empty `avoid` buffer of `k` slots (`agents.grasp.plan_grasp`)."""
+    return np.zeros((k, 3), np.float32), np.zeros(k, bool)
+
+
+def _rt(reading: RangeReading) -> str:
+    return f"{float(reading.round_trip):.3f} m" if bool(reading.valid) else "no read"
 
 
 def _wrap(angle: float, period: float = 2 * math.pi) -> float:
@@ -489,6 +620,11 @@ def check_robot(cfg: Config, robot: str) -> None:
                          "refused until a test on recorded samples shows a sane round trip "
                          "(hardware/bladerf_ranger.py lists what it lacks); use "
                          "hardware.ranger=llrp")
+    lo, hi = wrist_box(cfg)
+    place = np.asarray(cfg.hardware.set_aside_position)
+    if np.any(place < lo) or np.any(place > hi):
+        raise ValueError(f"hardware.set_aside_position {_xyz(place)} m is outside the wrist's "
+                         f"box {_xyz(lo)}-{_xyz(hi)} (reach box and hardware.min_fingertip_z)")
     if robot == "ur5e" and not cfg.hardware.epc:
         raise ValueError("hardware.epc is empty: give the target tag's EPC, e.g. --set "
                          "hardware.epc=E2801160600002084A3F1A2B")

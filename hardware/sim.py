@@ -10,7 +10,11 @@ hardware Protocols and the runner.
 
 The camera renders `SIM_OVERSAMPLE` times finer than the policy's images, so that the runner
 resamples it like a real D415 frame. The gripper holds what `envs.retrieval.held_object` says the
-closing fingers hold; that item, and the tag on it, moves with the wrist.
+closing fingers hold; that item, and the tag on it, moves with the wrist, and the rest of the
+pile re-settles without it (`envs.retrieval.resettle`, MuJoCo's C engine, as the simulated
+retrieval loop does). Opening the fingers puts the item down where the wrist is: it falls and
+settles with the rest (the set-aside of §5); the target's tag rides on its body throughout
+(`envs.retrieval.carry_tag`).
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs.retrieval import NO_ITEM, held_object
+from envs.retrieval import NO_ITEM, carry_tag, held_object, resettle
 from envs.scenes import load_bank
 from envs.search import antennas, camera_pose
 from hardware.interfaces import DepthFrame, Pose, SafetyState, TagReading, wrist_rotation, wrist_yaw
@@ -60,6 +64,7 @@ class SimWorld:
                              f"{bank.num_scenes} scenes")
         scenes, targets = bank.episodes()
         self.cfg, self.target = cfg, int(targets[hw.sim_scene])
+        self.items = np.asarray(bank.item[int(scenes[hw.sim_scene])])
         task = bank.task(int(scenes[hw.sim_scene]), self.target)
         self.scene = jax.tree.map(np.asarray, task.scene)
         self.tag = np.asarray(task.tag, np.float64)
@@ -113,9 +118,25 @@ class SimWorld:
                 self.tag = self.tag + shift
         self.position, self.yaw = np.asarray(position, np.float64), float(yaw)
 
+    def settle(self) -> None:
+        """The pile (without what the gripper holds) comes to rest; the target's tag rides on
+        its body."""
+        scene = self.visible_scene()
+        t = self.target
+        pos0, rot0 = np.asarray(scene.pos)[t], np.asarray(scene.rot)[t]
+        settled = resettle(scene, self.items, self.cfg, self.cfg.retrieval.settle_steps)
+        if self.held != t:
+            self.tag, self.tag_axis = carry_tag(self.tag, self.tag_axis, pos0, rot0,
+                                                np.asarray(settled.pos)[t],
+                                                np.asarray(settled.rot)[t])
+        active = np.asarray(settled.active).copy()
+        if self.held is not None:
+            active[self.held] = True
+        self.scene = settled.replace(active=active)
+
     def grasp(self) -> None:
         """Closes the fingers from the current opening: holds what `envs.retrieval.held_object`
-        says they hold, if anything."""
+        says they hold, if anything; the rest settles without it."""
         closing = GraspPose(centre=jnp.asarray(self.fingertip(), jnp.float32),
                             yaw=jnp.asarray(self.yaw, jnp.float32),
                             width=jnp.asarray(self.opening, jnp.float32),
@@ -124,8 +145,15 @@ class SimWorld:
         self.held = None if held == NO_ITEM else held
         if self.held is None:
             self.opening = 0.0
-        else:  # the fingers stop on the item: about its smallest extent
-            self.opening = min(self.opening, 2.0 * float(np.min(self.scene.size[held])))
+            return
+        self.opening = min(self.opening, 2.0 * float(np.min(self.scene.size[held])))
+        self.settle()  # the fingers stop on the item (about its smallest extent); it is out
+
+    def release(self) -> None:
+        """Opening the fingers puts down what they hold, where it is: it settles."""
+        if self.held is not None:
+            self.held = None
+            self.settle()
 
 
 class SimArm:
@@ -166,7 +194,7 @@ class SimGripper:
 
     def open(self, width: float | None = None) -> None:
         stroke = self.world.cfg.hardware.gripper_stroke
-        self.world.held = None
+        self.world.release()
         self.world.opening = stroke if width is None else float(np.clip(width, 0.0, stroke))
 
     def close(self) -> None:

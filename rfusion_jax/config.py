@@ -487,6 +487,9 @@ class HardwareConfig(_Section):
                                      "commanded position (m)", lo=0.0, lo_open=True)
     arrive_yaw_tolerance_deg: float = _field(0.5, "a move has arrived within this angle of the "
                                              "commanded yaw (deg)", lo=0.0, lo_open=True)
+    set_aside_position: Vec3 = _field((0.3, -0.45, 0.25), "wrist position (world, m) where a "
+                                      "wrong item is put down (§5): a clear corner of the "
+                                      "reach box, away from the piles")
     connect_timeout_s: float = _field(3.0, "an unreachable device fails within this (s)",
                                       lo=0.0, lo_open=True, hi=30.0)
     call_timeout_s: float = _field(5.0, "watchdog on every device call but moves (s)",

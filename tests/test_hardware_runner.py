@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 
 from envs.retrieval import held_object
-from envs.scenes import load_bank
 from hardware.interfaces import DepthFrame, SafetyLimit, wrist_rotation, wrist_yaw
 from hardware.recording import MemoryRecorder, Recorder, decode, encode, read_session
 from hardware.runner import (
@@ -58,23 +57,6 @@ def _header(cfg, seed=0, grasp=True):
     from rfusion_jax.config import to_dict
     return {"config": to_dict(cfg), "policy": str(POLICY), "policy_sha256": file_hash(POLICY),
             "seed": seed, "robot": "sim", "dry_run": False, "grasp": grasp}
-
-
-def oracle_planner(cfg):
-    """A planner that knows the scene: the target's centre, at the first yaw whose closing line
-    `envs.retrieval.held_object` says holds it (stands in for GG-CNN in these tests)."""
-    bank = load_bank(ROOT / cfg.hardware.sim_bank)
-    scenes, targets = bank.episodes()
-    i, target = int(scenes[cfg.hardware.sim_scene]), int(targets[cfg.hardware.sim_scene])
-    scene = jax.tree.map(jnp.asarray, bank.scene(i))
-    centre = jnp.asarray(bank.pos[i, target])
-    for yaw in np.linspace(0, np.pi, 12, endpoint=False):
-        g = GraspPose(centre=centre, yaw=jnp.float32(yaw), width=jnp.float32(cfg.grasp.stroke),
-                      quality=jnp.float32(1.0), valid=jnp.asarray(True))
-        if int(held_object(scene, g, cfg.retrieval.closing_samples,
-                           cfg.retrieval.grip_compliance)) == target:
-            return lambda depth, cam_pos, cam_rot, estimate: g
-    raise AssertionError("no yaw grasps the target")
 
 
 # --- pieces -------------------------------------------------------------------------------------
@@ -142,38 +124,85 @@ def test_recording_reads_back_exactly_and_survives_a_torn_last_line(tmp_path):
 
 # --- the loop on the sim robot ------------------------------------------------------------------
 
-def test_sim_robot_localizes_and_retrieves_and_replay_reproduces_it(cfg, pipeline, tmp_path):
-    planner = oracle_planner(cfg)
+def recorded_planner(path):
+    """The grasps of a recorded session, in order: replays a run whose planner knew the sim's
+    scene (`cover_first_planner`), so the replay checks every other decision and command."""
+    _, events = read_session(path)
+    shapes = {"centre": (3,), "yaw": (), "width": (), "quality": (), "valid": ()}
+    grasps = iter([GraspPose(**{k: jnp.asarray(decode(e[k])).reshape(shape)  # 0-d: (1,) there
+                                for k, shape in shapes.items()})
+                   for e in events if e["kind"] == "grasp"])
+    return lambda depth, cam_pos, cam_rot, estimate, avoid: next(grasps)
+
+
+NLOS = ["hardware.sim_bank=data/eval_nlos_one_pile.npz", "hardware.sim_scene=2"]
+
+
+def test_sim_robot_sets_aside_the_covers_then_retrieves_the_nlos_target_and_replays(
+        cfg, pipeline, tmp_path):
+    """The whole §5 loop through the hardware Protocols on an NLOS pile: each wrong item is
+    verified by ranging and put down at the set-aside pose, the tag is re-ranged and, having
+    moved, localized again, and the target comes out last; the replay asks for the same calls."""
+    cfg = robot_config(cfg, cfg, NLOS)
     devices = make_devices(cfg, "sim", seed=0)
     world = devices["arm"].world
-    tag0 = world.tag.copy()
+    covers = set(np.flatnonzero(world.scene.active)) - {world.target}
     path = tmp_path / "session.jsonl"
     rec = Recorder(path, _header(cfg))
-    out = Runner(cfg, Live(cfg, devices, rec), pipeline, rec, 0, planner=planner,
-                 log=lambda m: None).run(str(path))
+    out = Runner(cfg, Live(cfg, devices, rec), pipeline, rec, 0,
+                 planner=cover_first_planner(world), log=lambda m: None).run(str(path))
     rec.close()
-    assert out.status == "retrieved" and world.held == world.target
-    assert 2 <= out.vantage_points <= cfg.env.max_vantage_points
-    # the estimate from the real loop lies within the candidates' resolution of the tag
-    assert np.linalg.norm(np.asarray(out.estimate) - tag0) < 2 * cfg.rf.delta + \
-        cfg.fusion.voxel_size
+    assert out.status == "retrieved" and world.held == world.target and out.picks >= 2
     _, events = read_session(path)
-    moves = [e for e in events if e["kind"] == "call" and e["method"] == "move_linear"]
-    assert len(moves) >= out.vantage_points - 1 + 4  # vantage points, view, above, down, lift
-    r = replay_session(path, planner=planner, log=lambda m: None)
-    assert r["identical"] and r["decisions"] == len(r["replayed"]) >= out.vantage_points + 2
+    kinds = [e["kind"] for e in events if e["kind"] in ("verify", "set_aside", "rerange",
+                                                        "localize")]
+    assert kinds[:3] == ["verify", "set_aside", "rerange"] and "localize" in kinds
+    verdicts = [e["verified"] for e in events if e["kind"] == "verify"]
+    assert verdicts == [False] * (out.picks - 1) + [True]
+    place = np.asarray(cfg.hardware.set_aside_position)
+    put = [e for e in events if e["kind"] == "command" and e["why"].startswith("put the wrong")]
+    assert len(put) == out.picks - 1 and all(np.allclose(decode(e["position"]), place)
+                                             for e in put)
+    aside = [j for j in covers if np.linalg.norm(world.scene.pos[j][:2] - place[:2]) < 0.15]
+    assert len(aside) == out.picks - 1  # the covers lie where they were put down
+    r = replay_session(path, planner=recorded_planner(path), log=lambda m: None)
+    assert r["identical"] and r["decisions"] == len(r["replayed"]) >= out.vantage_points + 8
     # a tampered reading is caught: the loop then asks for other moves than were recorded
     lines = path.read_text().splitlines()
-    k = next(i for i, line in enumerate(lines) if '"method": "read"' in line)
+    k = next(i for i, line in enumerate(lines)
+             if '"method": "read"' in line and json.loads(line)["result"]["valid"])
     e = json.loads(lines[k])
     e["result"]["round_trip"] += 0.2
     lines[k] = json.dumps(e)
     path.write_text("\n".join(lines) + "\n")
     try:
-        caught = not replay_session(path, planner=planner, log=lambda m: None)["identical"]
+        caught = not replay_session(path, planner=recorded_planner(path),
+                                    log=lambda m: None)["identical"]
     except ReplayMismatch:
         caught = True
     assert caught, "a changed reading must change a decision or a command"
+
+
+def test_three_empty_grasps_abort_and_each_retry_avoids_the_ones_that_failed(cfg, pipeline):
+    corner = np.array([cfg.workspace.reach_upper[0] - 0.05, cfg.workspace.reach_upper[1] - 0.05,
+                       0.02])
+    asked = []
+
+    def plan(depth, cam_pos, cam_rot, estimate, avoid):  # nothing lies in that corner
+        asked.append((np.asarray(avoid[0]).copy(), np.asarray(avoid[1]).copy()))
+        return GraspPose(centre=jnp.asarray(corner - [0.02 * len(asked), 0.0, 0.0]),
+                         yaw=jnp.float32(0.0), width=jnp.float32(0.05),
+                         quality=jnp.float32(0.9), valid=jnp.asarray(True))
+
+    devices = make_devices(cfg, "sim", seed=3)
+    rec = MemoryRecorder()
+    out = Runner(cfg, Live(cfg, devices, rec), pipeline, rec, 3, planner=plan,
+                 log=lambda m: None).run()
+    assert out.status == "aborted after 3 empty grasps" and out.picks == 0
+    assert [int(v.sum()) for _, v in asked] == [0, 1, 2]
+    np.testing.assert_allclose(asked[2][0][:2], [corner - [0.04, 0, 0], corner - [0.02, 0, 0]],
+                               atol=1e-6)  # the newest first
+    assert [e["kind"] for e in rec.events].count("rerange") == 2
 
 
 def _fail(device, kind):
@@ -311,6 +340,7 @@ def test_sim_world_matches_the_search_environments_sensing(cfg):
 
 
 def test_a_grasp_beyond_the_reach_box_is_not_attempted(cfg, pipeline):
+    """It counts as an empty grasp: the loop aborts after three, having sent none."""
     far = GraspPose(centre=jnp.array([cfg.workspace.reach_upper[0] + 0.05, 0.0, 0.02]),
                     yaw=jnp.float32(0.0), width=jnp.float32(0.05), quality=jnp.float32(0.9),
                     valid=jnp.asarray(True))
@@ -318,7 +348,7 @@ def test_a_grasp_beyond_the_reach_box_is_not_attempted(cfg, pipeline):
     rec = MemoryRecorder()
     out = Runner(cfg, Live(cfg, devices, rec), pipeline, rec, 3,
                  planner=lambda *a: far, log=lambda m: None).run()
-    assert out.status == "grasp out of reach"
+    assert out.status == "aborted after 3 empty grasps"
     opened = [e["args"] for e in rec.events if e["kind"] == "call" and e["method"] == "open"]
     assert opened == [[None]]  # only the opening at the start; the grasp sent nothing
 
@@ -383,3 +413,28 @@ def test_rfusion_run_against_an_unreachable_robot_exits_within_10_s_in_one_line(
     assert [line for line in no_epc[2].strip().splitlines()] == [
         "rfusion run: error: hardware.epc is empty: give the target tag's EPC, e.g. --set "
         "hardware.epc=E2801160600002084A3F1A2B"]
+
+
+def cover_first_planner(world):
+    """Stands in for GG-CNN on the sim robot, knowing the scene as it is now: the top-most item
+    over the target (the cover first, then the target itself), grasped at its centre at the
+    first yaw whose closing line `envs.retrieval.held_object` says holds it."""
+    from envs.retrieval import vertical_extent
+    r = world.cfg.retrieval
+    tops = jax.jit(lambda scene, xy: vertical_extent(scene, xy[None]))
+    holds = jax.jit(jax.vmap(lambda scene, g: held_object(scene, g, r.closing_samples,
+                                                          r.grip_compliance), (None, 0)))
+    yaws = jnp.linspace(0, jnp.pi, 12, endpoint=False)
+
+    def plan(depth, cam_pos, cam_rot, estimate, avoid):
+        scene = jax.tree.map(jnp.asarray, world.visible_scene())
+        top, _, hit = (np.asarray(x)[:, 0] for x in tops(scene, scene.pos[world.target][:2]))
+        slot = int(np.argmax(np.where(hit, top, -np.inf)))
+        n = len(yaws)
+        tries = GraspPose(centre=jnp.tile(scene.pos[slot], (n, 1)), yaw=yaws,
+                          width=jnp.full(n, world.cfg.grasp.stroke), quality=jnp.ones(n),
+                          valid=jnp.ones(n, bool))
+        ok = np.asarray(holds(scene, tries)) == slot
+        i = int(np.argmax(ok))
+        return jax.tree.map(lambda x: x[i], tries).replace(valid=jnp.asarray(bool(ok[i])))
+    return plan
