@@ -8,18 +8,26 @@ ran: `SearchEnv.update` (carve, fuse, trilaterate), `SearchEnv.is_done` (the sto
 §8.2), `SearchEnv.observation` and the greedy Q-network; move to the chosen point of the action
 grid (clipped to the reach box, `SearchEnv.clip_to_reach`).
 
-Grasp (§5). Move so that the camera looks down from `grasp.view_height` above the estimate
-(`agents.grasp.grasp_camera_pose`), plan with GG-CNN inside the RF attention mask
-(`agents.grasp.plan_grasp`), open to the planned width, descend until the fingertips reach the
-grasp centre, close, lift by `retrieval.lift_height` and verify by ranging
-(`rfusion_jax.verify.any_hold_verified`, `retrieval.verify_readings` readings) and by the
-gripper's object detection.
+Retrieval (§5, `Runner.retrieve`, the robot's `envs.retrieval.run_retrieval`). Move so that the
+camera looks down from `grasp.view_height` above the estimate (`agents.grasp.grasp_camera_pose`),
+plan with GG-CNN inside the RF attention mask away from the grasps that just lifted nothing (the
+simulated loop's planner, `agents.retrieve.grasp_planner`), open to the planned width, descend
+until the fingertips reach the grasp centre, close and lift by `retrieval.lift_height`. A lifted
+item is verified by ranging (`rfusion_jax.verify.any_hold_verified` over
+`retrieval.verify_readings` readings; when none reads, from beside the pile with
+`rfusion_jax.verify.hold_decided`): the target ends the loop, a wrong item is put down at
+`hardware.set_aside_position`. Before each retry the tag is re-ranged from above the estimate
+(`rfusion_jax.verify.target_moved`) and, if it moved, localized again with the search above.
+`retrieval.max_empty_grasps` consecutive empty grasps abort; `retrieval.max_picks` grasps give up.
 
 Safety. Every move is checked before it is sent (`hardware.safety.check_move`: reach box, grasp
-floor, speed and acceleration caps, top-down rotation); every device call runs under a watchdog
-(`with_watchdog`); readings older than `hardware.max_staleness_s` are refused; on any error or
-interrupt the arm is stopped first, then the error is reported naming the device and its
-address. With `dry_run` the devices are read and the first moves are printed, and none is sent.
+floor, speed and acceleration caps, top-down rotation), and the pose reached must lie within
+`hardware.arrive_tolerance` and `arrive_yaw_tolerance_deg` of the commanded one (a turn in place
+turns about the commanded pose, not the reached one, which a real arm leaves by micrometres);
+every device call runs under a watchdog (`with_watchdog`; a ranger's read adds its dwell);
+readings older than `hardware.max_staleness_s` by the device's own clock are refused; on any
+error or interrupt the arm is stopped first, then the gripper, then the error is reported
+naming the device and its address. With `dry_run` the devices are read and the first moves are printed, and none is sent.
 
 Recording and replay. Every device call (arguments, result or error, and the time its
 freshness was judged at), every decision and the outcome go to the session file
