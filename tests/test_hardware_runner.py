@@ -242,23 +242,33 @@ def test_runner_stops_the_arm_and_names_the_device_on_any_fault(cfg, pipeline, t
     assert replay_session(tmp_path / "s.jsonl", log=lambda m: None)["identical"]
 
 
-def test_runner_stops_a_ur5e_that_enters_a_protective_stop_mid_move(cfg, pipeline, tmp_path,
-                                                                     monkeypatch):
+@pytest.mark.parametrize("failure,message,stops", [
+    ("protective_stop", "safety mode PROTECTIVE_STOP during the move .*", 2),
+    ("stalled_before", r"tool_pose result is 0\.\d\d s old \(limit hardware\.max_staleness_s "
+                       r"= 0\.5 s\)", 1)])
+def test_runner_stops_a_ur5e_on_a_protective_stop_or_a_stream_whose_clock_stopped(
+        cfg, pipeline, monkeypatch, failure, message, stops):
+    """Mid-move the driver halts the arm, then the runner stops it; a pose stamped by an RTDE
+    clock that stopped ages past the staleness limit and is refused (the runner stops the arm)."""
     from test_hardware_drivers import BASE_START, FakeController, _fake_rtde
 
     from hardware.ur5e import UR5eArm
-    fake = FakeController(BASE_START, failure="protective_stop", at=0.2)
+    fake = FakeController(BASE_START, failure=failure if failure != "stalled_before" else None,
+                          at=0.2)
     _fake_rtde(monkeypatch, fake.server.port)
     cfg = robot_config(cfg, cfg, ["hardware.host=127.0.0.1",
                                   f"hardware.rtde_port={fake.server.port}",
                                   "hardware.speed=0.25", "hardware.max_speed=0.25"])
     devices = make_devices(cfg, "sim", seed=2)
     devices["arm"] = UR5eArm(cfg)
+    if failure == "stalled_before":
+        fake.stalled_ts = fake._ts(time.monotonic())
+        time.sleep(0.6)
     rec = MemoryRecorder()
-    with pytest.raises(RunAborted, match=f"UR5e arm at 127.0.0.1:{fake.server.port}: safety mode "
-                       "PROTECTIVE_STOP during the move .*; the arm was stopped"):
+    with pytest.raises(RunAborted, match=f"UR5e arm at 127.0.0.1:{fake.server.port}: {message}; "
+                       "the arm was stopped"):
         Runner(cfg, Live(cfg, devices, rec), pipeline, rec, 2, log=lambda m: None).run()
-    assert fake.commands.count("stopL") >= 2  # the driver's halt, then the runner's stop
+    assert fake.commands.count("stopL") == stops  # the driver's halt, then the runner's stop
     devices["arm"].close()
     fake.server.close()
 
