@@ -27,7 +27,8 @@ turns about the commanded pose, not the reached one, which a real arm leaves by 
 every device call runs under a watchdog (`with_watchdog`; a ranger's read adds its dwell);
 readings older than `hardware.max_staleness_s` by the device's own clock are refused; on any
 error or interrupt the arm is stopped first, then the gripper, then the error is reported
-naming the device and its address. With `dry_run` the devices are read and the first moves are printed, and none is sent.
+naming the device and its address. With `dry_run` the devices are read and the first moves are
+printed, and none is sent.
 
 Recording and replay. Every device call (arguments, result or error, and the time its
 freshness was judged at), every decision and the outcome go to the session file
@@ -263,7 +264,7 @@ class Outcome:
     #              dry run
     picks: int               # grasps that lifted an item
     vantage_points: int      # of the first localization round
-    estimate: list[float]
+    estimate: list[float]    # the last localization round's
     travelled: float         # m the wrist moved in straight lines, every move included
     session: str | None
 
@@ -502,14 +503,14 @@ class Runner:
                  f"{'the target moved: localize again' if moved else 'still there'}")
         return moved
 
-    def retrieve(self, estimate: np.ndarray) -> tuple[str, int]:
+    def retrieve(self, estimate: np.ndarray) -> tuple[str, int, np.ndarray]:
         """The §5 loop from a localized estimate (as `envs.retrieval.run_retrieval`): grasp
         there, away from the grasps that just lifted nothing; a lifted item is verified by
         ranging: the target ends the loop, a wrong one is set aside. Before each retry the tag
         is re-ranged and, if it moved, localized again (at most `retrieval.max_localizations`
         rounds in all, which also forgets the failed grasps). `retrieval.max_empty_grasps`
         consecutive empty grasps abort; `retrieval.max_picks` grasps give up. Returns
-        (status, picks)."""
+        (status, picks, the last estimate)."""
         r = self.cfg.retrieval
         avoid = _no_avoid(r.max_empty_grasps)
         picks = attempts = empty = 0
@@ -524,14 +525,14 @@ class Runner:
                                              avoid[0][:-1]]),
                              np.concatenate([[True], avoid[1][:-1]]))
                 if empty >= r.max_empty_grasps:
-                    return f"aborted after {empty} empty grasps", picks
+                    return f"aborted after {empty} empty grasps", picks, estimate
             else:
                 picks, empty, avoid = picks + 1, 0, _no_avoid(r.max_empty_grasps)
                 if self.verify_hold(estimate):
-                    return "retrieved", picks
+                    return "retrieved", picks, estimate
                 self.set_aside()
             if attempts >= r.max_picks:
-                return f"gave up after {attempts} grasps", picks
+                return f"gave up after {attempts} grasps", picks, estimate
             _, yaw = self.pose()
             if self.rerange(estimate, yaw) and localizations < r.max_localizations:
                 estimate = np.asarray(self.search().estimate, np.float64)
@@ -553,7 +554,7 @@ class Runner:
             est = np.asarray(s.estimate, np.float64)
             status = "localized"
             if self.planner is not None:
-                status, picks = self.retrieve(est)
+                status, picks, est = self.retrieve(est)
         except _DryRunDone:
             status = "dry run"
         except BaseException as e:
@@ -561,7 +562,7 @@ class Runner:
             self.rec.write("error", type=type(e).__name__, message=str(e), stop=note)
             raise RunAborted(f"{e}; {note}") from e
         vps = int(s.t) if s is not None else 0
-        estimate = [float(x) for x in np.asarray(s.estimate)] if s is not None else []
+        estimate = [float(x) for x in est] if s is not None else []
         self.rec.write("outcome", status=status, picks=picks, vantage_points=vps,
                        estimate=estimate, travelled=self.travelled)
         return Outcome(status, picks, vps, estimate, self.travelled, session)
