@@ -1,5 +1,5 @@
-"""The bodies of `rfusion run`, `rfusion replay` and `rfusion calibrate` (rfusion_cli.py only
-registers them)."""
+"""The bodies of `rfusion run`, `rfusion replay`, `rfusion calibrate` (hand-eye),
+`rfusion calibrate-gripper` and `rfusion calibrate-llrp` (rfusion_cli.py only registers them)."""
 
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ def use_compilation_cache() -> None:
 
 
 def add_commands(sub, root: Path) -> None:
-    """Adds the three sub-commands to the `rfusion` parser's `sub`."""
+    """Adds the five sub-commands to the `rfusion` parser's `sub`."""
     run = sub.add_parser("run", help="search for and retrieve the tagged target with the robot "
                          "(or its simulation), recording the session")
     run.add_argument("--robot", required=True, choices=["sim", "ur5e"],
