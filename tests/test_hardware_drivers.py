@@ -951,3 +951,22 @@ def test_calibrate_recovers_the_camera_offset_from_synthetic_poses(tmp_path, see
         bad = tmp_path / "bad.json"
         bad.write_text(json.dumps({"poses": [{"flange_in_base": {"position": [0, 0]}}] * 3}))
         run_calibration(bad, tmp_path / "x.yaml")
+
+
+def test_the_calibration_commands_print_the_end_stops_and_write_the_phase_table(
+        monkeypatch, reader_port, tmp_path, capsys):
+    from rfusion_cli import main
+    fake = FakeRobotiq(stops=(5, 231))
+    assert main(["calibrate-gripper", "--set", "hardware.gripper_host=127.0.0.1", "--set",
+                 f"hardware.gripper_port={fake.server.port}"]) == 0
+    assert "open POS 5, closed POS 231" in capsys.readouterr().out
+    fake.server.close()
+    FakeReader(0.8, channels=12, seed=4).install(monkeypatch, TARGET_EPC)
+    table = tmp_path / "phase.json"
+    args = ["calibrate-llrp", "--round-trip", "0.8", "--dwells", "3", "--out", str(table)]
+    for k, v in (("reader_host", "127.0.0.1"), ("reader_port", reader_port),
+                 ("epc", TARGET_EPC), ("llrp_channel_time_s", 0.01), ("llrp_dwell_s", 0.05)):
+        args += ["--set", f"hardware.{k}={v}"]
+    assert main(args) == 0
+    assert f"wrote {table}: phase offsets of 12 channels" in capsys.readouterr().out
+    assert len(json.loads(table.read_text())["offsets_rad"]) == 12
