@@ -28,11 +28,12 @@ A read collects reports for the dwell and turns them into a round trip with
 `ranging.phase_slope_round_trip` (π-ambiguous phases), the SNR as the median RSSI above
 `hardware.noise_floor_dbm`, and the per-channel channel estimate; a round trip outside
 (0, `hardware.max_round_trip`] is refused (`ranging.plausible`). The reading's stamp is the
-newest report's reader timestamp on this host's `time.monotonic()` (offset measured at the
-first report after connect); with nothing read, the end of the dwell. The connection fails if
-inventory has not started within `hardware.connect_timeout_s`. The 26 MHz of a UHF band makes
-this a coarse ranger next to the paper's 250 MHz sweep; it serves for bring-up and where
-wideband radios are not available.
+newest report's reader timestamp on this host's `time.monotonic()`, through the least offset
+between a report's arrival and its reader time seen since connect (a delay only adds to it, so a
+report the reader delivers late shows its age); with nothing read, the end of the dwell. The
+connection fails if inventory has not started within `hardware.connect_timeout_s`. The 26 MHz
+of a UHF band makes this a coarse ranger next to the paper's 250 MHz sweep; it serves for
+bring-up and where wideband radios are not available.
 """
 
 from __future__ import annotations
@@ -155,7 +156,7 @@ class LLRPRanger:
         self.dwell_s = dwell_seconds(hw)
         self._lock = threading.Lock()
         self._reads: list[tuple[int, float, float, float]] = []  # channel, phase, dBm, µs
-        self._offset: float | None = None  # host monotonic minus reader time (s)
+        self._offset = math.inf  # host monotonic minus reader time (s): the least seen
         inventorying = threading.Event()
         self._client = LLRPReaderClient(hw.reader_host, hw.reader_port,
                                         LLRPReaderConfig(reader_config(self.epc)),
@@ -196,9 +197,10 @@ class LLRPRanger:
             rows.append((int(r["ChannelIndex"]),
                          2.0 * math.pi * r["ImpinjRFPhaseAngle"] / PHASE_UNITS, rssi,
                          float(r["LastSeenTimestampUTC"])))
+        now = time.monotonic()
         with self._lock:
-            if rows and self._offset is None:
-                self._offset = time.monotonic() - rows[-1][3] / 1e6
+            for row in rows:  # delays only add to arrival − reader time: keep the least
+                self._offset = min(self._offset, now - row[3] / 1e6)
             self._reads.extend(rows)
 
     def collect(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:

@@ -547,17 +547,18 @@ class FakeReader:
       bytes, `decode_EPC96`), 'ChannelIndex' (1-based into the hop table), 'LastSeenTimestampUTC'
       (µs, the reader's clock: `lag` s behind the host's), 'ImpinjRFPhaseAngle' (0-4095),
       'ImpinjPeakRSSI' (dBm × 100).
-    - The reader hops along its table every `channel_time` s; the tag's phase on a channel is
+    - The reader hops along its table every `hop_reports` report rounds (one per 2 ms, counted
+      rather than timed, so a loaded test machine skips no channel); the tag's phase on a channel is
       2π f d / c + that channel's `offsets` (cables, the reader's chain) + a random π (the
       tag's two states) + noise; a second tag answers at 3 m unless the reader filters it.
     """
 
-    def __init__(self, round_trip, channels=50, offsets=None, channel_time=0.01, noise=0.05,
+    def __init__(self, round_trip, channels=50, offsets=None, hop_reports=3, noise=0.05,
                  starts=True, seed=0):
         self.rng = np.random.default_rng(seed)
         self.table = self.rng.permutation(FCC_CHANNELS)[:channels]
         self.offsets = np.zeros(channels) if offsets is None else np.asarray(offsets)
-        self.d, self.channel_time, self.noise, self.starts = round_trip, channel_time, noise, \
+        self.d, self.hop_reports, self.noise, self.starts = round_trip, hop_reports, noise, \
             starts
         self.lag, self.seen = 0.0, {}
 
@@ -603,9 +604,10 @@ class FakeReader:
                     self.llrp.state = LLRPReaderState.STATE_INVENTORYING
                     for cb in self.states.get(self.llrp.state, []):
                         cb(self, self.llrp.state)
-                    t0 = time.monotonic()
+                    rounds = 0
                     while not self.stop.wait(0.002):
-                        k = int((time.monotonic() - t0) / reader.channel_time) % len(reader.table)
+                        k = rounds // reader.hop_reports % len(reader.table)
+                        rounds += 1
                         for cb in self.callbacks:
                             cb(self, [reader.report(target, reader.d, k),
                                       reader.report(other, 3.0, k)])
@@ -635,7 +637,7 @@ def reader_port():
 
 def _llrp_cfg(port, **more):
     return _cfg(reader_host="127.0.0.1", reader_port=port, epc=TARGET_EPC.upper(),
-                llrp_dwell_s=0.05, llrp_channel_time_s=0.01, noise_floor_dbm=-80.0,
+                llrp_dwell_s=0.2, llrp_channel_time_s=0.01, noise_floor_dbm=-80.0,
                 connect_timeout_s=0.5, **more)
 
 
@@ -657,7 +659,7 @@ def test_llrp_maps_channel_indices_through_the_readers_pseudo_random_hop_table(
     ranger.close()
     assert fake.seen["config"]["tag_filter_mask"] == [TARGET_EPC]
     assert fake.seen["config"]["tag_content_selector"]["EnableLastSeenTimestamp"]
-    assert ranger.dwell_s == pytest.approx((8 + 1) * 0.01)  # min channels + 1, 10 ms each
+    assert ranger.dwell_s == pytest.approx(0.2)  # llrp_dwell_s: more than 9 channels of 10 ms
     assert reading.valid and reading.snr_db == pytest.approx(25.0)
     assert set(reading.frequencies) <= set(FCC_CHANNELS) and len(reading.frequencies) >= 8
     assert abs(reading.round_trip - d) < 6 * _slope_sigma(0.05, reading.frequencies)
@@ -671,7 +673,7 @@ def test_llrp_phase_calibration_removes_each_channels_offset(monkeypatch, reader
     fake = FakeReader(1.0, offsets=offsets, noise=0.005, seed=3)
     fake.install(monkeypatch, TARGET_EPC)
     table, channels = calibrate_reader(_llrp_cfg(reader_port), 1.0, tmp_path / "phase.json",
-                                       dwells=8)
+                                       dwells=4)
     assert channels == 50
     fake.d = 0.7
     ranger = LLRPRanger(_llrp_cfg(reader_port, llrp_phase_calibration=str(table)))
@@ -680,7 +682,7 @@ def test_llrp_phase_calibration_removes_each_channels_offset(monkeypatch, reader
     ranger = LLRPRanger(_llrp_cfg(reader_port))
     raw = ranger.read(TARGET_EPC)
     ranger.close()
-    # 6 σ of the fit (the calibration's own noise is smaller: every channel read ~7 times)
+    # 6 σ of the fit (the calibration's own noise is smaller: every channel read ~12 times)
     assert calibrated.valid and abs(calibrated.round_trip - 0.7) < 6 * _slope_sigma(
         0.005, calibrated.frequencies)
     assert not raw.valid or abs(raw.round_trip - 0.7) > 0.1
@@ -705,14 +707,19 @@ def test_llrp_readings_carry_the_readers_timestamp(monkeypatch, reader_port):
     fake = FakeReader(0.9)
     fake.install(monkeypatch, TARGET_EPC)
     ranger = LLRPRanger(_llrp_cfg(reader_port))
-    assert time.monotonic() - ranger.read(TARGET_EPC).stamp < 0.05
-    fake.lag = 2.0
-    assert time.monotonic() - ranger.read(TARGET_EPC).stamp > 1.9
+    ages = []
+    for lag in (0.0, 2.0):
+        fake.lag = lag
+        stamp = ranger.read(TARGET_EPC).stamp
+        ages.append(time.monotonic() - stamp)
     ranger.close()
+    assert 0.0 <= ages[0] < 0.05 and ages[1] == pytest.approx(2.0, abs=0.05)
 
 
 @pytest.mark.parametrize("d,valid", [(-0.4, False), (0.0, False), (1.2, True), (3.5, False)])
 def test_llrp_refuses_a_negative_or_implausible_round_trip(d, valid):
+    from hardware.llrp_ranger import dwell_seconds
+    assert dwell_seconds(_cfg().hardware) == pytest.approx((8 + 1) * 0.4)  # FCC: 0.4 s/channel
     from hardware.llrp_ranger import reading_from_reports
     hw = _cfg(max_round_trip=3.0).hardware
     freqs = np.repeat(FCC_CHANNELS[:20], 3)
@@ -965,7 +972,7 @@ def test_the_calibration_commands_print_the_end_stops_and_write_the_phase_table(
     table = tmp_path / "phase.json"
     args = ["calibrate-llrp", "--round-trip", "0.8", "--dwells", "3", "--out", str(table)]
     for k, v in (("reader_host", "127.0.0.1"), ("reader_port", reader_port),
-                 ("epc", TARGET_EPC), ("llrp_channel_time_s", 0.01), ("llrp_dwell_s", 0.05)):
+                 ("epc", TARGET_EPC), ("llrp_channel_time_s", 0.01), ("llrp_dwell_s", 0.1)):
         args += ["--set", f"hardware.{k}={v}"]
     assert main(args) == 0
     assert f"wrote {table}: phase offsets of 12 channels" in capsys.readouterr().out
