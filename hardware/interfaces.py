@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import socket
+import time
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -213,6 +214,24 @@ def wrist_yaw(rotation: np.ndarray) -> float:
 def tilt(rotation: np.ndarray) -> float:
     """Angle (rad) between the wrist's z axis and world up: 0 for a top-down gripper."""
     return math.acos(max(-1.0, min(1.0, float(rotation[2, 2]))))
+
+
+class DeviceClock:
+    """Maps a device's own clock (s) onto this host's `time.monotonic()`: the offset is the least
+    (arrival − device time) seen so far, since a delay in delivery only adds to it. A reading
+    delivered late, or a stream whose clock stops, then shows its true age."""
+
+    def __init__(self):
+        self.offset = math.inf
+
+    def observe(self, device_time: float, arrived: float | None = None) -> None:
+        """Takes in one reading's device time and when it arrived (default: now)."""
+        arrived = time.monotonic() if arrived is None else arrived
+        self.offset = min(self.offset, arrived - device_time)
+
+    def host(self, device_time: float) -> float:
+        """The host monotonic time of a device time (after at least one `observe`)."""
+        return device_time + self.offset
 
 
 def probe(device: str, host: str, port: int, timeout: float) -> None:

@@ -28,9 +28,8 @@ A read collects reports for the dwell and turns them into a round trip with
 `ranging.phase_slope_round_trip` (π-ambiguous phases), the SNR as the median RSSI above
 `hardware.noise_floor_dbm`, and the per-channel channel estimate; a round trip outside
 (0, `hardware.max_round_trip`] is refused (`ranging.plausible`). The reading's stamp is the
-newest report's reader timestamp on this host's `time.monotonic()`, through the least offset
-between a report's arrival and its reader time seen since connect (a delay only adds to it, so a
-report the reader delivers late shows its age); with nothing read, the end of the dwell. The
+newest report's reader timestamp on this host's `time.monotonic()` (`DeviceClock`: a report the
+reader delivers late shows its age); with nothing read, the end of the dwell. The
 connection fails if inventory has not started within `hardware.connect_timeout_s`. The 26 MHz
 of a UHF band makes this a coarse ranger next to the paper's 250 MHz sweep; it serves for
 bring-up and where wideband radios are not available.
@@ -47,7 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hardware.interfaces import HardwareError, TagReading, probe
+from hardware.interfaces import DeviceClock, HardwareError, TagReading, probe
 from hardware.ranging import C, phase_slope_round_trip, plausible
 from rfusion_jax.config import Config, HardwareConfig
 
@@ -156,7 +155,7 @@ class LLRPRanger:
         self.dwell_s = dwell_seconds(hw)
         self._lock = threading.Lock()
         self._reads: list[tuple[int, float, float, float]] = []  # channel, phase, dBm, µs
-        self._offset = math.inf  # host monotonic minus reader time (s): the least seen
+        self._clock = DeviceClock()  # the reader's LastSeenTimestampUTC on this host's clock
         inventorying = threading.Event()
         self._client = LLRPReaderClient(hw.reader_host, hw.reader_port,
                                         LLRPReaderConfig(reader_config(self.epc)),
@@ -199,8 +198,8 @@ class LLRPRanger:
                          float(r["LastSeenTimestampUTC"])))
         now = time.monotonic()
         with self._lock:
-            for row in rows:  # delays only add to arrival − reader time: keep the least
-                self._offset = min(self._offset, now - row[3] / 1e6)
+            for row in rows:
+                self._clock.observe(row[3] / 1e6, now)
             self._reads.extend(rows)
 
     def collect(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
@@ -211,7 +210,6 @@ class LLRPRanger:
         time.sleep(self.dwell_s)
         with self._lock:
             reads = np.array(self._reads, np.float64).reshape(-1, 4)
-            offset = self._offset
         if reads.shape[0] == 0:
             return reads[:, 0], reads[:, 1], reads[:, 2], time.monotonic()
         index = reads[:, 0].astype(np.int64)
@@ -220,8 +218,9 @@ class LLRPRanger:
             raise HardwareError(self.name, self.address, f"a report's ChannelIndex is "
                                 f"{int(bad[0])}, outside hop table {HOP_TABLE_ID}'s 1.."
                                 f"{self.table.size}")
-        return self.table[index - 1], reads[:, 1], reads[:, 2], \
-            float(reads[:, 3].max()) / 1e6 + offset
+        with self._lock:
+            stamp = self._clock.host(float(reads[:, 3].max()) / 1e6)
+        return self.table[index - 1], reads[:, 1], reads[:, 2], stamp
 
     def read(self, epc: str) -> TagReading:
         if epc.lower() != self.epc:

@@ -14,7 +14,7 @@ the stream's (OpenCV convention: fx, fy, ppx, ppy). With `hardware.depth_filters
 point's frame with the previous pose's) and hole filling (which invents depth where training
 uses 0 = invalid) are never used. Each frame is stamped with its own timestamp: host-clock
 domains (global or system time, ms since the epoch) are mapped onto `time.monotonic()`, the
-camera's hardware clock by the offset at the first frame. A recording (`.db3` from librealsense
+camera's hardware clock through `DeviceClock`. A recording (`.db3` from librealsense
 2.57 on, `.bag` before) plays back through the same pipeline with `playback=PATH`.
 """
 
@@ -24,7 +24,13 @@ import time
 
 import numpy as np
 
-from hardware.interfaces import DepthFrame, DeviceTimeout, DeviceUnreachable, HardwareError
+from hardware.interfaces import (
+    DepthFrame,
+    DeviceClock,
+    DeviceTimeout,
+    DeviceUnreachable,
+    HardwareError,
+)
 from rfusion_jax.config import Config
 from rfusion_jax.types import Intrinsics
 
@@ -83,7 +89,7 @@ class RealSenseCamera:
                                 f"{min_depth(i.fx):.2f} m, beyond hardware.camera_near_m = "
                                 f"{hw.camera_near_m:g} m: stream 848x480 or lower")
         self._filters = [rs.spatial_filter()] if hw.depth_filters else []
-        self._clock: float | None = None  # monotonic minus the hardware clock (s)
+        self._clock = DeviceClock()  # the camera's hardware clock on this host's
 
     def intrinsics(self) -> Intrinsics:
         return self._intrinsics
@@ -93,9 +99,8 @@ class RealSenseCamera:
         ts = frame.get_timestamp() / 1000.0
         if frame.get_frame_timestamp_domain() != self._rs.timestamp_domain.hardware_clock:
             return time.monotonic() - (time.time() - ts)  # a host-clock domain
-        if self._clock is None:
-            self._clock = time.monotonic() - ts
-        return ts + self._clock
+        self._clock.observe(ts)
+        return self._clock.host(ts)
 
     def frame(self) -> DepthFrame:
         timeout_ms = int(1000 * self.hw.call_timeout_s)

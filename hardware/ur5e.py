@@ -5,9 +5,9 @@ and `hardware.world_yaw_deg`; the TCP is the flange (the wrist frame of the hand
 turned half a turn about x). `setTcp` and `setWatchdog` must succeed at connect.
 
 Time. Every pose and safety state is stamped with the controller's own RTDE `timestamp` (time
-since the controller started), mapped to this host's `time.monotonic()` by the offset measured
-at connect: a stream that stops advancing yields readings that age, and the runner's staleness
-check (`hardware.max_staleness_s`) refuses them.
+since the controller started), mapped to this host's `time.monotonic()` (`DeviceClock`): a
+stream that stops advancing yields readings that age, and the runner's staleness check
+(`hardware.max_staleness_s`) refuses them.
 
 Moves. Before every move the safety mode must be normal and the target within the controller's
 safety limits. `moveL` is sent asynchronously; the move counts as started only once the async
@@ -38,6 +38,7 @@ import numpy as np
 
 from hardware.interfaces import (
     FLANGE_FROM_WRIST,
+    DeviceClock,
     DeviceTimeout,
     HardwareError,
     Pose,
@@ -115,7 +116,7 @@ class UR5eArm:
         self._lock = threading.Lock()  # the control interface is shared with the kicker
         self._fault: str | None = None
         self._closed, self._cancel = threading.Event(), threading.Event()
-        self._offset = time.monotonic() - float(self._recv.getTimestamp())
+        self._clock = DeviceClock()  # the RTDE timestamp on this host's clock
         for method, arg in (("setTcp", [0.0] * 6), ("setWatchdog", hw.rtde_watchdog_hz)):
             if not self._control(method, arg):
                 raise HardwareError(self.name, self.address, f"{method}({arg}) was refused; "
@@ -138,7 +139,9 @@ class UR5eArm:
     def _stamp(self) -> float:
         """The receive stream's RTDE timestamp as host `time.monotonic()` (module docstring)."""
         self._check_link()
-        return float(self._recv.getTimestamp()) + self._offset
+        ts = float(self._recv.getTimestamp())
+        self._clock.observe(ts)
+        return self._clock.host(ts)
 
     def _kick(self) -> None:
         """Kicks the controller's watchdog while the receive stream advances and the link has

@@ -213,6 +213,15 @@ def test_robotiq_fault_stall_and_refused_connection_name_the_gripper_and_stop_it
     assert time.monotonic() - t0 < 3.0
 
 
+def test_device_clock_keeps_the_least_delay_so_late_readings_show_their_age():
+    from hardware.interfaces import DeviceClock
+    clock = DeviceClock()
+    for device, arrived in ((10.0, 110.3), (11.0, 111.1), (13.0, 115.0)):  # the last: late
+        clock.observe(device, arrived)
+    assert clock.offset == pytest.approx(100.1)
+    assert 115.0 - clock.host(13.0) == pytest.approx(1.9)
+
+
 # --- UR5e behind fake ur-rtde modules talking to a fake controller on loopback ----------------
 
 class FakeController:
