@@ -180,15 +180,16 @@ hardware:  # the robot, its sensors and safety
   rtde_port: 30004  # RTDE port, probed before ur-rtde connects
   gripper_host: ""  # Robotiq 2F-85 URCap address; empty: the same as host
   gripper_port: 63352  # Robotiq URCap ASCII socket port
-  ranger: llrp  # RFID ranger: an LLRP reader (phase slope) or two BladeRFs (§6.1)
+  ranger: llrp  # RFID ranger: an LLRP reader (phase slope); bladerf (the two radios of §6.1) is experimental and refused
   reader_host: 192.168.1.20  # LLRP reader address
   reader_port: 5084  # LLRP port
   epc: ""  # EPC of the target tag (hex); required on the robot
   camera_serial: ""  # RealSense serial number; empty: the only one connected
-  camera_width: 1280  # D415 depth stream width (px)
-  camera_height: 720  # D415 depth stream height (px)
+  camera_width: 848  # D415 depth stream width (px): nearest depth 0.29 m at 848, 0.44 m at 1280
+  camera_height: 480  # D415 depth stream height (px)
   camera_fps: 30  # D415 depth stream frame rate
-  depth_filters: true  # apply the spatial, temporal and hole-filling filters
+  camera_near_m: 0.3  # the camera must measure depth from this near (m): the pile is 0.3-0.5 m below it
+  depth_filters: false  # apply the spatial filter (temporal and hole filling are never used: they mix poses and invent depth)
   world_in_base: [0.5, 0.0, 0.0]  # world origin (table centre) in the UR base frame (m)
   world_yaw_deg: 0.0  # world x axis about base z (deg)
   speed: 0.1  # tool speed of linear moves (m/s)
@@ -196,7 +197,9 @@ hardware:  # the robot, its sensors and safety
   max_speed: 0.25  # cap on any commanded tool speed (m/s)
   max_acceleration: 0.8  # cap on any commanded tool acceleration (m/s²)
   min_fingertip_z: 0.01  # fingertips never go below this height (m)
-  arrive_tolerance: 0.005  # a move has arrived within this distance (m)
+  arrive_tolerance: 0.005  # a move has arrived within this distance of the commanded position (m)
+  arrive_yaw_tolerance_deg: 0.5  # a move has arrived within this angle of the commanded yaw (deg)
+  set_aside_position: [0.3, -0.45, 0.25]  # wrist position (world, m) where a wrong item is put down (§5): a clear corner of the reach box, away from the piles
   connect_timeout_s: 3.0  # an unreachable device fails within this (s)
   call_timeout_s: 5.0  # watchdog on every device call but moves (s)
   move_timeout_s: 30.0  # watchdog on a move: stopped if longer (s)
@@ -204,19 +207,24 @@ hardware:  # the robot, its sensors and safety
   rtde_watchdog_hz: 10.0  # the UR controller stops unless kicked this often
   gripper_speed: 128  # Robotiq SPE (0-255)
   gripper_force: 64  # Robotiq FOR (0-255)
-  gripper_stroke: 0.085  # 2F-85 opening at POS 0 (m); POS 255 is closed
-  llrp_freq_start_hz: 902750000.0  # LLRP hop table: channel 1 (Hz, FCC)
-  llrp_freq_step_hz: 500000.0  # LLRP hop table: channel spacing (Hz)
-  llrp_dwell_s: 1.0  # LLRP: time reads are collected over the hops (s)
+  gripper_stroke: 0.085  # 2F-85 opening at its open end stop (m); 0 at the closed one
+  gripper_open_pos: 0  # POS of the 2F-85's open end stop, measured by rfusion calibrate-gripper
+  gripper_closed_pos: 255  # POS of the 2F-85's closed end stop, measured by rfusion calibrate-gripper
+  llrp_freq_start_hz: 902750000.0  # unused: channels map through the reader's hop table (kept so older checkpoints load)
+  llrp_freq_step_hz: 500000.0  # unused: channels map through the reader's hop table (kept so older checkpoints load)
+  llrp_dwell_s: 1.0  # LLRP: shortest time reads are collected over the hops (s)
+  llrp_channel_time_s: 0.4  # LLRP: longest a hopping reader stays on one channel (s), FCC 15.247: 0.4
   llrp_min_channels: 8  # LLRP: channels needed for a phase-slope range
+  llrp_phase_calibration: ""  # LLRP per-channel phase offsets written by rfusion calibrate-llrp, relative to the repository; empty: none
+  max_round_trip: 3.0  # round trips longer than this (m) are refused as implausible
   noise_floor_dbm: -80.0  # receiver noise floor: SNR = RSSI - this (dBm)
   range_offset: 0.0  # system delay (cables) subtracted from round trips (m)
-  bladerf_reader_serial: ""  # BladeRF running the Gen2 reader at 910 MHz
-  bladerf_hopper_serial: ""  # BladeRF that hops 950-1200 MHz (§6.1)
-  bladerf_sample_rate: 4000000.0  # BladeRF sample rate (Hz)
-  bladerf_samples: 60000  # samples captured per hop (15 ms at 4 MHz)
-  bladerf_max_low_snr: 10  # repeat a sweep with more hops below the SNR threshold than this (§6.1)
-  bladerf_retries: 4  # most repeats of a sweep (§6.1)
+  bladerf_reader_serial: ""  # experimental, unused: BladeRF running the Gen2 reader
+  bladerf_hopper_serial: ""  # experimental, unused: BladeRF that hops (§6.1)
+  bladerf_sample_rate: 4000000.0  # experimental, unused: BladeRF sample rate (Hz)
+  bladerf_samples: 60000  # experimental, unused: BladeRF samples per hop
+  bladerf_max_low_snr: 10  # experimental, unused: repeat a BladeRF sweep with more hops below the SNR threshold (§6.1)
+  bladerf_retries: 4  # experimental, unused: most repeats of a BladeRF sweep
   sim_bank: data/eval_nlos_one_pile.npz  # scene bank of the sim robot
   sim_scene: 0  # scene of `sim_bank` the sim robot runs
   ggcnn: checkpoints/ggcnn.msgpack  # GG-CNN weights of the grasp stage

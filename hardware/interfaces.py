@@ -4,7 +4,8 @@ Every pose here is in the world frame of DESIGN §2 (table top z = 0) and descri
 the flange centre, with the wrist frame of the hand-eye calibration (x forward, z up, so a
 top-down gripper has rotation `yaw_matrix(yaw)`). Drivers convert to their own frames (the UR
 base, the flange's z-down axes). Every reading carries `stamp`, the host's `time.monotonic()`
-when it arrived, so that the runner can refuse stale data.
+when the device measured it (drivers map the device's own clock onto `time.monotonic()`), so
+that the runner can refuse stale data.
 
 Drivers import their hardware libraries lazily: this module and the runner import none.
 """
@@ -14,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import socket
+import time
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -135,6 +137,9 @@ class Gripper(Protocol):
     def close(self) -> None:
         """Closes until the fingers stop (on an object or fully closed)."""
 
+    def stop(self) -> None:
+        """Stops the fingers where they are."""
+
     def width(self) -> float: ...
 
     def object_detected(self) -> bool: ...
@@ -158,10 +163,11 @@ class DepthCamera(Protocol):
 
 @runtime_checkable
 class Ranger(Protocol):
-    """An RFID ranger on the wrist antennas (an LLRP reader or the BladeRF pair, §6.1)."""
+    """An RFID ranger on the wrist antennas (an LLRP reader, §6.1)."""
 
     name: str
     address: str
+    dwell_s: float  # how long one read listens (s); its watchdog allows for it
 
     def read(self, epc: str) -> TagReading: ...
 
@@ -210,6 +216,24 @@ def tilt(rotation: np.ndarray) -> float:
     return math.acos(max(-1.0, min(1.0, float(rotation[2, 2]))))
 
 
+class DeviceClock:
+    """Maps a device's own clock (s) onto this host's `time.monotonic()`: the offset is the least
+    (arrival − device time) seen so far, since a delay in delivery only adds to it. A reading
+    delivered late, or a stream whose clock stops, then shows its true age."""
+
+    def __init__(self):
+        self.offset = math.inf
+
+    def observe(self, device_time: float, arrived: float | None = None) -> None:
+        """Takes in one reading's device time and when it arrived (default: now)."""
+        arrived = time.monotonic() if arrived is None else arrived
+        self.offset = min(self.offset, arrived - device_time)
+
+    def host(self, device_time: float) -> float:
+        """The host monotonic time of a device time (after at least one `observe`)."""
+        return device_time + self.offset
+
+
 def probe(device: str, host: str, port: int, timeout: float) -> None:
     """Fails fast with DeviceUnreachable naming `device` unless host:port accepts a TCP
     connection within `timeout` seconds (before a library that would block far longer)."""
@@ -217,6 +241,7 @@ def probe(device: str, host: str, port: int, timeout: float) -> None:
         with socket.create_connection((host, port), timeout=timeout):
             pass
     except OSError as e:
-        why = "no answer" if isinstance(e, TimeoutError) else (e.strerror or str(e))
-        raise DeviceUnreachable(device, f"{host}:{port}", f"unreachable ({why} within "
-                                f"{timeout:g} s); check the cable, power and address") from None
+        why = f"no answer within {timeout:g} s" if isinstance(e, TimeoutError) else (
+            e.strerror or str(e))
+        raise DeviceUnreachable(device, f"{host}:{port}", f"unreachable ({why}); check the "
+                                "cable, power and address") from None

@@ -460,16 +460,21 @@ class HardwareConfig(_Section):
     rtde_port: int = _field(30004, "RTDE port, probed before ur-rtde connects", lo=1, hi=65535)
     gripper_host: str = _field("", "Robotiq 2F-85 URCap address; empty: the same as host")
     gripper_port: int = _field(63352, "Robotiq URCap ASCII socket port", lo=1, hi=65535)
-    ranger: str = _field("llrp", "RFID ranger: an LLRP reader (phase slope) or two BladeRFs "
-                         "(§6.1)", choices=("llrp", "bladerf"))
+    ranger: str = _field("llrp", "RFID ranger: an LLRP reader (phase slope); bladerf (the two "
+                         "radios of §6.1) is experimental and refused", choices=("llrp",
+                                                                                 "bladerf"))
     reader_host: str = _field("192.168.1.20", "LLRP reader address")
     reader_port: int = _field(5084, "LLRP port", lo=1, hi=65535)
     epc: str = _field("", "EPC of the target tag (hex); required on the robot")
     camera_serial: str = _field("", "RealSense serial number; empty: the only one connected")
-    camera_width: int = _field(1280, "D415 depth stream width (px)", lo=1)
-    camera_height: int = _field(720, "D415 depth stream height (px)", lo=1)
+    camera_width: int = _field(848, "D415 depth stream width (px): nearest depth 0.29 m at 848, "
+                               "0.44 m at 1280", lo=1)
+    camera_height: int = _field(480, "D415 depth stream height (px)", lo=1)
     camera_fps: int = _field(30, "D415 depth stream frame rate", lo=1)
-    depth_filters: bool = _field(True, "apply the spatial, temporal and hole-filling filters")
+    camera_near_m: float = _field(0.3, "the camera must measure depth from this near (m): the "
+                                  "pile is 0.3-0.5 m below it", lo=0.0, lo_open=True)
+    depth_filters: bool = _field(False, "apply the spatial filter (temporal and hole filling "
+                                 "are never used: they mix poses and invent depth)")
     world_in_base: Vec3 = _field((0.5, 0.0, 0.0), "world origin (table centre) in the UR base "
                                  "frame (m)")
     world_yaw_deg: float = _field(0.0, "world x axis about base z (deg)", lo=-180.0, hi=180.0)
@@ -481,8 +486,13 @@ class HardwareConfig(_Section):
     max_acceleration: float = _field(0.8, "cap on any commanded tool acceleration (m/s²)",
                                      lo=0.0, lo_open=True, hi=3.0)
     min_fingertip_z: float = _field(0.01, "fingertips never go below this height (m)", lo=0.0)
-    arrive_tolerance: float = _field(0.005, "a move has arrived within this distance (m)",
-                                     lo=0.0, lo_open=True)
+    arrive_tolerance: float = _field(0.005, "a move has arrived within this distance of the "
+                                     "commanded position (m)", lo=0.0, lo_open=True)
+    arrive_yaw_tolerance_deg: float = _field(0.5, "a move has arrived within this angle of the "
+                                             "commanded yaw (deg)", lo=0.0, lo_open=True)
+    set_aside_position: Vec3 = _field((0.3, -0.45, 0.25), "wrist position (world, m) where a "
+                                      "wrong item is put down (§5): a clear corner of the "
+                                      "reach box, away from the piles")
     connect_timeout_s: float = _field(3.0, "an unreachable device fails within this (s)",
                                       lo=0.0, lo_open=True, hi=30.0)
     call_timeout_s: float = _field(5.0, "watchdog on every device call but moves (s)",
@@ -495,24 +505,38 @@ class HardwareConfig(_Section):
                                      lo=0.0, lo_open=True)
     gripper_speed: int = _field(128, "Robotiq SPE (0-255)", lo=0, hi=255)
     gripper_force: int = _field(64, "Robotiq FOR (0-255)", lo=0, hi=255)
-    gripper_stroke: float = _field(0.085, "2F-85 opening at POS 0 (m); POS 255 is closed",
-                                   lo=0.0, lo_open=True)
-    llrp_freq_start_hz: float = _field(902.75e6, "LLRP hop table: channel 1 (Hz, FCC)",
-                                       lo=0.0, lo_open=True)
-    llrp_freq_step_hz: float = _field(0.5e6, "LLRP hop table: channel spacing (Hz)", lo=0.0,
+    gripper_stroke: float = _field(0.085, "2F-85 opening at its open end stop (m); 0 at the "
+                                   "closed one", lo=0.0, lo_open=True)
+    gripper_open_pos: int = _field(0, "POS of the 2F-85's open end stop, measured by rfusion "
+                                   "calibrate-gripper", lo=0, hi=255)
+    gripper_closed_pos: int = _field(255, "POS of the 2F-85's closed end stop, measured by "
+                                     "rfusion calibrate-gripper", lo=0, hi=255)
+    llrp_freq_start_hz: float = _field(902.75e6, "unused: channels map through the reader's "
+                                       "hop table (kept so older checkpoints load)", lo=0.0,
+                                       lo_open=True)
+    llrp_freq_step_hz: float = _field(0.5e6, "unused: channels map through the reader's hop "
+                                      "table (kept so older checkpoints load)", lo=0.0,
                                       lo_open=True)
-    llrp_dwell_s: float = _field(1.0, "LLRP: time reads are collected over the hops (s)",
-                                 lo=0.0, lo_open=True)
+    llrp_dwell_s: float = _field(1.0, "LLRP: shortest time reads are collected over the hops "
+                                 "(s)", lo=0.0, lo_open=True)
+    llrp_channel_time_s: float = _field(0.4, "LLRP: longest a hopping reader stays on one "
+                                        "channel (s), FCC 15.247: 0.4", lo=0.0, lo_open=True)
     llrp_min_channels: int = _field(8, "LLRP: channels needed for a phase-slope range", lo=2)
+    llrp_phase_calibration: str = _field("", "LLRP per-channel phase offsets written by rfusion "
+                                         "calibrate-llrp, relative to the repository; empty: "
+                                         "none")
+    max_round_trip: float = _field(3.0, "round trips longer than this (m) are refused as "
+                                   "implausible", lo=0.0, lo_open=True)
     noise_floor_dbm: float = _field(-80.0, "receiver noise floor: SNR = RSSI - this (dBm)")
     range_offset: float = _field(0.0, "system delay (cables) subtracted from round trips (m)")
-    bladerf_reader_serial: str = _field("", "BladeRF running the Gen2 reader at 910 MHz")
-    bladerf_hopper_serial: str = _field("", "BladeRF that hops 950-1200 MHz (§6.1)")
-    bladerf_sample_rate: float = _field(4e6, "BladeRF sample rate (Hz)", lo=0.0, lo_open=True)
-    bladerf_samples: int = _field(60_000, "samples captured per hop (15 ms at 4 MHz)", lo=64)
-    bladerf_max_low_snr: int = _field(10, "repeat a sweep with more hops below the SNR "
-                                      "threshold than this (§6.1)", lo=0)
-    bladerf_retries: int = _field(4, "most repeats of a sweep (§6.1)", lo=0)
+    bladerf_reader_serial: str = _field("", "experimental, unused: BladeRF running the Gen2 reader")
+    bladerf_hopper_serial: str = _field("", "experimental, unused: BladeRF that hops (§6.1)")
+    bladerf_sample_rate: float = _field(4e6, "experimental, unused: BladeRF sample rate (Hz)", lo=0.0, lo_open=True)
+    bladerf_samples: int = _field(60_000, "experimental, unused: BladeRF samples per hop", lo=64)
+    bladerf_max_low_snr: int = _field(10, "experimental, unused: repeat a BladeRF sweep with "
+                                      "more hops below the SNR threshold (§6.1)", lo=0)
+    bladerf_retries: int = _field(4, "experimental, unused: most repeats of a BladeRF sweep",
+                                  lo=0)
     sim_bank: str = _field("data/eval_nlos_one_pile.npz", "scene bank of the sim robot")
     sim_scene: int = _field(0, "scene of `sim_bank` the sim robot runs", lo=0)
     ggcnn: str = _field("checkpoints/ggcnn.msgpack", "GG-CNN weights of the grasp stage")
@@ -523,6 +547,9 @@ class HardwareConfig(_Section):
         if self.acceleration > self.max_acceleration:
             raise ConfigError("acceleration", self.acceleration,
                               f"must not exceed max_acceleration {self.max_acceleration}")
+        if self.gripper_open_pos >= self.gripper_closed_pos:
+            raise ConfigError("gripper_open_pos", self.gripper_open_pos,
+                              f"must be below gripper_closed_pos {self.gripper_closed_pos}")
         if self.epc and not all(c in "0123456789abcdefABCDEF" for c in self.epc):
             raise ConfigError("epc", self.epc, "must be hexadecimal")
 
