@@ -5,6 +5,12 @@ the table plane and keeps the nearest hit. Each primitive follows MuJoCo's own r
 (`mj_ray`, engine_ray.c) face for face, so that MuJoCo's C ray caster is the test reference:
 planes are one-sided (hit from their +z side only) and a ray counts hits at parameter t >= 0.
 Written for one image; callers vmap (or `lax.map`) over scenes and cameras.
+
+Cost: the routines work on rays by components in elementwise operations, so a slot's test of a
+whole image is one fused loop over the pixels with the running minimum carried between slots.
+When the scene's slot layout is static (`Scene.slot_types`, which scene banks carry), each slot
+runs only its own primitive, grouped by type as `mjx.ray` groups geoms; otherwise every routine
+runs for every slot and the slot's own is selected (`ray_geom`).
 """
 
 from __future__ import annotations
