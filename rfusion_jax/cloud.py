@@ -154,13 +154,14 @@ def view_keep(grid: VoxelGrid, depth: jax.Array, intrinsics: Intrinsics, cam_pos
     """
     chex.assert_shape([depth], (intrinsics.height, intrinsics.width))
     margin = carve_margin(grid) if margin is None else margin
-    centres = voxel_centres(grid)
-    local = (centres - cam_pos) @ cam_rot                                 # optical frame, (V, 3)
-    z = local[:, 2]
+    rel = voxel_centres(grid) - cam_pos
+    # optical frame Rᵀ(c − p), by components: elementwise, so it fuses with the projection
+    x, y, z = (rel[:, 0] * cam_rot[0, k] + rel[:, 1] * cam_rot[1, k] + rel[:, 2] * cam_rot[2, k]
+               for k in range(3))
     in_front = z > 1e-6
     z_safe = jnp.where(in_front, z, 1.0)
-    u = jnp.round(intrinsics.fx * local[:, 0] / z_safe + intrinsics.cx)
-    v = jnp.round(intrinsics.fy * local[:, 1] / z_safe + intrinsics.cy)
+    u = jnp.round(intrinsics.fx * x / z_safe + intrinsics.cx)
+    v = jnp.round(intrinsics.fy * y / z_safe + intrinsics.cy)
     inside = in_front & (u >= 0) & (u <= intrinsics.width - 1) & (v >= 0) & \
         (v <= intrinsics.height - 1)
     ui = jnp.clip(u, 0, intrinsics.width - 1).astype(jnp.int32)
