@@ -83,8 +83,10 @@ def candidate_mask(possible: jax.Array, voxel_centres: jax.Array, tx: jax.Array,
 
 
 def _sq_dist(points: jax.Array, centres: jax.Array) -> jax.Array:
-    """(P, k) squared distances, without cancellation trouble at small scales."""
-    return jnp.sum((points[:, None, :] - centres[None, :, :]) ** 2, axis=-1)
+    """(P, k) squared distances, without cancellation trouble at small scales (summed by
+    components, which fuses)."""
+    diff = points[:, None, :] - centres[None, :, :]
+    return sum(diff[..., j] * diff[..., j] for j in range(diff.shape[-1]))
 
 
 def kmeans_plus_plus(key: jax.Array, points: jax.Array, mask: jax.Array, k: int) -> jax.Array:
@@ -99,13 +101,13 @@ def kmeans_plus_plus(key: jax.Array, points: jax.Array, mask: jax.Array, k: int)
 
     first = pick(w, keys[0])
     centres = jnp.tile(first, (k, 1))
-    d2 = jnp.sum((points - first) ** 2, -1)
+    d2 = _sq_dist(points, first[None])[:, 0]
     for j in range(1, k):  # k is static and small (fn. 2: 4)
         # masked points, weighted by D²; if all masked points coincide with centres, uniform
         weights = jnp.where(jnp.sum(w * d2) > 0, w * d2, w)
         c = pick(weights, keys[j])
         centres = centres.at[j].set(c)
-        d2 = jnp.minimum(d2, jnp.sum((points - c) ** 2, -1))
+        d2 = jnp.minimum(d2, _sq_dist(points, c[None])[:, 0])
     return jnp.where(jnp.any(mask), centres, 0.0)
 
 
