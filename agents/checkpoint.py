@@ -2,17 +2,17 @@
 
 A file is one msgpack map {"header": <JSON text>, "state": <flax state dict>}. It is read with
 `flax.serialization.msgpack_restore` (no pickle) and checked before use: the format and its
-version, every field the caller expects in the header (observation size, actions, network,
-config hash ...), and the shape and dtype of every array against a template. Anything that does
-not match raises `CheckpointError` saying what.
+version, the header's `sha256` over the header and every array (format version 2; version 1
+files, written before checksums, are read without one), every field the caller expects in the
+header (observation size, actions, network, config hash ...), and the shape and dtype of every
+array against a template. Anything that does not match raises `CheckpointError` naming the file
+and saying what.
 """
 
 from __future__ import annotations
 
 import io
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -20,32 +20,15 @@ import jax
 import numpy as np
 from flax import serialization
 
+from rfusion_jax.files import CHECKSUM_FIELD, checksum_problem, with_checksum, write_atomic
+
 FORMAT = "rfusion-jax-checkpoint"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the header carries `sha256` over the header and every array
+LEGACY_VERSIONS = (1,)  # read without a checksum: files written before checksums existed
 
 
 class CheckpointError(ValueError):
     """A checkpoint file is missing, corrupt, truncated or does not match what is expected."""
-
-
-def write_atomic(path: Path, data: bytes) -> None:
-    """Writes `data` to a temporary file beside `path`, syncs it, then renames it over `path`:
-    a crash leaves either the old file or the new one, never a torn one."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the usual permissions
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def write_npz_atomic(path: Path, arrays: dict) -> None:
@@ -56,9 +39,10 @@ def write_npz_atomic(path: Path, arrays: dict) -> None:
 
 
 def save(path: str | Path, tree: Any, header: dict) -> Path:
-    """Saves the pytree `tree` (arrays) with `header` (JSON-serializable) at `path`."""
-    header = {"format": FORMAT, "format_version": FORMAT_VERSION, **header}
+    """Saves the pytree `tree` (arrays) with `header` (JSON-serializable) at `path`; the header
+    gets `sha256` over itself and every array (`rfusion_jax.files.content_sha256`)."""
     state = flat_state(tree)
+    header = with_checksum({**header, "format": FORMAT, "format_version": FORMAT_VERSION}, state)
     blob = serialization.msgpack_serialize({"header": json.dumps(header, sort_keys=True),
                                             "state": state})
     write_atomic(Path(path), blob)
@@ -66,31 +50,45 @@ def save(path: str | Path, tree: Any, header: dict) -> Path:
 
 
 def read_header(path: str | Path) -> tuple[dict, Any]:
-    """(header, raw state dict) of a checkpoint, after the format checks."""
+    """(header, raw state dict) of a checkpoint, after the format and checksum checks (the
+    returned header has no `sha256`)."""
     path = Path(path)
     try:
         blob = path.read_bytes()
     except FileNotFoundError:
         raise CheckpointError(f"{path}: no such checkpoint") from None
+    except OSError as e:
+        raise CheckpointError(f"{path}: cannot read ({e.strerror or e})") from None
     try:
         raw = serialization.msgpack_restore(blob)
     except Exception as e:  # msgpack raises several types on truncated or corrupt input
         raise CheckpointError(f"{path}: corrupt or truncated checkpoint ({type(e).__name__}: "
-                              f"{e})") from None
+                              f"{_short(e)})") from None
     if not isinstance(raw, dict) or set(raw) != {"header", "state"}:
         raise CheckpointError(f"{path}: not an rfusion-jax checkpoint (no header and state)")
     try:
         header = json.loads(raw["header"])
     except (TypeError, ValueError) as e:
-        raise CheckpointError(f"{path}: unreadable header ({e})") from None
+        raise CheckpointError(f"{path}: unreadable header ({_short(e)})") from None
+    if not isinstance(header, dict):
+        raise CheckpointError(f"{path}: the header is not a JSON object")
     if header.get("format") != FORMAT:
         raise CheckpointError(f"{path}: header field 'format' is {header.get('format')!r}, "
                               f"expected {FORMAT!r}")
-    if header.get("format_version") != FORMAT_VERSION:
-        raise CheckpointError(f"{path}: header field 'format_version' is "
-                              f"{header.get('format_version')!r}, this code reads "
-                              f"{FORMAT_VERSION}")
-    return header, raw["state"]
+    version = header.get("format_version")
+    if version != FORMAT_VERSION and version not in LEGACY_VERSIONS:
+        raise CheckpointError(f"{path}: header field 'format_version' is {version!r}, this "
+                              f"code reads {FORMAT_VERSION} (and {LEGACY_VERSIONS} without a "
+                              f"checksum)")
+    state = raw["state"]
+    if not isinstance(state, dict) or not all(isinstance(v, (np.ndarray, np.generic))
+                                              for v in state.values()):
+        raise CheckpointError(f"{path}: the state is not a mapping of arrays")
+    if version == FORMAT_VERSION or CHECKSUM_FIELD in header:
+        why = checksum_problem(header, state)
+        if why:
+            raise CheckpointError(f"{path}: {why}")
+    return {k: v for k, v in header.items() if k != CHECKSUM_FIELD}, state
 
 
 def load(path: str | Path, template: Any, expect: dict | None = None) -> tuple[Any, dict]:
@@ -111,8 +109,6 @@ def load(path: str | Path, template: Any, expect: dict | None = None) -> tuple[A
                                   f"expected {value!r}")
     flat, treedef = jax.tree_util.tree_flatten_with_path(template)  # shapes only: no fetch
     want = {jax.tree_util.keystr(p): x for p, x in flat}
-    if not isinstance(state, dict):
-        raise CheckpointError(f"{path}: the state is not a mapping of arrays")
     missing, extra = sorted(set(want) - set(state)), sorted(set(state) - set(want))
     if missing or extra:
         raise CheckpointError(f"{path}: arrays missing {missing[:5]}, unexpected {extra[:5]}")
@@ -128,3 +124,9 @@ def flat_state(tree: Any) -> dict[str, np.ndarray]:
     """{key path: numpy array} for every leaf, in flattening order (any registered pytree)."""
     flat, _ = jax.tree_util.tree_flatten_with_path(jax.device_get(tree))
     return {jax.tree_util.keystr(p): np.asarray(x) for p, x in flat}
+
+
+def _short(e: Exception, limit: int = 200) -> str:
+    """An exception's message on one line, at most `limit` characters."""
+    text = " ".join(str(e).split())
+    return text if len(text) <= limit else text[:limit] + "..."

@@ -33,16 +33,16 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import io
 import json
 import os
-import tempfile
-import zipfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import mujoco
 import numpy as np
 
+from rfusion_jax.files import CHECKSUM_FIELD, checksum_problem, with_checksum, write_atomic
 from rfusion_jax.types import (
     GEOM_BOX,
     GEOM_CAPSULE,
@@ -159,7 +159,8 @@ LIBRARY: tuple[Item, ...] = (
 
 GENERATOR_VERSION = 1   # bump whenever the library, sampling or settling changes a bank's bytes
 BANK_FORMAT = "rfusion-scene-bank"
-BANK_FORMAT_VERSION = 1
+BANK_FORMAT_VERSION = 2  # 2: the header carries `sha256` over the header and every array
+BANK_LEGACY_VERSIONS = (1,)  # read without a checksum: banks written before checksums existed
 TRAIN = "train"
 CATEGORIES = ("los_scattered", "los_one_pile", "nlos_one_pile", "nlos_two_piles",
               "nlos_big_small_pile")
@@ -957,30 +958,24 @@ def generate_bank(category: str, count: int, seed: int, cfg, backend: str = "aut
 
 
 def save_bank(bank: Bank, path: str | Path) -> Path:
-    """Writes the bank as a compressed `.npz` (JSON header as uint8) atomically; returns path."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    header = np.frombuffer(json.dumps(bank.header, sort_keys=True).encode(), np.uint8)
+    """Writes the bank as a compressed `.npz` (JSON header as uint8, with `sha256` over the
+    header and every array) atomically; returns path."""
     arrays = {k: np.asarray(getattr(bank, k)).astype(dt) for k, (dt, _) in _ARRAYS.items()}
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, header=header, **arrays)
-        os.chmod(tmp, 0o644)  # mkstemp makes it private; a bank is data to share
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    header = with_checksum({**bank.header, "format_version": BANK_FORMAT_VERSION}, arrays)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, header=np.frombuffer(json.dumps(header, sort_keys=True).encode(),
+                                                  np.uint8), **arrays)
+    return write_atomic(path, buf.getvalue())
 
 
 def load_bank(path: str | Path, expect_category: str | None = None, cfg=None) -> Bank:
     """Loads a bank written by `save_bank`, without pickle, checking every field.
 
-    Raises BankError naming the field for: an unreadable or truncated file, a missing or
-    malformed header or array, a wrong dtype or shape, another format or generator version, a
-    category other than `expect_category`, or (when `cfg` is given) another config hash.
+    Raises BankError naming the field for: an unreadable, truncated or corrupt file, a missing
+    or malformed header or array, a wrong dtype or shape, another format or generator version, a
+    category other than `expect_category`, (when `cfg` is given) another config hash, or
+    content that does not match the header's `sha256` (format version 2; version 1 banks,
+    written before checksums, are read without one). The returned header has no `sha256`.
     """
     path = Path(path)
     try:
@@ -988,8 +983,10 @@ def load_bank(path: str | Path, expect_category: str | None = None, cfg=None) ->
             raw = {k: z[k] for k in z.files}
     except FileNotFoundError:
         raise BankError(path, "<file>", "no such file") from None
-    except (zipfile.BadZipFile, EOFError, OSError, ValueError) as e:
-        raise BankError(path, "<file>", f"not a readable .npz ({type(e).__name__}: {e})") from None
+    except Exception as e:  # zipfile, zlib, numpy's header parser and the OS raise many types
+        why = " ".join(str(e).split())[:200]
+        raise BankError(path, "<file>", f"not a readable .npz ({type(e).__name__}: {why})"
+                        ) from None
     if "header" not in raw:
         raise BankError(path, "header", "missing")
     h = raw["header"]
@@ -1010,11 +1007,13 @@ def load_bank(path: str | Path, expect_category: str | None = None, cfg=None) ->
     if header["format"] != BANK_FORMAT:
         raise BankError(path, "header.format", f"expected {BANK_FORMAT!r}, got "
                                                f"{header['format']!r}")
-    for key, want in (("format_version", BANK_FORMAT_VERSION),
-                      ("generator_version", GENERATOR_VERSION)):
-        if header[key] != want:
-            raise BankError(path, f"header.{key}", f"expected {want}, got {header[key]} "
-                                                   f"(regenerate the bank: see data/README.md)")
+    if header["format_version"] not in (BANK_FORMAT_VERSION, *BANK_LEGACY_VERSIONS):
+        raise BankError(path, "header.format_version", f"expected {BANK_FORMAT_VERSION}, got "
+                        f"{header['format_version']} (regenerate the bank: see data/README.md)")
+    if header["generator_version"] != GENERATOR_VERSION:
+        raise BankError(path, "header.generator_version", f"expected {GENERATOR_VERSION}, got "
+                        f"{header['generator_version']} (regenerate the bank: see "
+                        f"data/README.md)")
     if header["library"] != [it.name for it in LIBRARY]:
         raise BankError(path, "header.library", "the object library differs from this code's")
     category = header["category"]
@@ -1048,4 +1047,8 @@ def load_bank(path: str | Path, expect_category: str | None = None, cfg=None) ->
             raise BankError(path, "target", f"slots must lie in [0, {dims['M']})")
         if not np.all(arrays["active"][np.arange(dims["N"]), t]):
             raise BankError(path, "target", "every target must be an active slot")
-    return Bank(header=header, **arrays)
+    if header["format_version"] == BANK_FORMAT_VERSION or CHECKSUM_FIELD in header:
+        why = checksum_problem(header, arrays)
+        if why:
+            raise BankError(path, f"header.{CHECKSUM_FIELD}", why)
+    return Bank(header={k: v for k, v in header.items() if k != CHECKSUM_FIELD}, **arrays)

@@ -1,0 +1,91 @@
+"""Safe files: atomic writes and content checksums, for every file the project saves.
+
+`write_atomic` writes beside the target, syncs, then renames over it: a crash (even SIGKILL) or
+a full disk leaves the previous file as it was. `content_sha256` is the checksum that policies,
+GG-CNN weights, training checkpoints and scene banks carry in their header: the sha256 of the
+header's own canonical JSON (without the checksum) followed by every array's name, dtype, shape
+and bytes, so that a flipped bit anywhere in the content is caught on load.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+
+CHECKSUM_FIELD = "sha256"
+
+
+def write_atomic(path: str | Path, data: bytes) -> Path:
+    """Writes `data` to a temporary file beside `path`, syncs it, then renames it over `path`.
+
+    A crash leaves either the old file or the new one, never a torn one. A failed write (a full
+    disk, no permission) removes the temporary file, leaves the previous `path` unchanged and
+    raises an `OSError` whose message names `path` and says so.
+    """
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    except OSError as e:
+        raise OSError(e.errno, f"cannot write {path}: {e.strerror or e}") from None
+    try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the usual permissions
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as e:
+        Path(tmp).unlink(missing_ok=True)
+        raise OSError(e.errno, f"cannot write {path}: {e.strerror or e}; the previous file "
+                               f"(if any) is unchanged") from None
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def canonical_json(header: Mapping) -> str:
+    """The header as the JSON text that is hashed and written (sorted keys, no checksum)."""
+    return json.dumps({k: v for k, v in header.items() if k != CHECKSUM_FIELD}, sort_keys=True)
+
+
+def content_sha256(header: Mapping, arrays: Mapping[str, np.ndarray]) -> str:
+    """sha256 (hex) of `header` (its canonical JSON, without the checksum field) and `arrays`
+    (name, dtype, shape and bytes of each, in sorted name order)."""
+    h = hashlib.sha256(canonical_json(header).encode())
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(np.asarray(arrays[name]))
+        h.update(f"\0{name}\0{a.dtype.str}\0{a.shape}\0".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def with_checksum(header: Mapping, arrays: Mapping[str, np.ndarray]) -> dict:
+    """`header` plus its `CHECKSUM_FIELD` over itself and `arrays`."""
+    return {**{k: v for k, v in header.items() if k != CHECKSUM_FIELD},
+            CHECKSUM_FIELD: content_sha256(header, arrays)}
+
+
+def checksum_problem(header: Mapping, arrays: Mapping[str, np.ndarray]) -> str:
+    """'' when `header`'s checksum matches its content, else what is wrong (for the caller's
+    error, which names the file)."""
+    stored = header.get(CHECKSUM_FIELD)
+    if not isinstance(stored, str):
+        return f"header field {CHECKSUM_FIELD!r} is missing or not a string"
+    try:
+        actual = content_sha256(header, arrays)
+    except (TypeError, ValueError) as e:  # an array or header value that cannot be hashed
+        return f"content cannot be checksummed ({e})"
+    if actual != stored:
+        return (f"content checksum mismatch (header {stored[:12]}..., content {actual[:12]}...):"
+                f" the file is corrupt")
+    return ""
