@@ -23,13 +23,30 @@ from typing import Any
 
 import yaml
 
+FILE_KEY = "<file>"  # the key of an error about a whole config file (unreadable, not YAML)
+
 
 class ConfigError(ValueError):
-    """A configuration value is unknown, of the wrong type or out of range."""
+    """A configuration value is unknown, of the wrong type or out of range, or a config file is
+    unreadable; `source` names where the key was set (a file, or `--set KEY=VALUE`)."""
 
-    def __init__(self, key: str, value: Any, why: str):
-        self.key, self.value, self.why = key, value, why
-        super().__init__(f"config key '{key}' = {value!r}: {why}")
+    def __init__(self, key: str, value: Any, why: str, source: str | None = None):
+        self.key, self.value, self.why, self.source = key, value, why, source
+        if key == FILE_KEY:
+            super().__init__(f"config file {source or value}: {why}")
+        else:
+            where = f" (set in {source})" if source else ""
+            super().__init__(f"config key '{key}' = {_brief(value)}{where}: {why}")
+
+    def at(self, source: str | None) -> ConfigError:
+        """The same error, naming `source` as where its key was set."""
+        return ConfigError(self.key, self.value, self.why, source)
+
+
+def _brief(value: Any, limit: int = 120) -> str:
+    """`repr(value)` on one line, at most `limit` characters."""
+    text = " ".join(repr(value).split())
+    return text if len(text) <= limit else text[:limit] + "..."
 
 
 def _field(default: Any, doc: str, *, lo: float | None = None, hi: float | None = None,
@@ -600,7 +617,8 @@ def _build(cls: type, data: Any, prefix: str) -> Any:
         raise ConfigError(f"{prefix}{e.key}", e.value, e.why) from None
 
 
-def _set_dotted(tree: dict, override: str) -> None:
+def _set_dotted(tree: dict, override: str) -> str:
+    """Applies one `section.key=value` override to `tree`; returns the dotted key."""
     key, sep, raw = override.partition("=")
     key = key.strip()
     if not sep or not key:
@@ -608,7 +626,8 @@ def _set_dotted(tree: dict, override: str) -> None:
     try:
         value = yaml.safe_load(raw)
     except yaml.YAMLError as e:
-        raise ConfigError(key, raw, f"not a YAML value ({e.problem})") from None
+        raise ConfigError(key, raw, f"not a YAML value ({getattr(e, 'problem', e)})") from None
+    value = _plain(value, key)
     *path, leaf = key.split(".")
     node = tree
     for part in path:
@@ -617,26 +636,104 @@ def _set_dotted(tree: dict, override: str) -> None:
             raise ConfigError(key, value, f"'{part}' is not a section")
         node = child
     node[leaf] = value
+    return key
 
 
-def config_from_dict(data: dict, overrides: Sequence[str] = ()) -> Config:
-    """Builds a validated Config from a nested dict plus dotted `key=value` overrides."""
+def _plain(value: Any, key: str) -> Any:
+    """`value` as plain JSON data (YAML may also give dates, bytes or sets: refused)."""
+    if isinstance(value, dict):
+        return {str(k): _plain(v, f"{key}.{k}" if key else str(k)) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_plain(v, key) for v in value]
+    if value is None or isinstance(value, (str, int, float, bool)):
+        return value
+    raise ConfigError(key or "<root>", value, f"a YAML {type(value).__name__} is not a config "
+                                              f"value")
+
+
+def _source_of(key: str, sources: dict[str, str]) -> str | None:
+    """Where `key` (or the nearest section above it) was set, if anywhere."""
+    parts = key.split(".")
+    for n in range(len(parts), 0, -1):
+        if ".".join(parts[:n]) in sources:
+            return sources[".".join(parts[:n])]
+    return None
+
+
+def _merge(into: dict, tree: dict, sources: dict[str, str], source: str, prefix: str = ""):
+    """Merges `tree` into `into` key by key (sections recursively), noting each key's source."""
+    for key, value in tree.items():
+        dotted = f"{prefix}{key}"
+        if isinstance(value, dict) and isinstance(into.get(key), dict):
+            _merge(into[key], value, sources, source, f"{dotted}.")
+        else:
+            into[key] = value
+        sources[dotted] = source
+
+
+def config_from_dict(data: dict, overrides: Sequence[str] = (),
+                     sources: dict[str, str] | None = None) -> Config:
+    """Builds a validated Config from a nested dict plus dotted `key=value` overrides.
+
+    `sources` maps dotted keys of `data` to where they were set (a file); a `ConfigError` names
+    the source of its key (the file, or the `--set` that set it last).
+    """
     data = json.loads(json.dumps(data or {}))  # a deep copy we may edit
+    sources = dict(sources or {})
     for override in overrides:
-        _set_dotted(data, override)
-    return _build(Config, data, "")
-
-
-def load_config(path: str | Path, overrides: Sequence[str] = ()) -> Config:
-    """Loads a YAML config file; missing keys take their defaults."""
-    path = Path(path)
+        try:
+            sources[_set_dotted(data, override)] = f"--set {override}"
+        except ConfigError as e:
+            raise e.at(f"--set {override}") from None
     try:
-        data = yaml.safe_load(path.read_text())
+        return _build(Config, data, "")
+    except ConfigError as e:
+        raise e.at(_source_of(e.key, sources)) from None
+
+
+def read_config_file(path: str | Path) -> dict:
+    """The mapping in one YAML config file; raises `ConfigError` naming the file when it is
+    missing, unreadable, not UTF-8, not YAML or not a mapping of sections."""
+    path = Path(path)
+    fail = lambda why: ConfigError(FILE_KEY, str(path), why, str(path))  # noqa: E731
+    try:
+        text = path.read_bytes().decode("utf-8")
     except FileNotFoundError:
-        raise ConfigError("<file>", str(path), "no such config file") from None
+        raise fail("no such config file") from None
+    except OSError as e:
+        raise fail(f"cannot read it ({e.strerror or e})") from None
+    except UnicodeDecodeError as e:
+        raise fail(f"not UTF-8 text (byte 0x{e.object[e.start]:02x} at offset {e.start})"
+                   ) from None
+    try:
+        data = yaml.safe_load(text)
     except yaml.YAMLError as e:
-        raise ConfigError("<file>", str(path), f"not valid YAML: {e}") from None
-    return config_from_dict(data, overrides)
+        mark = getattr(e, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        raise fail(f"not valid YAML: {getattr(e, 'problem', None) or e}{where}") from None
+    except RecursionError:
+        raise fail("not valid YAML: nested too deeply") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise fail(f"must be a mapping of sections, got a YAML {type(data).__name__}")
+    try:
+        return _plain(data, "")
+    except ConfigError as e:
+        raise e.at(str(path)) from None
+
+
+def load_config(path: str | Path | Sequence[str | Path], overrides: Sequence[str] = ()
+                ) -> Config:
+    """Loads one YAML config file, or several merged key by key (later files win), then the
+    dotted `overrides`; missing keys take their defaults. A `ConfigError` names the file or
+    the `--set` its key came from."""
+    paths = [path] if isinstance(path, (str, Path)) else list(path)
+    data: dict = {}
+    sources: dict[str, str] = {}
+    for p in paths:
+        _merge(data, read_config_file(p), sources, str(p))
+    return config_from_dict(data, overrides, sources)
 
 
 def with_sections(cfg: Config, source: Config, sections: Sequence[str],
@@ -679,5 +776,5 @@ __all__ = [
     "GraspConfig", "GraspTrainConfig", "HardwareConfig", "LocalizeConfig", "RFConfig",
     "RetrievalConfig", "RewardConfig", "ScenesConfig", "TrainConfig",
     "WorkspaceConfig", "WristConfig", "config_from_dict", "config_hash", "describe",
-    "load_config", "to_dict", "with_sections",
+    "load_config", "read_config_file", "to_dict", "with_sections",
 ]
