@@ -28,15 +28,16 @@ DEFAULT_CONFIG = ROOT / "configs" / "default.yaml"
 
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", type=Path, default=DEFAULT_CONFIG,
-                   help="YAML config file (default: %(default)s)")
+    p.add_argument("--config", type=Path, action="append", default=None,
+                   help="YAML config file; repeatable: later files override earlier ones key "
+                        f"by key (default: {DEFAULT_CONFIG})")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override one config value, e.g. --set train.num_envs=4096 (repeatable)")
 
 
 def _load(args):
     from rfusion_jax.config import load_config
-    return load_config(args.config, args.overrides)
+    return load_config(args.config or [DEFAULT_CONFIG], args.overrides)
 
 
 def cmd_config(args) -> int:
@@ -349,14 +350,26 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def error_line(command: str, e: BaseException) -> str:
+    """The one line a failed command prints: its name, and the error's message on one line
+    (the error's type where the message is empty)."""
+    message = " ".join(str(e).split()) or type(e).__name__
+    return f"rfusion {command}: error: {message}"
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
+    except KeyboardInterrupt:
+        if args.debug:
+            raise
+        print(f"rfusion {args.command}: interrupted", file=sys.stderr)
+        return 130
     except Exception as e:  # one line for users; the traceback behind --debug
         if args.debug:
             raise
-        print(f"rfusion {args.command}: error: {e}", file=sys.stderr)
+        print(error_line(args.command, e), file=sys.stderr)
         return 2
 
 
