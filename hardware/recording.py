@@ -98,21 +98,44 @@ class MemoryRecorder:
         pass
 
 
+# What `rfusion replay` reads from the header and from each call event, and their JSON types.
+HEADER_FIELDS = {"config": dict, "policy": str, "policy_sha256": str, "seed": int,
+                 "dry_run": bool, "grasp": bool}
+CALL_FIELDS = {"device": str, "method": str, "args": list}
+CALL_RESULT_FIELDS = {"result": object, "now": (int, float)}
+CALL_ERROR_FIELDS = {"type": str, "device": str, "address": str, "why": str}
+
+
 def read_session(path: str | Path) -> tuple[dict, list[dict]]:
-    """(header, events) of a session file, checking its format and version."""
+    """(header, events) of a session file, checking its format, version and every event.
+
+    A torn last line (the run died while writing it) is dropped: the session is read up to its
+    last complete event. Anything else that is not what `Recorder` writes (bytes that are not
+    UTF-8, a line that is not a JSON object, a missing or mistyped field, an array that does not
+    decode) raises `SessionError` naming the file and the line.
+    """
     path = Path(path)
     try:
-        lines = path.read_text(encoding="utf-8").splitlines()
+        blob = path.read_bytes()
     except FileNotFoundError:
         raise SessionError(f"{path}: no such session file") from None
+    except OSError as e:
+        raise SessionError(f"{path}: cannot read it ({e.strerror or e})") from None
+    lines = blob.split(b"\n")
+    if lines and lines[-1] == b"":
+        lines.pop()  # the file ends with a complete line
     events = []
     for i, line in enumerate(lines):
         try:
-            events.append(json.loads(line))
-        except json.JSONDecodeError:
+            event = json.loads(line.decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError):
             if i == len(lines) - 1:  # a torn last line: the run died while writing it
                 break
-            raise SessionError(f"{path}: line {i + 1} is not JSON") from None
+            raise SessionError(f"{path}: line {i + 1} is not a JSON line of UTF-8 text") from None
+        why = event_problem(event)
+        if why:
+            raise SessionError(f"{path}: line {i + 1}: {why}")
+        events.append(event)
     if not events or events[0].get("kind") != "header":
         raise SessionError(f"{path}: no session header on the first line")
     header = events[0]
@@ -122,4 +145,52 @@ def read_session(path: str | Path) -> tuple[dict, list[dict]]:
     if header.get("version") != SESSION_VERSION:
         raise SessionError(f"{path}: header field 'version' is {header.get('version')!r}, "
                            f"this code reads {SESSION_VERSION}")
+    why = _fields_problem(header, HEADER_FIELDS, "header")
+    if why:
+        raise SessionError(f"{path}: line 1: {why}")
     return header, events[1:]
+
+
+def event_problem(event: Any) -> str:
+    """'' when `event` is shaped as `Recorder` writes it, else what is wrong."""
+    if not isinstance(event, dict) or not isinstance(event.get("kind"), str):
+        return "not an event (a JSON object with a string 'kind')"
+    if event["kind"] == "call":
+        why = _fields_problem(event, CALL_FIELDS, "call")
+        if not why and "error" in event:
+            why = (_fields_problem(event["error"], CALL_ERROR_FIELDS, "call error")
+                   if isinstance(event["error"], dict) else "call field 'error' is not an object")
+        elif not why:
+            why = _fields_problem(event, CALL_RESULT_FIELDS, "call")
+        if why:
+            return why
+    return _arrays_problem(event)
+
+
+def _fields_problem(obj: dict, fields: dict, what: str) -> str:
+    for name, typ in fields.items():
+        if name not in obj:
+            return f"{what} field {name!r} is missing"
+        v = obj[name]
+        if not isinstance(v, typ) or (isinstance(v, bool) and typ in (int, (int, float))):
+            return f"{what} field {name!r} is {type(v).__name__}, not the recorded type"
+    return ""
+
+
+def _arrays_problem(x: Any) -> str:
+    """'' when every recorded array inside `x` decodes to its dtype and shape."""
+    if isinstance(x, dict):
+        if "__array__" in x:
+            try:
+                decode(x)
+            except Exception as e:  # base64, zlib, dtype and reshape errors alike
+                return f"a recorded array does not decode ({type(e).__name__}: " \
+                       f"{' '.join(str(e).split())[:120]})"
+            return ""
+        x = list(x.values())
+    if isinstance(x, list):
+        for v in x:
+            why = _arrays_problem(v)
+            if why:
+                return why
+    return ""
