@@ -15,6 +15,94 @@ import numpy as np
 
 from agents.evaluate import STOPPING_CRITERIA, TAG_ORIENTATIONS_DEG
 
+
+class ReportError(ValueError):
+    """A results file (`summary.json`, `report.json`, `table1.json`, `episodes.npz`) is
+    missing, corrupt or not shaped as `rfusion eval` writes it."""
+
+
+# What `render_report` and `add_retrieval` read, and its JSON types (`_schema_problem`).
+_NUM = (int, float)
+_OPT = (int, float, type(None))
+SUMMARY_SCHEMA = {
+    "commit": (str, type(None)), "config_hash": str, "seed": int,
+    "bank": [{"category": str, "scenes": int, "generator_version": int}],
+    "methods": {str: {"n": int, "median_error_m": _OPT, "p90_error_m": _OPT,
+                      "median_travel_m": _OPT, "p90_travel_m": _OPT,
+                      "median_vantage_points": _NUM, "success_rate": _NUM}},
+}
+REPORT_SCHEMA = {"rows": [{"quantity": str, "section": str, "ours": _OPT, "paper": _OPT,
+                           "ratio": _OPT, "n": int, "ci95": (list, type(None)), "unit": str}]}
+TABLE1_SCHEMA = {"orientations_deg": [_NUM],
+                 "methods": {str: {"n": [int], "failed_rate": [_NUM], "median_error_m": [_OPT]}}}
+
+
+def _schema_problem(value, schema, where: str = "") -> str:
+    """'' when `value` has the shape of `schema`, else the first dotted field that has not.
+
+    A schema is a type or tuple of types; a list [s] (every element is s); a dict {key: s} of
+    required keys; or {str: s} (a mapping whose every value is s)."""
+    name = where or "<top>"
+    if isinstance(schema, list):
+        if not isinstance(value, list):
+            return f"field '{name}' must be a list"
+        return next((p for i, v in enumerate(value)
+                     if (p := _schema_problem(v, schema[0], f"{where}[{i}]"))), "")
+    if isinstance(schema, dict):
+        if not isinstance(value, dict):
+            return f"field '{name}' must be an object"
+        if set(schema) == {str}:
+            return next((p for k, v in value.items()
+                         if (p := _schema_problem(v, schema[str], f"{where}.{k}".lstrip(".")))),
+                        "")
+        for k, s in schema.items():
+            if k not in value:
+                return f"field '{where}.{k}'".replace("'.", "'") + " is missing"
+            if p := _schema_problem(value[k], s, f"{where}.{k}".lstrip(".")):
+                return p
+        return ""
+    types = schema if isinstance(schema, tuple) else (schema,)
+    if isinstance(value, bool) and bool not in types or not isinstance(value, types):
+        return f"field '{name}' is {type(value).__name__}, expected " \
+               f"{' or '.join(t.__name__ for t in types)}"
+    return ""
+
+
+def read_json(path: str | Path, schema=None):
+    """The JSON in `path`, checked against `schema`; `ReportError` naming the file otherwise."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_bytes().decode("utf-8"))
+    except FileNotFoundError:
+        raise ReportError(f"{path}: no such file (run `rfusion eval` first)") from None
+    except OSError as e:
+        raise ReportError(f"{path}: cannot read it ({e.strerror or e})") from None
+    except (UnicodeDecodeError, ValueError, RecursionError) as e:
+        raise ReportError(f"{path}: not JSON ({' '.join(str(e).split())[:160]})") from None
+    why = "" if schema is None else _schema_problem(data, schema)
+    if why:
+        raise ReportError(f"{path}: {why}")
+    return data
+
+
+def read_episodes(path: str | Path) -> dict[str, np.ndarray]:
+    """The arrays of an `episodes.npz` (no pickle); `ReportError` naming the file when it is
+    missing, corrupt or holds anything but numeric or boolean arrays."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except FileNotFoundError:
+        raise ReportError(f"{path}: no such file (run `rfusion eval` first)") from None
+    except Exception as e:  # zipfile, zlib, numpy's header parser and the OS raise many types
+        raise ReportError(f"{path}: not a readable .npz ({type(e).__name__}: "
+                          f"{' '.join(str(e).split())[:160]})") from None
+    for k, a in arrays.items():
+        if a.dtype.kind not in "biuf":
+            raise ReportError(f"{path}: array {k!r} has dtype {a.dtype}, expected numbers")
+    return arrays
+
+
 QUANTILES = np.linspace(0.0, 1.0, 101)
 BOOTSTRAP_RESAMPLES = 2000
 ABLATIONS = ("rfusion", "no_rl_vision", "rl_no_vision", "array")
@@ -227,8 +315,8 @@ def _fmt(v, unit):
 def render_report(out_dir) -> str:
     """`report.md` from the JSON files in `out_dir` (summary, report rows, Table 1)."""
     out = Path(out_dir)
-    summary = json.loads((out / "summary.json").read_text())
-    rows = json.loads((out / "report.json").read_text())["rows"]
+    summary = read_json(out / "summary.json", SUMMARY_SCHEMA)
+    rows = read_json(out / "report.json", REPORT_SCHEMA)["rows"]
     lines = ["# RFusion in simulation: our numbers beside the paper's", "",
              f"Commit `{summary['commit'] or 'unknown'}`, config hash `{summary['config_hash']}`, "
              f"seed {summary['seed']}; banks: "
@@ -258,7 +346,7 @@ def render_report(out_dir) -> str:
                      f"{ci} | {paper} | {ratio} | {r['n']} |")
     t1_path = out / "table1.json"
     if t1_path.exists():
-        t1 = json.loads(t1_path.read_text())
+        t1 = read_json(t1_path, TABLE1_SCHEMA)
         degs = t1["orientations_deg"]
         lines += ["", "## Table 1: median error against tag orientation (§9.4)", "",
                   "| | " + " | ".join(f"{d}°" for d in degs) + " |",
@@ -403,7 +491,15 @@ def retrieval_rows(retrieval_dir) -> list[dict]:
     from agents.retrieve import PAPER as RETRIEVAL_PAPER
     from envs.scenes import CATEGORIES
 
-    ep = dict(np.load(Path(retrieval_dir) / "episodes.npz"))
+    path = Path(retrieval_dir) / "episodes.npz"
+    ep = read_episodes(path)
+    groups = [f"{m}.{c}" for c in CATEGORIES if f"rfusion.{c}.success" in ep
+              for m in ("rfusion", "vision_only")]
+    groups += [f"injected_{100 * e:.0f}cm" for e in FIG10_ERRORS
+               if f"injected_{100 * e:.0f}cm.efficiency" in ep]
+    why = _episodes_problem(ep, groups)
+    if why:
+        raise ReportError(f"{path}: {why}")
     rows = []
     for c in CATEGORIES:
         if f"rfusion.{c}.success" not in ep:
@@ -433,19 +529,33 @@ def retrieval_rows(retrieval_dir) -> list[dict]:
     return rows
 
 
+def _episodes_problem(ep: dict[str, np.ndarray], groups: list[str]) -> str:
+    """'' when each group of episodes has 1-D `success`, `picks` and `efficiency` arrays of
+    one non-zero length, else what is wrong."""
+    for g in groups:
+        arrays = [ep.get(f"{g}.{k}") for k in ("success", "picks", "efficiency")]
+        if any(a is None for a in arrays):
+            return f"group {g!r} lacks one of its success, picks and efficiency arrays"
+        if {a.shape for a in arrays} != {arrays[0].shape} or arrays[0].ndim != 1 \
+                or not len(arrays[0]):
+            return f"group {g!r}: arrays of shapes {[a.shape for a in arrays]}, expected one " \
+                   f"length of episodes"
+    return ""
+
+
 def add_retrieval(out_dir, retrieval: dict) -> None:
     """Adds the retrieval evaluation (its files under `out_dir/retrieval`) to `summary.json`
     (the "retrieval" entry: per category n, success rate, median and p90 picks),
     `report.json` and `report.md`."""
     from agents.checkpoint import write_atomic
     out = Path(out_dir)
-    summary = json.loads((out / "summary.json").read_text())
+    summary = read_json(out / "summary.json", SUMMARY_SCHEMA)
     finite = lambda v: v if np.isfinite(v) else None  # noqa: E731  (no picks: nothing succeeded)
     summary["retrieval"] = {c: {k: finite(r[k]) for k in ("n", "success_rate", "median_picks",
                                                           "p90_picks")}
                             for c, r in retrieval["table2"]["rfusion"].items()}
     write_atomic(out / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
-    report = json.loads((out / "report.json").read_text())
+    report = read_json(out / "report.json", REPORT_SCHEMA)
     report["rows"] = [r for r in report["rows"] if not r["section"].startswith(
         ("§9.5", "§9.3", "§8.3"))] + retrieval_rows(out / "retrieval")
     write_atomic(out / "report.json", (json.dumps(report, indent=1) + "\n").encode())
