@@ -98,21 +98,13 @@ class MemoryRecorder:
         pass
 
 
-# What `rfusion replay` reads from the header and from each call event, and their JSON types.
-HEADER_FIELDS = {"config": dict, "policy": str, "policy_sha256": str, "seed": int,
-                 "dry_run": bool, "grasp": bool}
-CALL_FIELDS = {"device": str, "method": str, "args": list}
-CALL_RESULT_FIELDS = {"result": object, "now": (int, float)}
-CALL_ERROR_FIELDS = {"type": str, "device": str, "address": str, "why": str}
-
-
 def read_session(path: str | Path) -> tuple[dict, list[dict]]:
     """(header, events) of a session file, checking its format, version and every event.
 
     A torn last line (the run died while writing it) is dropped: the session is read up to its
     last complete event. Anything else that is not what `Recorder` writes (bytes that are not
-    UTF-8, a line that is not a JSON object, a missing or mistyped field, an array that does not
-    decode) raises `SessionError` naming the file and the line.
+    UTF-8, a line that is not a JSON object with a string `kind`, an array that does not decode)
+    raises `SessionError` naming the file and the line.
     """
     path = Path(path)
     try:
@@ -145,36 +137,15 @@ def read_session(path: str | Path) -> tuple[dict, list[dict]]:
     if header.get("version") != SESSION_VERSION:
         raise SessionError(f"{path}: header field 'version' is {header.get('version')!r}, "
                            f"this code reads {SESSION_VERSION}")
-    why = _fields_problem(header, HEADER_FIELDS, "header")
-    if why:
-        raise SessionError(f"{path}: line 1: {why}")
     return header, events[1:]
 
 
 def event_problem(event: Any) -> str:
-    """'' when `event` is shaped as `Recorder` writes it, else what is wrong."""
+    """'' when `event` is shaped as `Recorder` writes it (a JSON object with a string `kind`,
+    every recorded array decodable), else what is wrong."""
     if not isinstance(event, dict) or not isinstance(event.get("kind"), str):
         return "not an event (a JSON object with a string 'kind')"
-    if event["kind"] == "call":
-        why = _fields_problem(event, CALL_FIELDS, "call")
-        if not why and "error" in event:
-            why = (_fields_problem(event["error"], CALL_ERROR_FIELDS, "call error")
-                   if isinstance(event["error"], dict) else "call field 'error' is not an object")
-        elif not why:
-            why = _fields_problem(event, CALL_RESULT_FIELDS, "call")
-        if why:
-            return why
     return _arrays_problem(event)
-
-
-def _fields_problem(obj: dict, fields: dict, what: str) -> str:
-    for name, typ in fields.items():
-        if name not in obj:
-            return f"{what} field {name!r} is missing"
-        v = obj[name]
-        if not isinstance(v, typ) or (isinstance(v, bool) and typ in (int, (int, float))):
-            return f"{what} field {name!r} is {type(v).__name__}, not the recorded type"
-    return ""
 
 
 def _arrays_problem(x: Any) -> str:
