@@ -491,15 +491,7 @@ def retrieval_rows(retrieval_dir) -> list[dict]:
     from agents.retrieve import PAPER as RETRIEVAL_PAPER
     from envs.scenes import CATEGORIES
 
-    path = Path(retrieval_dir) / "episodes.npz"
-    ep = read_episodes(path)
-    groups = [f"{m}.{c}" for c in CATEGORIES if f"rfusion.{c}.success" in ep
-              for m in ("rfusion", "vision_only")]
-    groups += [f"injected_{100 * e:.0f}cm" for e in FIG10_ERRORS
-               if f"injected_{100 * e:.0f}cm.efficiency" in ep]
-    why = _episodes_problem(ep, groups)
-    if why:
-        raise ReportError(f"{path}: {why}")
+    ep = read_retrieval_episodes(Path(retrieval_dir) / "episodes.npz")
     rows = []
     for c in CATEGORIES:
         if f"rfusion.{c}.success" not in ep:
@@ -527,6 +519,23 @@ def retrieval_rows(retrieval_dir) -> list[dict]:
                              RETRIEVAL_PAPER["fig10_mean_efficiency"][f"{100 * e:.0f}"], len(x),
                              bootstrap_ci(np.mean, x), "%"))
     return rows
+
+
+def read_retrieval_episodes(path: str | Path) -> dict[str, np.ndarray]:
+    """The arrays of the retrieval evaluation's `episodes.npz`, checked: each category's
+    `rfusion` and `vision_only` groups and each injected-error group present hold matching
+    `success`, `picks` and `efficiency` arrays; `ReportError` naming the file otherwise."""
+    from agents.retrieve import FIG10_ERRORS
+    from envs.scenes import CATEGORIES
+    ep = read_episodes(path)
+    groups = [f"{m}.{c}" for c in CATEGORIES if f"rfusion.{c}.success" in ep
+              for m in ("rfusion", "vision_only")]
+    groups += [f"injected_{100 * e:.0f}cm" for e in FIG10_ERRORS
+               if f"injected_{100 * e:.0f}cm.efficiency" in ep]
+    why = _episodes_problem(ep, groups) if groups else "holds no retrieval episodes"
+    if why:
+        raise ReportError(f"{path}: {why}")
+    return ep
 
 
 def _episodes_problem(ep: dict[str, np.ndarray], groups: list[str]) -> str:

@@ -710,7 +710,8 @@ def read_config_file(path: str | Path) -> dict:
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        raise fail(f"not valid YAML: {getattr(e, 'problem', None) or e}{where}") from None
+        what = " ".join(str(getattr(e, "problem", None) or e).split())
+        raise fail(f"not valid YAML: {what}{where}") from None
     except RecursionError:
         raise fail("not valid YAML: nested too deeply") from None
     if data is None:
