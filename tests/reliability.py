@@ -4,10 +4,21 @@ error naming the file."""
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from collections import Counter
 from pathlib import Path
 
+import numpy as np
 from hypothesis import strategies as st
+
+from agents.checkpoint import save, write_npz_atomic
+from envs.scenes import load_bank, save_bank
+from hardware.recording import Recorder
+from rfusion_jax.files import write_atomic
+
+ROOT = Path(__file__).resolve().parents[1]
+BANK = ROOT / "data" / "eval_los_scattered.npz"
 
 # A corruption: (kind, parameters), applied by `corrupt` to any file's bytes. Positions are
 # fractions of the length, so one strategy serves every file.
@@ -60,8 +71,56 @@ OUTCOMES: Counter = Counter()  # (loader, corruption kind, outcome) -> variants,
 def dump_outcomes(path: str | None) -> None:
     """Writes `OUTCOMES` as JSON lines to `path` (when given: the counts for the issue's note)."""
     if path:
-        import json
         with open(path, "a") as f:
             for (loader, kind, outcome), n in sorted(OUTCOMES.items()):
                 f.write(json.dumps({"loader": loader, "variant": kind, "outcome": outcome,
                                     "count": n}) + "\n")
+
+
+# --- the writers, each writing versions 1, 2, ... of its file until killed ---------------------
+# Version i is a function of i alone, so the file left behind can be checked bit for bit.
+
+def checkpoint_version(i: int) -> dict:
+    return {"w": np.full((128, 256), i, np.float32), "iteration": np.int32(i)}
+
+
+def write_checkpoints(path, ready):
+    for i in range(1, 10**9):
+        save(path, checkpoint_version(i), {"kind": "train-state", "iteration": i})
+        ready.set()
+
+
+def bank_version(bank, i: int):
+    return dataclasses.replace(bank, attempts=np.full_like(bank.attempts, i))
+
+
+def write_banks(path, ready):
+    bank = load_bank(BANK)
+    for i in range(1, 10**9):
+        save_bank(bank_version(bank, i), path)
+        ready.set()
+
+
+def eval_version(i: int):
+    summary = {"iteration": i, "methods": {"rfusion": {"n": i, "errors": [0.01 * i] * 400}}}
+    return summary, {"rfusion.error": np.full(5000, i, np.float32)}
+
+
+def write_eval_outputs(out, ready):
+    for i in range(1, 10**9):
+        summary, arrays = eval_version(i)
+        write_atomic(Path(out) / "summary.json", json.dumps(summary).encode())
+        write_npz_atomic(Path(out) / "episodes.npz", arrays)
+        ready.set()
+
+
+def recording_event(i: int) -> dict:
+    """Event i: a 256 x 256 depth image of noise (too large to compress, so lines are long)."""
+    return {"index": i, "depth": np.random.default_rng(i).random((256, 256), np.float32)}
+
+
+def write_recording(path, ready):
+    rec = Recorder(path, {"seed": 0})
+    for i in range(10**9):
+        rec.write("call", **recording_event(i))
+        ready.set()
