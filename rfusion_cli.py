@@ -353,7 +353,8 @@ def build_parser() -> argparse.ArgumentParser:
 def error_line(command: str, e: BaseException) -> str:
     """The one line a failed command prints: its name, and the error's message on one line
     (the error's type where the message is empty)."""
-    message = " ".join(str(e).split()) or type(e).__name__
+    from rfusion_jax.files import one_line
+    message = one_line(e, limit=2000) or type(e).__name__
     return f"rfusion {command}: error: {message}"
 
 

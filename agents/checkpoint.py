@@ -20,7 +20,13 @@ import jax
 import numpy as np
 from flax import serialization
 
-from rfusion_jax.files import CHECKSUM_FIELD, checksum_problem, with_checksum, write_atomic
+from rfusion_jax.files import (
+    CHECKSUM_FIELD,
+    checksum_problem,
+    one_line,
+    with_checksum,
+    write_atomic,
+)
 
 FORMAT = "rfusion-jax-checkpoint"
 FORMAT_VERSION = 2  # 2: the header carries `sha256` over the header and every array
@@ -63,13 +69,13 @@ def read_header(path: str | Path) -> tuple[dict, Any]:
         raw = serialization.msgpack_restore(blob)
     except Exception as e:  # msgpack raises several types on truncated or corrupt input
         raise CheckpointError(f"{path}: corrupt or truncated checkpoint ({type(e).__name__}: "
-                              f"{_short(e)})") from None
+                              f"{one_line(e)})") from None
     if not isinstance(raw, dict) or set(raw) != {"header", "state"}:
         raise CheckpointError(f"{path}: not an rfusion-jax checkpoint (no header and state)")
     try:
         header = json.loads(raw["header"])
     except (TypeError, ValueError) as e:
-        raise CheckpointError(f"{path}: unreadable header ({_short(e)})") from None
+        raise CheckpointError(f"{path}: unreadable header ({one_line(e)})") from None
     if not isinstance(header, dict):
         raise CheckpointError(f"{path}: the header is not a JSON object")
     if header.get("format") != FORMAT:
@@ -124,9 +130,3 @@ def flat_state(tree: Any) -> dict[str, np.ndarray]:
     """{key path: numpy array} for every leaf, in flattening order (any registered pytree)."""
     flat, _ = jax.tree_util.tree_flatten_with_path(jax.device_get(tree))
     return {jax.tree_util.keystr(p): np.asarray(x) for p, x in flat}
-
-
-def _short(e: Exception, limit: int = 200) -> str:
-    """An exception's message on one line, at most `limit` characters."""
-    text = " ".join(str(e).split())
-    return text if len(text) <= limit else text[:limit] + "..."

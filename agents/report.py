@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from agents.evaluate import STOPPING_CRITERIA, TAG_ORIENTATIONS_DEG
+from rfusion_jax.files import one_line, read_npz
 
 
 class ReportError(ValueError):
@@ -78,7 +79,7 @@ def read_json(path: str | Path, schema=None):
     except OSError as e:
         raise ReportError(f"{path}: cannot read it ({e.strerror or e})") from None
     except (UnicodeDecodeError, ValueError, RecursionError) as e:
-        raise ReportError(f"{path}: not JSON ({' '.join(str(e).split())[:160]})") from None
+        raise ReportError(f"{path}: not JSON ({one_line(e)})") from None
     why = "" if schema is None else _schema_problem(data, schema)
     if why:
         raise ReportError(f"{path}: {why}")
@@ -90,13 +91,11 @@ def read_episodes(path: str | Path) -> dict[str, np.ndarray]:
     missing, corrupt or holds anything but numeric or boolean arrays."""
     path = Path(path)
     try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
+        arrays = read_npz(path)
     except FileNotFoundError:
         raise ReportError(f"{path}: no such file (run `rfusion eval` first)") from None
-    except Exception as e:  # zipfile, zlib, numpy's header parser and the OS raise many types
-        raise ReportError(f"{path}: not a readable .npz ({type(e).__name__}: "
-                          f"{' '.join(str(e).split())[:160]})") from None
+    except ValueError as e:
+        raise ReportError(f"{path}: {e}") from None
     for k, a in arrays.items():
         if a.dtype.kind not in "biuf":
             raise ReportError(f"{path}: array {k!r} has dtype {a.dtype}, expected numbers")

@@ -42,7 +42,13 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from rfusion_jax.files import CHECKSUM_FIELD, checksum_problem, with_checksum, write_atomic
+from rfusion_jax.files import (
+    CHECKSUM_FIELD,
+    checksum_problem,
+    read_npz,
+    with_checksum,
+    write_atomic,
+)
 from rfusion_jax.types import (
     GEOM_BOX,
     GEOM_CAPSULE,
@@ -979,14 +985,11 @@ def load_bank(path: str | Path, expect_category: str | None = None, cfg=None) ->
     """
     path = Path(path)
     try:
-        with np.load(path, allow_pickle=False) as z:
-            raw = {k: z[k] for k in z.files}
+        raw = read_npz(path)
     except FileNotFoundError:
         raise BankError(path, "<file>", "no such file") from None
-    except Exception as e:  # zipfile, zlib, numpy's header parser and the OS raise many types
-        why = " ".join(str(e).split())[:200]
-        raise BankError(path, "<file>", f"not a readable .npz ({type(e).__name__}: {why})"
-                        ) from None
+    except ValueError as e:
+        raise BankError(path, "<file>", str(e)) from None
     if "header" not in raw:
         raise BankError(path, "header", "missing")
     h = raw["header"]

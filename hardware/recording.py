@@ -21,6 +21,8 @@ from typing import Any
 
 import numpy as np
 
+from rfusion_jax.files import one_line
+
 SESSION_FORMAT = "rfusion-jax-session"
 SESSION_VERSION = 1
 
@@ -155,8 +157,7 @@ def _arrays_problem(x: Any) -> str:
             try:
                 decode(x)
             except Exception as e:  # base64, zlib, dtype and reshape errors alike
-                return f"a recorded array does not decode ({type(e).__name__}: " \
-                       f"{' '.join(str(e).split())[:120]})"
+                return f"a recorded array does not decode ({type(e).__name__}: {one_line(e)})"
             return ""
         x = list(x.values())
     if isinstance(x, list):

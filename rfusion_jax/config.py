@@ -23,6 +23,8 @@ from typing import Any
 
 import yaml
 
+from rfusion_jax.files import one_line
+
 FILE_KEY = "<file>"  # the key of an error about a whole config file (unreadable, not YAML)
 
 
@@ -43,10 +45,9 @@ class ConfigError(ValueError):
         return ConfigError(self.key, self.value, self.why, source)
 
 
-def _brief(value: Any, limit: int = 120) -> str:
-    """`repr(value)` on one line, at most `limit` characters."""
-    text = " ".join(repr(value).split())
-    return text if len(text) <= limit else text[:limit] + "..."
+def _brief(value: Any) -> str:
+    """`repr(value)` on one line, at most 120 characters."""
+    return one_line(repr(value), 120)
 
 
 def _field(default: Any, doc: str, *, lo: float | None = None, hi: float | None = None,
@@ -710,8 +711,8 @@ def read_config_file(path: str | Path) -> dict:
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        what = " ".join(str(getattr(e, "problem", None) or e).split())
-        raise fail(f"not valid YAML: {what}{where}") from None
+        raise fail(f"not valid YAML: {one_line(getattr(e, 'problem', None) or e)}{where}"
+                   ) from None
     except RecursionError:
         raise fail("not valid YAML: nested too deeply") from None
     if data is None:

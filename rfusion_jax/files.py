@@ -21,6 +21,25 @@ import numpy as np
 CHECKSUM_FIELD = "sha256"
 
 
+def one_line(text: object, limit: int = 200) -> str:
+    """`str(text)` on one line (runs of whitespace, newlines included, become one space), cut
+    to `limit` characters: for an error message about a file."""
+    line = " ".join(str(text).split())
+    return line if len(line) <= limit else line[:limit] + "..."
+
+
+def read_npz(path: str | Path) -> dict[str, np.ndarray]:
+    """Every array of an `.npz`, without pickle. Raises FileNotFoundError, or ValueError with
+    one line saying why for anything else the archive, zlib or numpy's reader refuses."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except FileNotFoundError:
+        raise
+    except Exception as e:  # zipfile, zlib, numpy's header parser and the OS raise many types
+        raise ValueError(f"not a readable .npz ({type(e).__name__}: {one_line(e)})") from None
+
+
 def write_atomic(path: str | Path, data: bytes) -> Path:
     """Writes `data` to a temporary file beside `path`, syncs it, then renames it over `path`.
 

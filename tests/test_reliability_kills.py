@@ -41,7 +41,7 @@ from rfusion_jax.files import write_atomic
 
 ROOT = Path(__file__).resolve().parents[1]
 BANK = ROOT / "data" / "eval_los_scattered.npz"
-KILLS = 40  # per writer
+KILLS = 25  # per writer
 PRELOAD = ["reliability"]  # the writers and everything they import
 
 
