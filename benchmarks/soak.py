@@ -1,6 +1,6 @@
 """Soak: millions of auto-resetting search-environment steps, counting what must never happen.
 
-    python benchmarks/soak.py --steps 10000000 --num-envs 8192 --out docs/benchmarks/soak.json
+    python benchmarks/soak.py --steps 10000000 --num-envs 8192 --out docs/benchmarks/soak_gpu.json
     python benchmarks/soak.py --steps 20000 --config configs/smoke.yaml --num-envs 128   # CPU
 
 The steps are split evenly over every bank (the five evaluation categories, `data/eval_*.npz`,
@@ -15,7 +15,9 @@ greedy shipped policy (`--policy`). Each segment runs `--num-envs` environments 
 * `negative_travel`: steps whose travelled distance is negative or shrank within an episode.
 
 All must be zero (`all_zero`). The JSON (`--out`) is rewritten atomically after every chunk
-with the counts so far (`complete: false` until the last), so a run cut short keeps its result.
+with the counts so far (`complete: false` until the last), so a run cut short keeps its result;
+`steps_run` may exceed `--steps` by up to one chunk per segment (whole chunks only), and
+`elapsed_s` / `steps_per_second` include the compiles (one per slot count: 16 and 35).
 The environment is built from the policy's own config unless `--config` is given; `--set`
 overrides either.
 """
@@ -31,7 +33,6 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # `python benchmarks/soak.py` from any directory
@@ -166,7 +167,7 @@ def main(argv=None) -> dict:
                     help="environment steps in all (default: %(default)s)")
     ap.add_argument("--num-envs", type=int, default=8192,
                     help="environments stepped together (default: %(default)s)")
-    ap.add_argument("--chunk", type=int, default=32,
+    ap.add_argument("--chunk", type=int, default=16,
                     help="steps per jitted scan, between JSON updates (default: %(default)s)")
     ap.add_argument("--policy", type=Path, default=ROOT / "checkpoints" / "policy.msgpack",
                     help="the greedy policy (default: the shipped one)")
