@@ -16,7 +16,8 @@ greedy shipped policy (`--policy`). Each segment runs `--num-envs` environments 
 
 All must be zero (`all_zero`). The JSON (`--out`) is rewritten atomically after every chunk
 with the counts so far (`complete: false` until the last), so a run cut short keeps its result;
-`steps_run` may exceed `--steps` by up to one chunk per segment (whole chunks only), and
+`steps_run` may exceed `--steps` by up to one call (`--num-envs` x `--chunk` steps) per
+segment, and
 `elapsed_s` / `steps_per_second` include the compiles (one per slot count: 16 and 35).
 The environment is built from the policy's own config unless `--config` is given; `--set`
 overrides either.
