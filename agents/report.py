@@ -33,7 +33,8 @@ SUMMARY_SCHEMA = {
                       "median_vantage_points": _NUM, "success_rate": _NUM}},
 }
 REPORT_SCHEMA = {"rows": [{"quantity": str, "section": str, "ours": _OPT, "paper": _OPT,
-                           "ratio": _OPT, "n": int, "ci95": (list, type(None)), "unit": str}]}
+                           "ratio": _OPT, "n": int, "ci95": ([_OPT], type(None)),
+                           "unit": str}]}
 TABLE1_SCHEMA = {"orientations_deg": [_NUM],
                  "methods": {str: {"n": [int], "failed_rate": [_NUM], "median_error_m": [_OPT]}}}
 
@@ -41,9 +42,12 @@ TABLE1_SCHEMA = {"orientations_deg": [_NUM],
 def _schema_problem(value, schema, where: str = "") -> str:
     """'' when `value` has the shape of `schema`, else the first dotted field that has not.
 
-    A schema is a type or tuple of types; a list [s] (every element is s); a dict {key: s} of
-    required keys; or {str: s} (a mapping whose every value is s)."""
+    A schema is a type; a tuple of schemas (any one of them); a list [s] (every element is s);
+    a dict {key: s} of required keys; or {str: s} (a mapping whose every value is s)."""
     name = where or "<top>"
+    if isinstance(schema, tuple) and not all(isinstance(s, type) for s in schema):
+        problems = [_schema_problem(value, s, where) for s in schema]
+        return "" if "" in problems else problems[0]
     if isinstance(schema, list):
         if not isinstance(value, list):
             return f"field '{name}' must be a list"

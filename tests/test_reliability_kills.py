@@ -286,3 +286,43 @@ def test_rfusion_train_killed_at_random_resumes_to_the_uninterrupted_result(tmp_
     cb, sb = read_header(ckpt)
     assert ca == cb and sa.keys() == sb.keys()
     assert all(np.array_equal(sa[k], sb[k]) for k in sa)
+
+
+SMOKE_RESUME = ["train.checkpoint_interval=10", "train.eval_episodes=2"]
+
+
+class Killed(BaseException):
+    """Stands for SIGKILL at one exact instant (every file was written atomically before)."""
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not os.environ.get("RFUSION_SLOW_RELIABILITY"), reason="two smoke-sized "
+                    "training runs in process (about 2 min here); set RFUSION_SLOW_RELIABILITY=1")
+@pytest.mark.xfail(strict=True, reason="agents/trainer.py writes checkpoint.msgpack before "
+                   "policy.msgpack: killed between the two at the last chunk, --resume finds "
+                   "nothing left to train and keeps the previous chunk's policy")
+def test_train_killed_between_its_last_checkpoint_and_policy_resumes_to_the_same_policy(
+        tmp_path, monkeypatch):
+    import jax
+
+    from agents import trainer
+    from agents.dqn import load_policy
+    from rfusion_jax.config import load_config
+    cfg = load_config(ROOT / "configs" / "smoke.yaml", SMOKE_RESUME)
+    trainer.run_training(cfg, tmp_path / "full")
+    real = trainer.save_policy
+
+    def dies_at_the_last(path, network, params, cfg_, iteration, **kw):
+        if iteration == cfg.train.iterations:
+            raise Killed
+        return real(path, network, params, cfg_, iteration, **kw)
+    monkeypatch.setattr(trainer, "save_policy", dies_at_the_last)
+    with pytest.raises(Killed):
+        trainer.run_training(cfg, tmp_path / "cut")
+    monkeypatch.undo()
+    trainer.run_training(cfg, tmp_path / "cut", resume=True)
+    (a, ha), (b, hb) = (load_policy(tmp_path / d / "policy.msgpack")[2:]
+                        for d in ("full", "cut"))
+    assert hb["iteration"] == ha["iteration"]
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
