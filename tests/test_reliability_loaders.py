@@ -412,3 +412,24 @@ def test_cli_prints_one_line_naming_the_corrupt_file_and_exits_non_zero(tmp_path
     code = rfusion_cli.main([a.format(bad=path, tmp=tmp_path / "out") for a in argv])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and str(path) in err[0], err
+
+
+def test_cli_names_the_config_file_a_bad_key_came_from_among_several(tmp_path, capsys):
+    a, b = tmp_path / "a.yaml", tmp_path / "b.yaml"
+    a.write_text("train:\n  iterations: 5\n")
+    b.write_text("train:\n  batch_size: 0\n")
+    code = rfusion_cli.main(["config", "--config", str(a), "--config", str(b), "--set",
+                             "train.iterations=7"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "train.batch_size" in err[0] and str(b) in err[0]
+
+
+def test_no_loader_can_unpickle():
+    """No module imports pickle, and every np.load passes allow_pickle=False."""
+    import re
+    for package in ("rfusion_jax", "envs", "agents", "hardware", "benchmarks"):
+        for path in (ROOT / package).glob("*.py"):
+            text = path.read_text()
+            assert not re.search(r"^\s*(import|from)\s+(c?pickle|dill|joblib)\b", text, re.M), path
+            for call in re.findall(r"np\.load\([^)]*\)", text):
+                assert "allow_pickle=False" in call, (path, call)
