@@ -84,8 +84,8 @@ def read_header(path: str | Path) -> tuple[dict, Any]:
     version = header.get("format_version")
     if version != FORMAT_VERSION and version not in LEGACY_VERSIONS:
         raise CheckpointError(f"{path}: header field 'format_version' is {version!r}, this "
-                              f"code reads {FORMAT_VERSION} (and {LEGACY_VERSIONS} without a "
-                              f"checksum)")
+                              f"code reads {FORMAT_VERSION} (and "
+                              f"{', '.join(map(str, LEGACY_VERSIONS))} without a checksum)")
     state = raw["state"]
     if not isinstance(state, dict) or not all(isinstance(v, (np.ndarray, np.generic))
                                               for v in state.values()):
