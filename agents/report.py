@@ -526,28 +526,28 @@ def retrieval_rows(retrieval_dir) -> list[dict]:
 
 def read_retrieval_episodes(path: str | Path) -> dict[str, np.ndarray]:
     """The arrays of the retrieval evaluation's `episodes.npz`, checked: each category's
-    `rfusion` and `vision_only` groups and each injected-error group present hold matching
-    `success`, `picks` and `efficiency` arrays; `ReportError` naming the file otherwise."""
+    `rfusion` and `vision_only` groups hold matching `success` and `picks` arrays, each
+    injected-error group an `efficiency` array; `ReportError` naming the file otherwise."""
     from agents.retrieve import FIG10_ERRORS
     from envs.scenes import CATEGORIES
     ep = read_episodes(path)
-    groups = [f"{m}.{c}" for c in CATEGORIES if f"rfusion.{c}.success" in ep
-              for m in ("rfusion", "vision_only")]
-    groups += [f"injected_{100 * e:.0f}cm" for e in FIG10_ERRORS
-               if f"injected_{100 * e:.0f}cm.efficiency" in ep]
+    groups = {f"{m}.{c}": ("success", "picks") for c in CATEGORIES
+              if f"rfusion.{c}.success" in ep for m in ("rfusion", "vision_only")}
+    groups.update({f"injected_{100 * e:.0f}cm": ("efficiency",) for e in FIG10_ERRORS
+                   if f"injected_{100 * e:.0f}cm.efficiency" in ep})
     why = _episodes_problem(ep, groups) if groups else "holds no retrieval episodes"
     if why:
         raise ReportError(f"{path}: {why}")
     return ep
 
 
-def _episodes_problem(ep: dict[str, np.ndarray], groups: list[str]) -> str:
-    """'' when each group of episodes has 1-D `success`, `picks` and `efficiency` arrays of
-    one non-zero length, else what is wrong."""
-    for g in groups:
-        arrays = [ep.get(f"{g}.{k}") for k in ("success", "picks", "efficiency")]
+def _episodes_problem(ep: dict[str, np.ndarray], groups: dict[str, tuple[str, ...]]) -> str:
+    """'' when each group of episodes holds its named arrays, 1-D and of one non-zero length,
+    else what is wrong."""
+    for g, fields in groups.items():
+        arrays = [ep.get(f"{g}.{k}") for k in fields]
         if any(a is None for a in arrays):
-            return f"group {g!r} lacks one of its success, picks and efficiency arrays"
+            return f"group {g!r} lacks one of its arrays {list(fields)}"
         if {a.shape for a in arrays} != {arrays[0].shape} or arrays[0].ndim != 1 \
                 or not len(arrays[0]):
             return f"group {g!r}: arrays of shapes {[a.shape for a in arrays]}, expected one " \
