@@ -69,12 +69,14 @@ OUTCOMES: Counter = Counter()  # (loader, corruption kind, outcome) -> variants,
 
 
 def dump_outcomes(path: str | None) -> None:
-    """Writes `OUTCOMES` as JSON lines to `path` (when given: the counts for the issue's note)."""
+    """Appends `OUTCOMES` as JSON lines to `path` (when given: the counts for the issue's
+    note), then clears them, so that each test module writes its own."""
     if path:
         with open(path, "a") as f:
             for (loader, kind, outcome), n in sorted(OUTCOMES.items()):
                 f.write(json.dumps({"loader": loader, "variant": kind, "outcome": outcome,
                                     "count": n}) + "\n")
+    OUTCOMES.clear()
 
 
 # --- the writers, each writing versions 1, 2, ... of its file until killed ---------------------
