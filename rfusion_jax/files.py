@@ -9,9 +9,11 @@ and bytes, so that a flipped bit anywhere in the content is caught on load.
 
 from __future__ import annotations
 
+import glob
 import hashlib
 import json
 import os
+import socket
 import tempfile
 from collections.abc import Mapping
 from pathlib import Path
@@ -45,12 +47,15 @@ def write_atomic(path: str | Path, data: bytes) -> Path:
 
     A crash leaves either the old file or the new one, never a torn one. A failed write (a full
     disk, no permission) removes the temporary file, leaves the previous `path` unchanged and
-    raises an `OSError` whose message names `path` and says so.
+    raises an `OSError` whose message names `path` and says so. The temporary file of a writer
+    that was killed (it cannot clean up) is removed by the next write of `path` on this host.
     """
     path = Path(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        remove_stale_temporaries(path)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=_temporary_prefix(path) +
+                                   f"{os.getpid()}.", suffix=".tmp")
     except OSError as e:
         raise OSError(e.errno, f"cannot write {path}: {e.strerror or e}") from None
     try:
@@ -70,6 +75,34 @@ def write_atomic(path: str | Path, data: bytes) -> Path:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+def _temporary_prefix(path: Path) -> str:
+    """`.NAME.HOST.`: the temporary files of `path` written on this host (then PID.RANDOM.tmp)."""
+    return f".{path.name}.{socket.gethostname()}."
+
+
+def remove_stale_temporaries(path: str | Path) -> int:
+    """Removes the temporary files of `path` left on this host by writers no longer running
+    (killed mid-write); returns how many."""
+    path = Path(path)
+    prefix, removed = _temporary_prefix(path), 0
+    for tmp in path.parent.glob(glob.escape(prefix) + "*.tmp"):
+        pid = tmp.name[len(prefix):].split(".")[0]
+        if pid.isdigit() and not _running(int(pid)):
+            tmp.unlink(missing_ok=True)
+            removed += 1
+    return removed
+
+
+def _running(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
 
 
 def canonical_json(header: Mapping) -> str:

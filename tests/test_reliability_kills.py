@@ -81,11 +81,11 @@ def forkserver():
 
 
 def _stale_temporaries(d: Path) -> int:
-    """Temporary files a kill left (it landed inside a write); removed."""
-    stale = list(d.glob(".*.tmp"))
-    for p in stale:
-        p.unlink()
-    return len(stale)
+    """Temporary files a kill left (it landed inside a write): at most the last kill's, since
+    the next writer's first write removes those of dead writers (`remove_stale_temporaries`)."""
+    stale = len(list(d.glob(".*.tmp")))
+    assert stale <= 1, f"{stale} temporary files: those of killed writers accumulate"
+    return stale
 
 
 def test_killed_checkpoint_writer_leaves_a_complete_loadable_checkpoint(tmp_path):
@@ -145,6 +145,20 @@ def test_killed_recorder_leaves_every_complete_event_readable(tmp_path):
         lengths.add(len(events))
     OUTCOMES["recording", "SIGKILL", "inside a line"] += cut
     assert len(lengths) > 1, "every kill came at the same event: the test tests nothing"
+
+
+def test_a_write_removes_the_temporaries_of_dead_writers_only(tmp_path):
+    import socket
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True).stdout.strip()
+    host = socket.gethostname()
+    stale = tmp_path / f".summary.json.{host}.{dead}.abc.tmp"
+    live = tmp_path / f".summary.json.{host}.{os.getpid()}.def.tmp"
+    other = tmp_path / f".summary.json.another-host.{dead}.ghi.tmp"
+    for p in (stale, live, other):
+        p.write_bytes(b"half a file")
+    write_atomic(tmp_path / "summary.json", b"{}")
+    assert not stale.exists() and live.exists() and other.exists()
 
 
 # --- a recording cut mid-line, replayed ---------------------------------------------------------
