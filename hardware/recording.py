@@ -21,6 +21,8 @@ from typing import Any
 
 import numpy as np
 
+from rfusion_jax.files import one_line
+
 SESSION_FORMAT = "rfusion-jax-session"
 SESSION_VERSION = 1
 
@@ -99,20 +101,35 @@ class MemoryRecorder:
 
 
 def read_session(path: str | Path) -> tuple[dict, list[dict]]:
-    """(header, events) of a session file, checking its format and version."""
+    """(header, events) of a session file, checking its format, version and every event.
+
+    A torn last line (the run died while writing it) is dropped: the session is read up to its
+    last complete event. Anything else that is not what `Recorder` writes (bytes that are not
+    UTF-8, a line that is not a JSON object with a string `kind`, an array that does not decode)
+    raises `SessionError` naming the file and the line.
+    """
     path = Path(path)
     try:
-        lines = path.read_text(encoding="utf-8").splitlines()
+        blob = path.read_bytes()
     except FileNotFoundError:
         raise SessionError(f"{path}: no such session file") from None
+    except OSError as e:
+        raise SessionError(f"{path}: cannot read it ({e.strerror or e})") from None
+    lines = blob.split(b"\n")
+    if lines and lines[-1] == b"":
+        lines.pop()  # the file ends with a complete line
     events = []
     for i, line in enumerate(lines):
         try:
-            events.append(json.loads(line))
-        except json.JSONDecodeError:
+            event = json.loads(line.decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError):
             if i == len(lines) - 1:  # a torn last line: the run died while writing it
                 break
-            raise SessionError(f"{path}: line {i + 1} is not JSON") from None
+            raise SessionError(f"{path}: line {i + 1} is not a JSON line of UTF-8 text") from None
+        why = event_problem(event)
+        if why:
+            raise SessionError(f"{path}: line {i + 1}: {why}")
+        events.append(event)
     if not events or events[0].get("kind") != "header":
         raise SessionError(f"{path}: no session header on the first line")
     header = events[0]
@@ -123,3 +140,29 @@ def read_session(path: str | Path) -> tuple[dict, list[dict]]:
         raise SessionError(f"{path}: header field 'version' is {header.get('version')!r}, "
                            f"this code reads {SESSION_VERSION}")
     return header, events[1:]
+
+
+def event_problem(event: Any) -> str:
+    """'' when `event` is shaped as `Recorder` writes it (a JSON object with a string `kind`,
+    every recorded array decodable), else what is wrong."""
+    if not isinstance(event, dict) or not isinstance(event.get("kind"), str):
+        return "not an event (a JSON object with a string 'kind')"
+    return _arrays_problem(event)
+
+
+def _arrays_problem(x: Any) -> str:
+    """'' when every recorded array inside `x` decodes to its dtype and shape."""
+    if isinstance(x, dict):
+        if "__array__" in x:
+            try:
+                decode(x)
+            except Exception as e:  # base64, zlib, dtype and reshape errors alike
+                return f"a recorded array does not decode ({type(e).__name__}: {one_line(e)})"
+            return ""
+        x = list(x.values())
+    if isinstance(x, list):
+        for v in x:
+            why = _arrays_problem(v)
+            if why:
+                return why
+    return ""
