@@ -194,11 +194,12 @@ def run_grasp_training(cfg: Config, out_dir: Path, resume: bool = False,
                       "wall_s": time.perf_counter() - t0}
             with open(out_dir / "metrics.jsonl", "a") as f:
                 f.write(json.dumps(record) + "\n")
-            save(ckpt, {"params": params, "opt_state": opt_state, "step": jnp.int32(done)},
-                 {**header, "step": done})
+            # the weights first, then the checkpoint that marks the step done (as rfusion train)
             save_ggcnn(out_dir / WEIGHTS, params, cfg,
                        {"step": done, "validation": {k: v for k, v in record.items()
                                                      if k.startswith("val_")}})
+            save(ckpt, {"params": params, "opt_state": opt_state, "step": jnp.int32(done)},
+                 {**header, "step": done})
             if on_progress is not None:
                 on_progress(record)
     if not record:  # resumed a finished run: its last validation

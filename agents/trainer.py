@@ -118,11 +118,12 @@ def run_training(cfg: Config, out_dir: Path, resume: bool = False,
                     if _scalar(v) and np.isfinite(v):
                         writer.add_scalar(k, v, int(m["env_steps"]))
                 writer.flush()
-            save(ckpt, state, {**header, "iteration": done})
-            # The latest policy too, so that an interrupted run still leaves one to use.
+            # The latest policy first, then the checkpoint that marks the chunk done: killed
+            # between the two, --resume redoes the chunk and rewrites both.
             save_policy(out_dir / POLICY, train.network, state.params, cfg, done,
                         extra={"eval": last_eval, "eval_bank": t.eval_bank,
                                "init_policy": header.get("init_policy")})
+            save(ckpt, state, {**header, "iteration": done})
         if on_chunk is not None:
             on_chunk(record)
     return last_eval or {}

@@ -89,7 +89,7 @@ def make_chunk(env: SearchEnv, policy, num_envs: int, chunk: int):
     """`run(key, state, tasks, greedy) -> (state, counts)`: `chunk` auto-reset steps of every
     environment, actions from `policy` when `greedy` (traced: one compile for both sources),
     else uniform; each next episode is a uniformly drawn episode of `tasks`."""
-    step = jax.vmap(auto_reset(env))
+    step = auto_reset(env, num_envs)  # batched; every finished episode restarts at once
     act = jax.vmap(policy)
     n_tasks = lambda tasks: jax.tree.leaves(tasks)[0].shape[0]  # noqa: E731
 
@@ -101,8 +101,7 @@ def make_chunk(env: SearchEnv, policy, num_envs: int, chunk: int):
             action = jnp.where(greedy, act(obs), random).astype(jnp.int32)
             pick = jax.random.randint(k_task, (num_envs,), 0, n_tasks(tasks))
             nxt = jax.tree.map(lambda x: x[pick], tasks)
-            new, obs2, reward, done, info = step(jax.random.split(k_step, num_envs), state,
-                                                 action, nxt)
+            new, obs2, reward, done, info, _ = step(k_step, state, action, nxt)
             return (new, obs2), step_counts(env.cfg, state, new, obs2, reward, done, info)
         (state, obs), counts = jax.lax.scan(body, (state, obs), jax.random.split(key, chunk))
         return state, obs, jax.tree.map(jnp.sum, counts)

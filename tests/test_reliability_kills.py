@@ -312,9 +312,6 @@ class Killed(BaseException):
 @pytest.mark.slow
 @pytest.mark.skipif(not os.environ.get("RFUSION_SLOW_RELIABILITY"), reason="two smoke-sized "
                     "training runs in process (about 2 min here); set RFUSION_SLOW_RELIABILITY=1")
-@pytest.mark.xfail(strict=True, reason="agents/trainer.py writes checkpoint.msgpack before "
-                   "policy.msgpack: killed between the two at the last chunk, --resume finds "
-                   "nothing left to train and keeps the previous chunk's policy")
 def test_train_killed_between_its_last_checkpoint_and_policy_resumes_to_the_same_policy(
         tmp_path, monkeypatch):
     import jax
