@@ -179,17 +179,22 @@ def test_stratified_sample_covers_the_mask():
     assert not bool(ok)
 
 
+# The restart logic does not depend on the camera: without it the step compiles in a fraction
+NO_VISION_ENV = SearchEnv(load_config(ROOT / "configs/smoke.yaml", ["env.use_vision=false"]))
+_OBS = jax.jit(jax.vmap(NO_VISION_ENV.observation))
+
+
 def _auto_reset_run(num_envs: int, num_resets: int, steps: int, seed: int = 0):
     """Random actions through `auto_reset` over the 16 random tasks, drawn uniformly for each
     start; per step (states before, states after, obs, reward, done, live, next task indices)."""
     from envs.search import auto_reset
 
-    step = jax.jit(auto_reset(ENV, num_resets))
+    step = jax.jit(auto_reset(NO_VISION_ENV, num_resets))
     key = jax.random.PRNGKey(seed)
     n_tasks = jax.tree.leaves(TASKS)[0].shape[0]
     pick = lambda k, n: jax.random.randint(k, (n,), 0, n_tasks)
     idx = pick(key, num_envs)
-    states, _ = jax.jit(jax.vmap(ENV.reset))(jax.random.split(key, num_envs),
+    states, _ = jax.jit(jax.vmap(NO_VISION_ENV.reset))(jax.random.split(key, num_envs),
                                              jax.tree.map(lambda x: x[idx], TASKS))
     trace = []
     for i in range(steps):
@@ -228,8 +233,7 @@ def test_auto_reset_with_few_starts_keeps_every_episode_fresh_and_whole():
         over = np.asarray(after.done) | (np.asarray(after.t) == 1)
         assert len(new) == min(int(over.sum()), 2)  # every start is used while any is over
         np.testing.assert_array_equal(_task_of(after.task.tag[new]), np.asarray(nxt)[:len(new)])
-        np.testing.assert_allclose(np.asarray(obs)[new],
-                                   np.asarray(jax.vmap(ENV.observation)(after))[new])
+        np.testing.assert_allclose(np.asarray(obs)[new], np.asarray(_OBS(after))[new])
         started_tasks += list(np.asarray(nxt)[:len(new)])
         starts += [np.asarray(after.wrists[i, 0]) for i in new]
     assert waited > 0, "the test needs environments that wait"
