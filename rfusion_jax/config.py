@@ -549,7 +549,8 @@ class HardwareConfig(_Section):
     range_offset: float = _field(0.0, "system delay (cables) subtracted from round trips (m)")
     bladerf_reader_serial: str = _field("", "experimental, unused: BladeRF running the Gen2 reader")
     bladerf_hopper_serial: str = _field("", "experimental, unused: BladeRF that hops (§6.1)")
-    bladerf_sample_rate: float = _field(4e6, "experimental, unused: BladeRF sample rate (Hz)", lo=0.0, lo_open=True)
+    bladerf_sample_rate: float = _field(4e6, "experimental, unused: BladeRF sample rate (Hz)",
+                                        lo=0.0, lo_open=True)
     bladerf_samples: int = _field(60_000, "experimental, unused: BladeRF samples per hop", lo=64)
     bladerf_max_low_snr: int = _field(10, "experimental, unused: repeat a BladeRF sweep with "
                                       "more hops below the SNR threshold (§6.1)", lo=0)

@@ -1,7 +1,6 @@
 """The DQN pieces against plain references, the jitted loop end to end, checkpoints, resume."""
 
 import collections
-import dataclasses
 import json
 from pathlib import Path
 
@@ -12,19 +11,15 @@ import pytest
 
 from agents.checkpoint import CheckpointError, load, read_header, save
 from agents.dqn import (
-    HParams,
     QNetwork,
     epsilon,
     load_policy,
-    make_train,
     replay_add,
     replay_init,
     replay_sample,
     save_policy,
     td_loss,
-    training_config,
 )
-from envs.scenes import load_bank
 from envs.search import OBS_SIZE
 from rfusion_jax.config import load_config
 
@@ -82,54 +77,6 @@ def test_epsilon_decays_linearly_then_holds():
         expect = t.eps_start + min(it / horizon, 1) * (t.eps_end - t.eps_start)
         assert float(epsilon(CFG, jnp.float32(it), jnp.float32(t.eps_end))) == pytest.approx(
             expect, abs=1e-6)
-
-
-@pytest.fixture(scope="module")
-def tasks():
-    bank = load_bank(ROOT / "data/train.npz", expect_category="train")
-    scenes, targets = bank.episodes()
-    return bank.tasks(scenes[:16], targets[:16])
-
-
-def test_train_runs_jitted_and_learns_something(tasks):
-    reports = []
-    train = make_train(CFG, tasks, report=lambda m: reports.append(float(m["iteration"])))
-    carry0 = jax.jit(train.init)(jax.random.PRNGKey(0))
-    carry, summary = jax.jit(train)(jax.random.PRNGKey(0))
-    jax.effects_barrier()
-    assert reports == [5.0, 10.0, 15.0, 20.0]  # progress through jax.debug.callback
-    assert int(carry.iteration) == CFG.train.iterations
-    # one transition per environment step, except from environments waiting for a fresh start
-    steps = CFG.train.iterations * CFG.train.num_envs
-    live = steps * (1.0 - float(summary["waiting_fraction"]))
-    assert int(carry.replay.size) == round(live) and int(carry.replay.size) > steps // 2
-    for leaf in jax.tree.leaves(carry.params):
-        assert np.all(np.isfinite(np.asarray(leaf)))
-    changed = jax.tree.map(lambda a, b: bool(jnp.any(a != b)), carry.params, carry0.params)
-    assert any(jax.tree.leaves(changed))  # gradient steps happened after min_buffer
-    assert np.isfinite(float(summary["loss"])) and float(summary["episodes"]) > 0
-
-
-def test_training_episodes_stop_under_the_training_rule(tasks):
-    cfg = load_config(ROOT / "configs/smoke.yaml",
-                      ["train.stop_tol=0.02", "train.stop_consecutive=3"])
-    trained = make_train(cfg, tasks).env.cfg
-    assert (trained.localize.stop_tol, trained.localize.stop_consecutive) == (0.02, 3)
-    assert dataclasses.replace(trained, localize=cfg.localize) == cfg  # nothing else differs
-    assert training_config(cfg).localize != cfg.localize
-    assert training_config(CFG) == CFG  # same rule in smoke.yaml: the same environment
-
-
-def test_sweep_over_seeds_and_learning_rates_in_one_compile(tasks):
-    train = make_train(CFG, tasks)
-    hp = HParams.from_config(CFG)
-    hps = jax.tree.map(lambda x: jnp.stack([x, x]), hp).replace(
-        learning_rate=jnp.array([1e-3, 1e-2]))
-    keys = jax.random.split(jax.random.PRNGKey(0), 2)
-    carry, summary = jax.jit(jax.vmap(train))(keys, hps)
-    w = [np.asarray(jax.tree.leaves(carry.params)[0][i]) for i in range(2)]
-    assert not np.allclose(w[0], w[1])
-    assert summary["loss"].shape == (2,)
 
 
 def test_checkpoints_round_trip_and_refuse_bad_files(tmp_path):

@@ -1,0 +1,66 @@
+"""The jitted DQN loop end to end on smoke-sized environments: progress, replay, learning,
+the training stopping rule and a sweep in one compile (a file of its own so that the suite's
+workers share the heavy training tests evenly)."""
+
+import dataclasses
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from agents.dqn import HParams, make_train, training_config
+from envs.scenes import load_bank
+from rfusion_jax.config import load_config
+
+ROOT = Path(__file__).resolve().parents[1]
+CFG = load_config(ROOT / "configs/smoke.yaml", ["train.log_interval=5"])
+
+
+@pytest.fixture(scope="module")
+def tasks():
+    bank = load_bank(ROOT / "data/train.npz", expect_category="train")
+    scenes, targets = bank.episodes()
+    return bank.tasks(scenes[:16], targets[:16])
+
+
+def test_train_runs_jitted_and_learns_something(tasks):
+    reports = []
+    train = make_train(CFG, tasks, report=lambda m: reports.append(float(m["iteration"])))
+    carry0 = jax.jit(train.init)(jax.random.PRNGKey(0))
+    carry, summary = jax.jit(train)(jax.random.PRNGKey(0))
+    jax.effects_barrier()
+    assert reports == [5.0, 10.0, 15.0, 20.0]  # progress through jax.debug.callback
+    assert int(carry.iteration) == CFG.train.iterations
+    # one transition per environment step, except from environments waiting for a fresh start
+    steps = CFG.train.iterations * CFG.train.num_envs
+    live = steps * (1.0 - float(summary["waiting_fraction"]))
+    assert int(carry.replay.size) == round(live) and int(carry.replay.size) > steps // 2
+    for leaf in jax.tree.leaves(carry.params):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+    changed = jax.tree.map(lambda a, b: bool(jnp.any(a != b)), carry.params, carry0.params)
+    assert any(jax.tree.leaves(changed))  # gradient steps happened after min_buffer
+    assert np.isfinite(float(summary["loss"])) and float(summary["episodes"]) > 0
+
+
+def test_training_episodes_stop_under_the_training_rule(tasks):
+    cfg = load_config(ROOT / "configs/smoke.yaml",
+                      ["train.stop_tol=0.02", "train.stop_consecutive=3"])
+    trained = make_train(cfg, tasks).env.cfg
+    assert (trained.localize.stop_tol, trained.localize.stop_consecutive) == (0.02, 3)
+    assert dataclasses.replace(trained, localize=cfg.localize) == cfg  # nothing else differs
+    assert training_config(cfg).localize != cfg.localize
+    assert training_config(CFG) == CFG  # same rule in smoke.yaml: the same environment
+
+
+def test_sweep_over_seeds_and_learning_rates_in_one_compile(tasks):
+    train = make_train(CFG, tasks)
+    hp = HParams.from_config(CFG)
+    hps = jax.tree.map(lambda x: jnp.stack([x, x]), hp).replace(
+        learning_rate=jnp.array([1e-3, 1e-2]))
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    carry, summary = jax.jit(jax.vmap(train))(keys, hps)
+    w = [np.asarray(jax.tree.leaves(carry.params)[0][i]) for i in range(2)]
+    assert not np.allclose(w[0], w[1])
+    assert summary["loss"].shape == (2,)
