@@ -19,7 +19,6 @@ The reward is recomputed from the environment's `info` with the traced weights o
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Callable
 from typing import Any
 
@@ -28,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from envs.search import OBS_SIZE, SearchEnv, SearchState, Task, auto_reset
+from envs.search import OBS_SIZE, SearchEnv, SearchState, Task, auto_reset, resets_per_step
 from rfusion_jax.config import Config
 from rfusion_jax.reward import episode_reward
 from rfusion_jax.types import pytree_dataclass
@@ -162,13 +161,6 @@ def env_sharding(num_envs: int) -> Callable[[Any], Any]:
     return constrain
 
 
-def resets_per_step(cfg: Config) -> int:
-    """Fresh episode starts computed per training iteration: `train.reset_fraction` of the
-    environments, at least one (`envs.search.auto_reset`)."""
-    t = cfg.train
-    return max(1, min(t.num_envs, math.ceil(t.reset_fraction * t.num_envs)))
-
-
 def training_config(cfg: Config) -> Config:
     """`cfg` with the training episodes' stopping rule (`train.stop_tol`,
     `train.stop_consecutive`) in place of the deployed one (`localize`, §8.2).
@@ -201,8 +193,8 @@ def make_train(cfg: Config, tasks: Task, env: SearchEnv | None = None,
     network = QNetwork(env.num_actions, tuple(t.hidden))
     shard = env_sharding(t.num_envs)
     n_tasks = jax.tree.leaves(tasks)[0].shape[0]
-    num_resets = resets_per_step(cfg)
-    env_step = auto_reset(env, num_resets)
+    num_resets = resets_per_step(t.reset_fraction, t.num_envs)
+    env_step = auto_reset(env)
 
     def pick_tasks(key, n):
         idx = jax.random.randint(key, (n,), 0, n_tasks)

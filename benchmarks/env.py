@@ -32,7 +32,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.scenes import load_bank
-from envs.search import SearchEnv, antennas, auto_reset, camera_pose, range_with_rotation
+from envs.search import (
+    SearchEnv,
+    antennas,
+    auto_reset,
+    camera_pose,
+    range_with_rotation,
+    resets_per_step,
+)
 from rfusion_jax.camera import pixel_rays, render_depth
 from rfusion_jax.cloud import carve, voxel_centres
 from rfusion_jax.config import config_hash, load_config
@@ -79,7 +86,7 @@ def parts(env: SearchEnv, bank, batch: int, seed: int):
     keys = jax.random.split(jax.random.PRNGKey(seed), batch)
     state, _ = jax.jit(jax.vmap(env.reset))(keys, tasks)
     actions = jnp.asarray(rng.integers(env.num_actions, size=batch), jnp.int32)
-    resets = max(1, min(batch, math.ceil(cfg.train.reset_fraction * batch)))
+    resets = resets_per_step(cfg.train.reset_fraction, batch)
     next_tasks = {r: bank.tasks(scenes[(j := pick(r))], targets[j]) for r in {resets, batch}}
     cam_pos, cam_rot = jax.vmap(lambda w, y: camera_pose(cfg, w, y))(state.wrist, state.yaw)
     c = cfg.camera
@@ -90,8 +97,8 @@ def parts(env: SearchEnv, bank, batch: int, seed: int):
                                                         s.wrist, s.yaw)[0])(state, keys)
     return {
         "step": (jax.vmap(env.step), (keys, state, actions)),
-        "auto_reset": (auto_reset(env, resets), (keys[0], state, actions, next_tasks[resets])),
-        "full_reset": (auto_reset(env, batch), (keys[0], state, actions, next_tasks[batch])),
+        "auto_reset": (auto_reset(env), (keys[0], state, actions, next_tasks[resets])),
+        "full_reset": (auto_reset(env), (keys[0], state, actions, next_tasks[batch])),
         "render_depth": (render, (state.task.scene, cam_pos, cam_rot)),
         "fuse": (jax.vmap(env._fuse), (keys, state)),
         "carve": (jax.vmap(lambda p, d, cp, cr, pl: carve(env.grid, p, d, env.intrinsics, cp,

@@ -89,7 +89,7 @@ def make_chunk(env: SearchEnv, policy, num_envs: int, chunk: int):
     """`run(key, state, tasks, greedy) -> (state, counts)`: `chunk` auto-reset steps of every
     environment, actions from `policy` when `greedy` (traced: one compile for both sources),
     else uniform; each next episode is a uniformly drawn episode of `tasks`."""
-    step = auto_reset(env, num_envs)  # batched; every finished episode restarts at once
+    step = auto_reset(env)  # given num_envs next tasks: every finished episode restarts at once
     act = jax.vmap(policy)
     n_tasks = lambda tasks: jax.tree.leaves(tasks)[0].shape[0]  # noqa: E731
 

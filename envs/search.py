@@ -28,6 +28,8 @@ sampling rather than on every voxel.
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 
@@ -371,12 +373,18 @@ class SearchEnv:
         return new, self.observation(new), reward, new.done, info
 
 
-def auto_reset(env: SearchEnv, num_resets: int):
-    """A batched step that restarts finished episodes from `num_resets` fresh starts per step
-    (for training; the optimistic reset of purejaxql / Craftax, made exact).
+def resets_per_step(fraction: float, batch: int) -> int:
+    """Fresh starts `auto_reset` is given per step for a batch: `fraction` of it, at least one
+    (`train.reset_fraction`)."""
+    return max(1, min(batch, math.ceil(fraction * batch)))
+
+
+def auto_reset(env: SearchEnv):
+    """A batched step that restarts finished episodes from a few fresh starts per step (for
+    training; the optimistic reset of purejaxql / Craftax, made exact).
 
     `step(key, states, actions, next_tasks) -> (states, obs, reward, done, info, live)` over a
-    batch of B environments, with `next_tasks` a batch of `num_resets` tasks (static R <= B):
+    batch of B environments, with `next_tasks` a batch of R <= B tasks (`resets_per_step`):
     every step computes R `env.reset`s, on the given tasks with fresh keys, and hands them to
     the first R environments whose episode is over, in batch order. An environment whose
     episode is over and which got no fresh start waits, unchanged, for one in a later step; so
@@ -388,9 +396,8 @@ def auto_reset(env: SearchEnv, num_resets: int):
     """
     def step(key, states, actions, next_tasks):
         batch, resets = actions.shape[0], jax.tree.leaves(next_tasks)[0].shape[0]
-        if resets != num_resets or resets > batch:
-            raise ValueError(f"{resets} next tasks for {num_resets} resets of {batch} "
-                             f"environments")
+        if resets > batch:
+            raise ValueError(f"{resets} next tasks for a batch of {batch} environments")
         k_step, k_reset = jax.random.split(key)
         live = ~states.done
         states, obs, reward, over, info = jax.vmap(env.step)(jax.random.split(k_step, batch),

@@ -20,7 +20,7 @@ import chex
 import jax
 import jax.numpy as jnp
 
-from rfusion_jax.camera import deproject
+from rfusion_jax.camera import deproject, to_frame
 from rfusion_jax.config import FusionConfig, WorkspaceConfig
 from rfusion_jax.types import Intrinsics, VoxelGrid
 
@@ -155,9 +155,7 @@ def view_keep(grid: VoxelGrid, depth: jax.Array, intrinsics: Intrinsics, cam_pos
     chex.assert_shape([depth], (intrinsics.height, intrinsics.width))
     margin = carve_margin(grid) if margin is None else margin
     rel = voxel_centres(grid) - cam_pos
-    # optical frame Rᵀ(c − p), by components: elementwise, so it fuses with the projection
-    x, y, z = (rel[:, 0] * cam_rot[0, k] + rel[:, 1] * cam_rot[1, k] + rel[:, 2] * cam_rot[2, k]
-               for k in range(3))
+    x, y, z = to_frame(cam_rot, [rel[:, k] for k in range(3)])          # optical frame Rᵀ(c − p)
     in_front = z > 1e-6
     z_safe = jnp.where(in_front, z, 1.0)
     u = jnp.round(intrinsics.fx * x / z_safe + intrinsics.cx)

@@ -19,7 +19,7 @@ import chex
 import jax
 import jax.numpy as jnp
 
-from rfusion_jax.rf import round_trip_distance
+from rfusion_jax.rf import round_trip_distance, squared_norm
 from rfusion_jax.types import RangeReading
 
 
@@ -83,10 +83,8 @@ def candidate_mask(possible: jax.Array, voxel_centres: jax.Array, tx: jax.Array,
 
 
 def _sq_dist(points: jax.Array, centres: jax.Array) -> jax.Array:
-    """(P, k) squared distances, without cancellation trouble at small scales (summed by
-    components, which fuses)."""
-    diff = points[:, None, :] - centres[None, :, :]
-    return sum(diff[..., j] * diff[..., j] for j in range(diff.shape[-1]))
+    """(P, k) squared distances, without cancellation trouble at small scales."""
+    return squared_norm(points[:, None, :] - centres[None, :, :])
 
 
 def kmeans_plus_plus(key: jax.Array, points: jax.Array, mask: jax.Array, k: int) -> jax.Array:

@@ -16,15 +16,16 @@ from rfusion_jax.types import RangeReading
 _EPS = 1e-12
 
 
-def safe_norm(x: jax.Array, axis: int = -1) -> jax.Array:
-    """‖x‖ along `axis` with a finite gradient at 0.
+def squared_norm(x: jax.Array) -> jax.Array:
+    """‖x‖² over the last axis, summed component by component (the axis is short: 3 in every
+    use): an elementwise sum that XLA fuses with its neighbours, where a reduction over a short
+    minor axis runs as a slow loop of its own (40x slower over the voxel grid on a CPU)."""
+    return sum(x[..., k] * x[..., k] for k in range(x.shape[-1]))
 
-    The squares are summed component by component (the axis is short: 3 in every use), an
-    elementwise sum that XLA fuses with its neighbours, where a reduction over a short minor
-    axis runs as a slow loop of its own (40x slower over the voxel grid on a CPU).
-    """
-    x = jnp.moveaxis(x, axis, -1)
-    sq = sum(x[..., k] * x[..., k] for k in range(x.shape[-1]))
+
+def safe_norm(x: jax.Array, axis: int = -1) -> jax.Array:
+    """‖x‖ along `axis` with a finite gradient at 0 (`squared_norm`)."""
+    sq = squared_norm(jnp.moveaxis(x, axis, -1))
     return jnp.where(sq > _EPS, jnp.sqrt(jnp.maximum(sq, _EPS)), 0.0)
 
 

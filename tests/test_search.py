@@ -189,7 +189,7 @@ def _auto_reset_run(num_envs: int, num_resets: int, steps: int, seed: int = 0):
     start; per step (states before, states after, obs, reward, done, live, next task indices)."""
     from envs.search import auto_reset
 
-    step = jax.jit(auto_reset(NO_VISION_ENV, num_resets))
+    step = jax.jit(auto_reset(NO_VISION_ENV))
     key = jax.random.PRNGKey(seed)
     n_tasks = jax.tree.leaves(TASKS)[0].shape[0]
     pick = lambda k, n: jax.random.randint(k, (n,), 0, n_tasks)
