@@ -23,8 +23,9 @@ import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent
-DEFAULT_CONFIG = ROOT / "configs" / "default.yaml"
+from rfusion_jax.files import REPO_ROOT
+
+DEFAULT_CONFIG = REPO_ROOT / "configs" / "default.yaml"
 
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
@@ -54,10 +55,10 @@ def cmd_demo(args) -> int:
     import jax
     import numpy as np
 
-    from agents.baselines import array_scan
-    from agents.dqn import greedy_policy, load_policy
-    from agents.evaluate import greedy_episode
-    from agents.retrieve import GRASPING, demo_retrieval
+    from agents.evaluation.retrieval import GRASPING, demo_retrieval
+    from agents.search.baselines import array_scan
+    from agents.search.dqn import greedy_policy, load_policy
+    from agents.search.rollout import greedy_episode
     from envs.scenes import CATEGORIES, load_bank
     from envs.search import SearchEnv
     from rfusion_jax.config import load_config, with_sections
@@ -84,7 +85,7 @@ def cmd_demo(args) -> int:
           f"{'vantage points':>15}")
     totals = {m: {"error": [], "travelled": []} for m in methods}
     for c, category in enumerate(CATEGORIES):
-        bank = load_bank(ROOT / "data" / f"eval_{category}.npz", expect_category=category)
+        bank = load_bank(REPO_ROOT / "data" / f"eval_{category}.npz", expect_category=category)
         scenes, targets = bank.episodes()
         n = min(args.episodes, len(scenes))
         tasks = bank.tasks(scenes[:n], targets[:n])
@@ -102,7 +103,8 @@ def cmd_demo(args) -> int:
           f"{100 * np.median(totals['rfusion']['error']):.1f} cm against "
           f"{100 * np.median(totals['array scan']['error']):.1f} cm")
 
-    bank = load_bank(ROOT / "data" / "eval_nlos_two_piles.npz", expect_category="nlos_two_piles")
+    bank = load_bank(REPO_ROOT / "data" / "eval_nlos_two_piles.npz",
+                     expect_category="nlos_two_piles")
     print(f"3. Localize, declutter and retrieve (§5) on NLOS two-pile scene {args.scene}, with "
           f"the policy and GG-CNN ({args.ggcnn}) (compiling ...)", flush=True)
     result = demo_retrieval(cfg, network, params, args.ggcnn, bank, args.scene,
@@ -145,7 +147,7 @@ def cmd_train(args) -> int:
     import jax
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from agents.trainer import run_training
+    from agents.search.trainer import run_training
     if os.environ.get("JAX_COORDINATOR_ADDRESS"):  # multi-host: one process per host
         jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU hosts; GPUs: NCCL
         jax.distributed.initialize()
@@ -186,7 +188,7 @@ def cmd_train(args) -> int:
 def cmd_train_grasp(args) -> int:
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from agents.grasp_train import WEIGHTS, run_grasp_training
+    from agents.grasping.train import WEIGHTS, run_grasp_training
     cfg = _load(args)
     out = args.resume or args.out
     if out is None:
@@ -220,8 +222,8 @@ def cmd_eval(args) -> int:
 
     from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
-    from agents.evaluate import run_eval
-    banks = args.bank or sorted((ROOT / "data").glob("eval_*.npz"))
+    from agents.evaluation.evaluate import run_eval
+    banks = args.bank or sorted((REPO_ROOT / "data").glob("eval_*.npz"))
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     with Progress(SpinnerColumn(), TextColumn("[bold]eval"), TextColumn("{task.description}"),
                   TimeElapsedColumn()) as bar:
@@ -231,8 +233,8 @@ def cmd_eval(args) -> int:
                           orientation_scenes=args.orientation_scenes, episodes=args.episodes,
                           progress=lambda msg: bar.update(task, description=msg))
         if args.retrieval:
-            from agents.report import add_retrieval
-            from agents.retrieve import run_retrieval_eval
+            from agents.evaluation.report import add_retrieval
+            from agents.evaluation.retrieval import run_retrieval_eval
             from rfusion_jax.config import load_config
             retrieval = run_retrieval_eval(
                 load_config(DEFAULT_CONFIG, args.overrides), args.policy, args.ggcnn, banks,
@@ -264,14 +266,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser("demo", help="the fusion figure, the shipped policy searching the "
                           "built-in scenes beside the array scan, then one NLOS retrieval")
-    demo.add_argument("--policy", type=Path, default=ROOT / "checkpoints" / "policy.msgpack",
+    demo.add_argument("--policy", type=Path, default=REPO_ROOT / "checkpoints" / "policy.msgpack",
                       help="policy file (default: the shipped one)")
     demo.add_argument("--set", dest="overrides", action="append", default=[],
                       metavar="KEY=VALUE", help="override a value of the policy's config (its "
                       "grasp and retrieval sections are configs/default.yaml's)")
     demo.add_argument("--episodes", type=int, default=4,
                       help="scenes per category (default: %(default)s)")
-    demo.add_argument("--ggcnn", type=Path, default=ROOT / "checkpoints" / "ggcnn.msgpack",
+    demo.add_argument("--ggcnn", type=Path, default=REPO_ROOT / "checkpoints" / "ggcnn.msgpack",
                       help="GG-CNN weights (default: the shipped ones)")
     demo.add_argument("--scene", type=int, default=13,
                       help="NLOS two-pile scene retrieved in step 3 (default: %(default)s)")
@@ -313,19 +315,19 @@ def build_parser() -> argparse.ArgumentParser:
     grasp.set_defaults(func=cmd_train_grasp)
 
     ev = sub.add_parser("eval", help="evaluate the policy and baselines on scene banks")
-    ev.add_argument("--policy", type=Path, default=ROOT / "checkpoints" / "policy.msgpack",
+    ev.add_argument("--policy", type=Path, default=REPO_ROOT / "checkpoints" / "policy.msgpack",
                     help="policy file (default: the shipped one)")
     ev.add_argument("--bank", type=Path, action="append",
                     help="scene bank (repeatable; default: every data/eval_*.npz)")
     ev.add_argument("--no-vision-policy", type=Path,
-                    default=ROOT / "checkpoints" / "policy_rl_no_vision.msgpack",
+                    default=REPO_ROOT / "checkpoints" / "policy_rl_no_vision.msgpack",
                     help="the RF-only policy of method rl_no_vision (default: the shipped one)")
     ev.add_argument("--methods", default="rfusion,array,no_rl_vision,rl_no_vision,no_rotation,"
                     "random", help="comma-separated methods (default: %(default)s)")
     ev.add_argument("--retrieval", action="store_true",
                     help="also run the retrieval evaluation (Fig. 10, Fig. 14, Table 2, the "
                          "vision-only baseline) into OUT/retrieval and the report")
-    ev.add_argument("--ggcnn", type=Path, default=ROOT / "checkpoints" / "ggcnn.msgpack",
+    ev.add_argument("--ggcnn", type=Path, default=REPO_ROOT / "checkpoints" / "ggcnn.msgpack",
                     help="GG-CNN weights for --retrieval (default: the shipped ones)")
     ev.add_argument("--orientation-scenes", type=int, default=20,
                     help="scenes per bank for Table 1, at each of 6 tag orientations "
@@ -346,7 +348,7 @@ def build_parser() -> argparse.ArgumentParser:
     config.set_defaults(func=cmd_config)
 
     from hardware.cli import add_commands  # run, replay, calibrate (hardware/cli.py)
-    add_commands(sub, ROOT)
+    add_commands(sub, REPO_ROOT)
     return ap
 
 

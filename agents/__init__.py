@@ -1,1 +1,2 @@
-"""agents: see DESIGN.md §3."""
+"""The learning layer: the search policy (`search`), grasping (`grasping`), evaluation and
+reporting (`evaluation`), and the checkpoint format they share (`checkpoint`)."""

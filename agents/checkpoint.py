@@ -11,7 +11,6 @@ and saying what.
 
 from __future__ import annotations
 
-import io
 import json
 from pathlib import Path
 from typing import Any
@@ -35,13 +34,6 @@ LEGACY_VERSIONS = (1,)  # read without a checksum: files written before checksum
 
 class CheckpointError(ValueError):
     """A checkpoint file is missing, corrupt, truncated or does not match what is expected."""
-
-
-def write_npz_atomic(path: Path, arrays: dict) -> None:
-    """`arrays` as a compressed `.npz` (no pickle), written with `write_atomic`."""
-    buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
-    write_atomic(path, buf.getvalue())
 
 
 def save(path: str | Path, tree: Any, header: dict) -> Path:

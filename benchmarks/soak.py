@@ -39,7 +39,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # `python benchmarks/soak.py` from any directory
     sys.path.insert(0, str(ROOT))
 
-from agents.dqn import greedy_policy, load_policy  # noqa: E402
+from agents.search.dqn import greedy_policy, load_policy  # noqa: E402
 from envs.scenes import load_bank  # noqa: E402
 from envs.search import OBS_SIZE, SearchEnv, auto_reset  # noqa: E402
 from rfusion_jax.config import config_from_dict, config_hash, load_config, to_dict  # noqa: E402

@@ -29,9 +29,9 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from agents.baselines import array_scan
-from agents.dqn import greedy_policy, load_policy, make_train
-from agents.evaluate import concatenate, evaluate, greedy_episode
+from agents.search.baselines import array_scan
+from agents.search.dqn import greedy_policy, load_policy, make_train
+from agents.search.rollout import concatenate, evaluate, greedy_episode
 from envs.scenes import load_bank
 from envs.search import SearchEnv
 from rfusion_jax.config import config_hash, load_config

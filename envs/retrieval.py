@@ -367,7 +367,7 @@ Plan = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
                  tuple[np.ndarray, np.ndarray]], GraspPose]
 #          (depth, cam_pos, cam_rot, estimate, avoid) -> grasp; avoid: (centres (K, 3),
 #          valid (K,)) of grasps that just lifted nothing, to grasp elsewhere than
-#          (`agents.grasp.plan_grasp`'s avoid)
+#          (`agents.grasping.planner.plan_grasp`'s avoid)
 
 
 def grasp_once(env: RetrievalEnv, key: jax.Array, state: RetrievalState, view: View,

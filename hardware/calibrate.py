@@ -155,7 +155,7 @@ def run_calibration(poses_path, out_path, method: str = "tsai",
     section: the calibrated camera with the antennas of `wrist` (default: the defaults)."""
     import yaml
 
-    from agents.checkpoint import write_atomic
+    from rfusion_jax.files import write_atomic
     try:
         entries = json.loads(Path(poses_path).read_text())["poses"]
     except FileNotFoundError:

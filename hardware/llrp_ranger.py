@@ -260,7 +260,7 @@ def calibrate_reader(cfg: Config, round_trip: float, out_path, dwells: int) -> t
     `round_trip` (m), uncorrected, turned into the per-channel table (`calibrate_offsets`) and
     written as JSON; returns the path and the number of channels calibrated. Every channel of
     the hop table must have been read."""
-    from agents.checkpoint import write_atomic
+    from rfusion_jax.files import write_atomic
     ranger = LLRPRanger(dataclasses.replace(cfg, hardware=dataclasses.replace(
         cfg.hardware, llrp_phase_calibration="")))
     try:

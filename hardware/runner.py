@@ -9,11 +9,12 @@ ran: `SearchEnv.update` (carve, fuse, trilaterate), `SearchEnv.is_done` (the sto
 grid (clipped to the reach box, `SearchEnv.clip_to_reach`).
 
 Retrieval (§5, `Runner.retrieve`, the robot's `envs.retrieval.run_retrieval`). Move so that the
-camera looks down from `grasp.view_height` above the estimate (`agents.grasp.grasp_camera_pose`),
-plan with GG-CNN inside the RF attention mask away from the grasps that just lifted nothing (the
-simulated loop's planner, `agents.retrieve.grasp_planner`), open to the planned width, descend
-until the fingertips reach the grasp centre, close and lift by `retrieval.lift_height`. A lifted
-item is verified by ranging (`rfusion_jax.verify.any_hold_verified` over
+camera looks down from `grasp.view_height` above the estimate
+(`agents.grasping.planner.grasp_camera_pose`), plan with GG-CNN inside the RF attention mask away
+from the grasps that just lifted nothing (the simulated loop's planner,
+`agents.evaluation.retrieval.grasp_planner`), open to the planned width, descend until the
+fingertips reach the grasp centre, close and lift by `retrieval.lift_height`. A lifted item is
+verified by ranging (`rfusion_jax.verify.any_hold_verified` over
 `retrieval.verify_readings` readings; when none reads, from beside the pile with
 `rfusion_jax.verify.hold_decided`): the target ends the loop, a wrong item is put down at
 `hardware.set_aside_position`. Before each retry the tag is re-ranged from above the estimate
@@ -138,7 +139,7 @@ class Pipeline:
     action) and `target(state, action)` -> the clipped wrist target."""
 
     def __init__(self, cfg: Config, network, params):
-        from agents.dqn import greedy_policy
+        from agents.search.dqn import greedy_policy
         self.cfg, self.env = cfg, SearchEnv(cfg)
         env, policy = self.env, greedy_policy(network, params)
 
@@ -170,7 +171,7 @@ class Pipeline:
 
 @functools.lru_cache(maxsize=4)
 def _pipeline(cfg: Config, policy: str, sha256: str) -> Pipeline:
-    from agents.dqn import load_policy
+    from agents.search.dqn import load_policy
     _, network, params, _ = load_policy(policy)
     return Pipeline(cfg, network, params)
 
@@ -186,10 +187,10 @@ def load_pipeline(cfg: Config, policy) -> Pipeline:
 @functools.lru_cache(maxsize=4)
 def load_planner(cfg: Config) -> Callable[..., GraspPose]:
     """GG-CNN (`hardware.ggcnn`) with the RF attention mask, the planner of the simulated loop
-    (`agents.retrieve.grasp_planner`), jitted once per config: `planner(depth, cam_pos,
+    (`agents.evaluation.retrieval.grasp_planner`), jitted once per config: `planner(depth, cam_pos,
     cam_rot, estimate, avoid) -> GraspPose` (`envs.retrieval.Plan`)."""
-    from agents.ggcnn import load_ggcnn
-    from agents.retrieve import grasp_planner
+    from agents.evaluation.retrieval import grasp_planner
+    from agents.grasping.ggcnn import load_ggcnn
     network, params, _ = load_ggcnn(ROOT / cfg.hardware.ggcnn, cfg)
     return grasp_planner(cfg, network, params)[1]
 
@@ -394,7 +395,7 @@ class Runner:
         """View from above `estimate`, plan away from the grasps that just failed (`avoid`:
         centres (K, 3), valid (K,)), and unless the plan is invalid or out of reach, open,
         descend, close and lift; returns (grasp, whether the gripper holds something)."""
-        from agents.grasp import grasp_camera_pose, grasp_intrinsics
+        from agents.grasping.planner import grasp_camera_pose, grasp_intrinsics
         cfg = self.cfg
         view_pos, view_rot = grasp_camera_pose(cfg, jnp.asarray(estimate, jnp.float32))
         view_yaw = wrist_yaw(np.asarray(view_rot) @ np.diag([1.0, -1.0, -1.0]))
@@ -601,7 +602,7 @@ def _stack(readings: list[RangeReading]) -> RangeReading:
 
 
 def _no_avoid(k: int) -> tuple[np.ndarray, np.ndarray]:
-    """An empty `avoid` buffer of `k` slots (`agents.grasp.plan_grasp`)."""
+    """An empty `avoid` buffer of `k` slots (`agents.grasping.planner.plan_grasp`)."""
     return np.zeros((k, 3), np.float32), np.zeros(k, bool)
 
 
@@ -688,10 +689,10 @@ def robot_config(policy_cfg: Config, robot_cfg: Config, overrides=()) -> Config:
 
 def policy_config(policy_path) -> Config:
     """The config a policy was trained with, from its header alone: building its network
-    (`agents.dqn.load_policy`, seconds) waits until the devices answer. A header whose config
+    (`agents.search.dqn.load_policy`, seconds) waits until the devices answer. A header whose config
     does not parse is left to `load_policy`, which names the field."""
     from agents.checkpoint import read_header
-    from agents.dqn import load_policy
+    from agents.search.dqn import load_policy
     from rfusion_jax.config import ConfigError, config_from_dict
     header, _ = read_header(policy_path)
     try:

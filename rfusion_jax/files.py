@@ -1,4 +1,5 @@
-"""Safe files: atomic writes and content checksums, for every file the project saves.
+"""Safe files: atomic writes and content checksums, for every file the project saves, and the
+repository's own paths.
 
 `write_atomic` writes beside the target, syncs, then renames over it: a crash (even SIGKILL) or
 a full disk leaves the previous file as it was. `content_sha256` is the checksum that policies,
@@ -11,6 +12,7 @@ from __future__ import annotations
 
 import glob
 import hashlib
+import io
 import json
 import os
 import socket
@@ -20,6 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
+# The source checkout: its data/, checkpoints/ and configs/ are the shipped banks, weights and
+# configs (an editable install, `pip install -e .`, keeps them in place).
+REPO_ROOT = Path(__file__).resolve().parents[1]
 CHECKSUM_FIELD = "sha256"
 
 
@@ -28,6 +33,20 @@ def one_line(text: object, limit: int = 200) -> str:
     to `limit` characters: for an error message about a file."""
     line = " ".join(str(text).split())
     return line if len(line) <= limit else line[:limit] + "..."
+
+
+def repo_path(path: str | Path) -> Path:
+    """`path` itself if absolute, else under `REPO_ROOT` (config values such as `data/train.npz`
+    name shipped files)."""
+    path = Path(path)
+    return path if path.is_absolute() else REPO_ROOT / path
+
+
+def repo_relative(path: str | Path) -> str:
+    """`path` relative to `REPO_ROOT` where it lies inside it, else as given: what committed
+    outputs store, so that they hold no machine's absolute paths."""
+    path = Path(path).resolve()
+    return str(path.relative_to(REPO_ROOT)) if path.is_relative_to(REPO_ROOT) else str(path)
 
 
 def read_npz(path: str | Path) -> dict[str, np.ndarray]:
@@ -75,6 +94,13 @@ def write_atomic(path: str | Path, data: bytes) -> Path:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+def write_npz_atomic(path: str | Path, arrays: dict) -> None:
+    """`arrays` as a compressed `.npz` (no pickle), written with `write_atomic`."""
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    write_atomic(path, buf.getvalue())
 
 
 def _temporary_prefix(path: Path) -> str:

@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 from hypothesis import strategies as st
 
-from agents.checkpoint import save, write_npz_atomic
+from agents.checkpoint import save
 from envs.scenes import load_bank, save_bank
 from hardware.recording import Recorder
-from rfusion_jax.files import write_atomic
+from rfusion_jax.files import write_atomic, write_npz_atomic
 
 ROOT = Path(__file__).resolve().parents[1]
 BANK = ROOT / "data" / "eval_los_scattered.npz"

@@ -44,6 +44,6 @@ def test_each_layer_imports_only_the_layers_below():
               "agents": {"hardware", "rfusion_cli"},
               "hardware": {"rfusion_cli"}}
     for package, forbidden in banned.items():
-        for path in (ROOT / package).glob("*.py"):
+        for path in (ROOT / package).rglob("*.py"):
             bad = _imports(path) & forbidden
             assert not bad, f"{path.relative_to(ROOT)} imports {sorted(bad)}"

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from agents.checkpoint import CheckpointError, load, read_header, save
-from agents.dqn import (
+from agents.search.dqn import (
     QNetwork,
     epsilon,
     load_policy,
@@ -180,7 +180,7 @@ jax.distributed.initialize(f"localhost:{port}", num_processes=num, process_id=pi
 jax.config.update("jax_compilation_cache_dir", os.path.join(out, f"cache{pid}"))  # the resume
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)  # compiles nothing again
 from agents import trainer
-from agents.dqn import make_train
+from agents.search.dqn import make_train
 from envs.scenes import load_bank
 from rfusion_jax.config import load_config
 cfg = load_config(os.path.join(root, "configs/smoke.yaml"), SETTINGS)

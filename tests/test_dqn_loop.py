@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from agents.dqn import HParams, make_train, training_config
+from agents.search.dqn import HParams, make_train, training_config
 from envs.scenes import load_bank
 from rfusion_jax.config import load_config
 

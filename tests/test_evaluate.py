@@ -9,11 +9,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from agents.baselines import SQUARE_SIDE, square_points
 from agents.checkpoint import CheckpointError, save
-from agents.dqn import QNetwork, save_policy
-from agents.evaluate import METHODS, STOPPING_CRITERIA, run_eval, sample_episodes, stop_index
-from agents.report import bootstrap_ci, render_report
+from agents.evaluation.evaluate import METHODS, run_eval, stop_index
+from agents.evaluation.paper import STOPPING_CRITERIA
+from agents.evaluation.report import bootstrap_ci, render_report
+from agents.search.baselines import SQUARE_SIDE, square_points
+from agents.search.dqn import QNetwork, save_policy
+from agents.search.rollout import sample_episodes
 from envs.scenes import BankError, load_bank
 from envs.search import OBS_SIZE, SearchEnv
 from rfusion_jax.config import load_config
@@ -213,8 +215,8 @@ def test_mismatched_inputs_are_refused(tmp_path):
 def test_retrieval_results_join_the_summary_and_the_report(evaluation, tmp_path):
     import shutil
 
-    from agents.report import add_retrieval
-    from agents.retrieve import picks_summary
+    from agents.evaluation.report import add_retrieval
+    from agents.evaluation.retrieval import picks_summary
     out = tmp_path / "out"
     shutil.copytree(evaluation[0], out)
     rng = np.random.default_rng(0)

@@ -9,7 +9,7 @@ import pytest
 from scipy import ndimage
 
 from agents.checkpoint import CheckpointError, save
-from agents.ggcnn import (
+from agents.grasping.ggcnn import (
     GGCNN,
     MAPS,
     TransposedConv,

@@ -13,8 +13,16 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from agents.ggcnn import SHIPPED, load_ggcnn
-from agents.grasp import (
+from agents.grasping.ggcnn import SHIPPED, load_ggcnn
+from agents.grasping.labels import (
+    grasp_correct,
+    grasp_labels,
+    grasp_rectangle,
+    polygon_iou,
+    render_crops,
+    render_with_slots,
+)
+from agents.grasping.planner import (
     attention_mask,
     attention_radius,
     grasp_at_pixel,
@@ -25,14 +33,6 @@ from agents.grasp import (
     plan_grasp,
     project_to_pixels,
     refine_grasp,
-)
-from agents.grasp_data import (
-    grasp_correct,
-    grasp_labels,
-    grasp_rectangle,
-    polygon_iou,
-    render_crops,
-    render_with_slots,
 )
 from envs.retrieval import NO_ITEM, held_object
 from envs.scenes import load_bank
@@ -349,7 +349,7 @@ def test_plan_grasp_jit_equals_no_jit_and_vmaps():
 
 def test_shipped_weights_find_correct_grasps_on_fixed_validation_crops():
     network, params, header = load_ggcnn(SHIPPED, CFG)
-    from agents.grasp_train import predict
+    from agents.grasping.train import predict
     tasks = []
     for name in ("eval_los_scattered", "eval_los_one_pile"):
         bank = load_bank(ROOT / "data" / f"{name}.npz")

@@ -40,7 +40,7 @@ TINY = ["fusion.voxel_size=0.05", "camera.width=16", "camera.height=10", "grasp.
 
 @pytest.fixture(scope="module")
 def cfg():
-    from agents.dqn import load_policy
+    from agents.search.dqn import load_policy
     policy_cfg, *_ = load_policy(POLICY)
     return robot_config(policy_cfg, load_config(ROOT / "configs" / "default.yaml"), TINY)
 

@@ -33,11 +33,11 @@ from reliability import (
 )
 
 import rfusion_cli
-from agents.checkpoint import read_header, save, write_npz_atomic
+from agents.checkpoint import read_header, save
 from envs import scenes
 from envs.scenes import load_bank, save_bank
 from hardware.recording import Recorder, read_session
-from rfusion_jax.files import write_atomic
+from rfusion_jax.files import write_atomic, write_npz_atomic
 
 ROOT = Path(__file__).resolve().parents[1]
 BANK = ROOT / "data" / "eval_los_scattered.npz"
@@ -273,7 +273,7 @@ def _train(args, env):
                     "`rfusion train` processes: 4 min on the shared 2-core CPU, beyond the "
                     "suite's budget; set RFUSION_SLOW_RELIABILITY=1 to run it")
 def test_rfusion_train_killed_at_random_resumes_to_the_uninterrupted_result(tmp_path):
-    from agents.dqn import load_policy
+    from agents.search.dqn import load_policy
     env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "xla"),
            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
     full, cut = tmp_path / "full", tmp_path / "cut"
@@ -317,7 +317,7 @@ def test_train_killed_between_its_last_checkpoint_and_policy_resumes_to_the_same
     import jax
 
     from agents import trainer
-    from agents.dqn import load_policy
+    from agents.search.dqn import load_policy
     from rfusion_jax.config import load_config
     cfg = load_config(ROOT / "configs" / "smoke.yaml", SMOKE_RESUME)
     trainer.run_training(cfg, tmp_path / "full")

@@ -16,9 +16,14 @@ from reliability import CORRUPTIONS, OUTCOMES, corrupt, dump_outcomes, loads_int
 
 import rfusion_cli
 from agents.checkpoint import CheckpointError, load, save
-from agents.dqn import load_policy
-from agents.ggcnn import load_ggcnn
-from agents.report import ReportError, read_retrieval_episodes, render_report, retrieval_rows
+from agents.evaluation.report import (
+    ReportError,
+    read_retrieval_episodes,
+    render_report,
+    retrieval_rows,
+)
+from agents.grasping.ggcnn import load_ggcnn
+from agents.search.dqn import load_policy
 from envs.scenes import _ARRAYS, BankError, load_bank
 from hardware.recording import Recorder, SessionError, encode, read_session
 from rfusion_jax.config import ConfigError, load_config, to_dict
@@ -99,7 +104,7 @@ def test_corrupted_ggcnn_weights_load_intact_or_raise_checkpoint_error(tmp_path,
           lambda got: _leaves_equal(_flat(got[1]), params) and got[2] == header)
 
 
-# The shape of `agents.trainer`'s loop state: float, integer, PRNG-key and boolean leaves.
+# The shape of `agents.search.trainer`'s loop state: float, integer, PRNG-key and boolean leaves.
 TRAIN_STATE = {"params": {"w": np.linspace(-1, 1, 96, dtype=np.float32).reshape(8, 12),
                           "b": np.arange(12, dtype=np.float32)},
                "iteration": np.int32(10), "key": np.array([0, 42], np.uint32),
@@ -115,7 +120,7 @@ def train_checkpoint(tmp_path_factory):
     return path.read_bytes()
 
 
-def _resume_load(path):  # what `agents.trainer.run_training(resume=True)` calls
+def _resume_load(path):  # what `agents.search.trainer.run_training(resume=True)` calls
     return load(path, TRAIN_STATE, expect={"kind": "train-state",
                                            "config_hash": TRAIN_HEADER["config_hash"]})
 

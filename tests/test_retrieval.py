@@ -13,13 +13,13 @@ import mujoco
 import numpy as np
 import pytest
 
-from agents.grasp import grasp_intrinsics
-from agents.retrieve import (
+from agents.evaluation.retrieval import (
     by_category,
     efficiency_summary,
     picks_summary,
     run_retrieval_eval,
 )
+from agents.grasping.planner import grasp_intrinsics
 from envs.retrieval import (
     NO_ITEM,
     RetrievalEnv,
@@ -419,9 +419,9 @@ def test_retries_grasp_away_from_the_empty_grasps():
     """GG-CNN on a shipped NLOS scene, each grasp raised out of reach so that it lifts
     nothing: every retry's centre keeps the exclusion radius (x-y) from the grasps before it,
     and the jitted planner agrees with plan_grasp unjitted on what it saw."""
-    from agents.ggcnn import SHIPPED, load_ggcnn
-    from agents.grasp import grasp_camera_pose, plan_grasp
-    from agents.retrieve import grasp_planner
+    from agents.evaluation.retrieval import grasp_planner
+    from agents.grasping.ggcnn import SHIPPED, load_ggcnn
+    from agents.grasping.planner import grasp_camera_pose, plan_grasp
     network, params, _ = load_ggcnn(SHIPPED, CFG)
     env = quiet_env()
     bank = load_bank(ROOT / "data/eval_nlos_one_pile.npz")

@@ -263,7 +263,7 @@ def test_no_nan_over_random_rollouts_on_every_category():
 
 
 def test_array_scan_localizes_within_3cm_median_on_the_evaluation_bank():
-    from agents.baselines import array_scan
+    from agents.search.baselines import array_scan
     from envs.scenes import load_bank
 
     scan = jax.jit(jax.vmap(lambda k, t: EVAL_ENV.info(array_scan(EVAL_ENV, k, t))))

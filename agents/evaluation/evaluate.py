@@ -1,4 +1,9 @@
-"""Evaluation of a policy on a scene bank: paired episodes, ground-truth metrics (§7, §9)."""
+"""`rfusion eval`: every method on the evaluation banks, paired, and the figures of §9.
+
+The methods of §9.2 (`build_methods`), the stopping rules of §8.2 applied after the fact
+(`stop_index`, `at_stop`), the tag orientations of Table 1 (`with_tag_orientation`) and
+`run_eval`, which writes `summary.json`, `episodes.npz` and the report.
+"""
 
 from __future__ import annotations
 
@@ -10,64 +15,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from agents.evaluation.paper import STOPPING_CRITERIA, TAG_ORIENTATIONS_DEG
+from agents.search.rollout import (
+    bank_episode_keys,
+    concatenate,
+    greedy_episode,
+    paired,
+    rollout,
+    run_policy,
+    sample_episodes,
+    summary,
+)
 from envs.search import SearchEnv, SearchState, Task
+from rfusion_jax.files import REPO_ROOT
 from rfusion_jax.localize import should_stop
-
-STOPPING_CRITERIA = ((0.01, 3), (0.04, 3), (0.06, 3), (0.01, 2), (0.04, 2), (0.06, 2))  # §8.2
-TAG_ORIENTATIONS_DEG = (0, 30, 60, 90, 120, 150)  # Table 1 (§9.4)
-
-
-def rollout(env: SearchEnv, policy: Callable[[jax.Array, jax.Array], jax.Array],
-            key: jax.Array, task: Task, stopping_rule: bool = True) -> tuple[SearchState, dict]:
-    """One episode of `policy` (key, obs -> action) from reset until done or out of slots.
-
-    Returns the final state and, per vantage point (leading axis: the reset, then each step),
-    `env.info` plus the newest estimate and whether it was fresh (the stopping rule's
-    history). With `stopping_rule=False` (static) it takes every slot, so the same run answers
-    "what if it had stopped after n readings" (Fig. 8) or at another rule (Fig. 9).
-    """
-    k_reset, k_run = jax.random.split(key)
-    state, obs = env.reset(k_reset, task)
-
-    def record(state):
-        return {**env.info(state), "estimate": state.history[-1], "fresh": state.history_ok[-1]}
-
-    def body(carry, k):
-        state, obs = carry
-        k_act, k_step = jax.random.split(k)
-        state, obs, *_ = env.step(k_step, state, policy(k_act, obs), stopping_rule)
-        return (state, obs), record(state)
-
-    first = record(state)
-    (state, _), steps = jax.lax.scan(body, (state, obs), jax.random.split(
-        k_run, env.cfg.env.max_vantage_points - env.cfg.env.start_points))
-    return state, jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, steps)
-
-
-def run_policy(env: SearchEnv, policy: Callable[[jax.Array, jax.Array], jax.Array],
-               key: jax.Array, task: Task) -> SearchState:
-    """The final state of one episode of `policy` (key, obs -> action)."""
-    return rollout(env, policy, key, task)[0]
-
-
-def episode_keys(key: jax.Array, n: int) -> jax.Array:
-    """Episode i's key, fold_in(key, i), whatever the method: methods run with the same keys
-    on the same tasks share scenes, start poses and noise (paired trials)."""
-    return jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(n))
-
-
-def paired(fn: Callable[[jax.Array, Task], dict], tasks: Task, keys: jax.Array) -> dict:
-    """`fn(key, task)` over every (key, task) pair (leading axis) in one jitted vmap, as
-    numpy."""
-    return jax.tree.map(np.asarray, jax.jit(jax.vmap(fn))(keys, tasks))
-
-
-def evaluate(env: SearchEnv, episode: Callable[[jax.Array, Task], SearchState], tasks: Task,
-             key: jax.Array) -> dict:
-    """`episode(key, task) -> final state` over every task with `episode_keys(key, n)`;
-    returns numpy per-episode `env.info`."""
-    keys = episode_keys(key, jax.tree.leaves(tasks)[0].shape[0])
-    return paired(lambda k, t: env.info(episode(k, t)), tasks, keys)
 
 
 def stop_index(estimates: jax.Array, fresh: jax.Array, tol: float,
@@ -98,20 +59,6 @@ def with_tag_orientation(tasks: Task, degrees: float) -> Task:
     return tasks.replace(tag_axis=jnp.broadcast_to(axis, tasks.tag_axis.shape))
 
 
-def summary(info: dict) -> dict:
-    """Medians and 90th percentiles of error (norm and per axis) and travel, vantage points,
-    success rate; metres, success as a fraction."""
-    err, xyz = info["error"], info["error_xyz"]
-    return {"n": int(err.shape[0]), "median_error_m": float(np.median(err)),
-            "p90_error_m": float(np.percentile(err, 90)),
-            "median_error_xyz_m": np.median(xyz, axis=0).tolist(),
-            "p90_error_xyz_m": np.percentile(xyz, 90, axis=0).tolist(),
-            "median_travel_m": float(np.median(info["travelled"])),
-            "p90_travel_m": float(np.percentile(info["travelled"], 90)),
-            "median_vantage_points": float(np.median(info["vantage_points"])),
-            "success_rate": float(np.mean(info["success"]))}
-
-
 METHODS = ("rfusion", "array", "no_rl_vision", "rl_no_vision", "no_rotation", "random")
 
 
@@ -123,16 +70,11 @@ class Method:
     episode: Callable[[jax.Array, Task], SearchState]
 
 
-def greedy_episode(env: SearchEnv, policy: Callable[[jax.Array], jax.Array]):
-    """episode(key, task) running a deterministic policy obs -> action."""
-    return lambda k, t: run_policy(env, lambda _, obs: policy(obs), k, t)
-
-
 def build_methods(names, cfg, policy: Callable[[jax.Array], jax.Array] | None,
                   no_vision: tuple | None = None) -> dict[str, Method]:
     """name -> Method for `names` (a subset of METHODS). `cfg` is the main policy's config;
     `no_vision` is (cfg, policy) of the RF-only policy, needed for `rl_no_vision`."""
-    from agents.baselines import array_scan, square_scan
+    from agents.search.baselines import array_scan, square_scan
     from rfusion_jax.config import config_from_dict, to_dict
 
     unknown = [m for m in names if m not in METHODS]
@@ -169,29 +111,11 @@ def build_methods(names, cfg, policy: Callable[[jax.Array], jax.Array] | None,
 
 def _git_commit() -> str:
     import subprocess
-    from pathlib import Path
     try:
         return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                              cwd=Path(__file__).resolve().parents[1]).stdout.strip()
+                              cwd=REPO_ROOT).stdout.strip()
     except OSError:
         return ""
-
-
-def concatenate(parts: list):
-    """Pytrees (tasks, per-episode info) joined along their leading (episode) axis."""
-    return jax.tree.map(lambda *x: np.concatenate(x), *parts)
-
-
-def sample_episodes(tasks: Task, n: int | None, seed: int) -> Task:
-    """`n` of the episodes, drawn without replacement with `seed` and kept in bank order;
-    every episode when `n` is None or not fewer than there are."""
-    if n is not None and n < 1:
-        raise ValueError(f"episodes={n}: must be at least 1")
-    total = jax.tree.leaves(tasks)[0].shape[0]
-    if n is None or n >= total:
-        return tasks
-    idx = np.sort(np.random.default_rng(seed).choice(total, n, replace=False))
-    return jax.tree.map(lambda x: x[idx], tasks)
 
 
 def run_eval(policy_path, bank_paths, methods, seed: int, out_dir,
@@ -211,11 +135,11 @@ def run_eval(policy_path, bank_paths, methods, seed: int, out_dir,
     """
     from pathlib import Path
 
-    from agents.checkpoint import write_atomic, write_npz_atomic
-    from agents.dqn import greedy_policy, load_policy
-    from agents.report import write_report
+    from agents.evaluation.report import write_report
+    from agents.search.dqn import greedy_policy, load_policy
     from envs.scenes import load_bank
     from rfusion_jax.config import config_from_dict, config_hash, to_dict
+    from rfusion_jax.files import write_atomic, write_npz_atomic
 
     say = progress or (lambda msg: None)
     if policy_path is None:
@@ -237,9 +161,8 @@ def run_eval(policy_path, bank_paths, methods, seed: int, out_dir,
     banks = [load_bank(p) for p in bank_paths]
     # All banks in one batch (one compile per method); bank b's episode i has key
     # fold_in(fold_in(seed, b), i) for every method.
-    root = jax.random.PRNGKey(seed)
     per_bank = [sample_episodes(bank.tasks(*bank.episodes()), episodes, seed) for bank in banks]
-    bank_keys = [episode_keys(jax.random.fold_in(root, b), len(t.tag))
+    bank_keys = [bank_episode_keys(seed, b, len(t.tag))
                  for b, t in enumerate(per_bank)]
     tasks, keys = concatenate(per_bank), jnp.concatenate(bank_keys)
     infos = {}

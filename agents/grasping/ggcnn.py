@@ -24,10 +24,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from rfusion_jax.config import Config, config_hash, to_dict
+from rfusion_jax.files import REPO_ROOT
 
 GGCNN_KIND = "ggcnn"
 MAPS = ("quality", "cos", "sin", "width")
-SHIPPED = Path(__file__).resolve().parents[1] / "checkpoints" / "ggcnn.msgpack"
+SHIPPED = REPO_ROOT / "checkpoints" / "ggcnn.msgpack"
 
 
 def _transpose_padding(k: int, s: int) -> int:

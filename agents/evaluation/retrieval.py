@@ -10,7 +10,7 @@ writes `fig10`, `fig14` and `table2` (.json and .png) under `out_dir` and return
 vision-only mechanical-search baseline (§9.3, [5]) and the paper's numbers.
 
 Every episode is a function of (seed, bank position, episode index): episode i of bank b uses
-fold_in(fold_in(key(seed), b), i) for the localization (as `agents.evaluate.evaluate` does)
+fold_in(fold_in(key(seed), b), i) for the localization (as `agents.search.rollout.evaluate` does)
 and for the retrieval, so methods share scenes, start poses and noise.
 """
 
@@ -24,8 +24,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from agents.checkpoint import write_atomic, write_npz_atomic
-from agents.evaluate import greedy_episode
+from agents.evaluation.paper import FIG10_ERRORS, RETRIEVAL
+from agents.search.rollout import bank_episode_keys, greedy_episode
 from envs.retrieval import (
     NO_ITEM,
     Localize,
@@ -39,26 +39,11 @@ from envs.retrieval import (
 from envs.scenes import CATEGORIES, Bank
 from envs.search import SearchEnv
 from rfusion_jax.config import Config, with_sections
+from rfusion_jax.files import write_atomic, write_npz_atomic
 
-FIG10_ERRORS = (0.01, 0.02, 0.04, 0.08)  # §8.3: injected localization errors (m)
 # The config sections of grasping and the retrieval loop: not the search policy's (it never
 # sees them), so they come from the config in use rather than the policy file's header.
 GRASPING = ("grasp", "retrieval")
-# The paper's numbers, beside ours in every JSON: Fig. 10 mean efficiencies (§8.3), Fig. 14
-# median picks where the text states them (§9.3), Table 2 successes of 10 trials (§9.5), and
-# the median picks of vision-only mechanical search on piles like these ([5], §9.3).
-PAPER = {"fig10_mean_efficiency": {"1": 0.67, "2": 0.63, "4": 0.56, "8": 0.46},
-         "fig14_median_picks": {"los_scattered": 1.0, "los_one_pile": 1.5, "nlos_one_pile": 3.0,
-                                "nlos_two_piles": 2.0, "nlos_big_small_pile": None},
-         "table2_successes_of_10": {"los_scattered": 10, "los_one_pile": 10,
-                                    "nlos_one_pile": 9, "nlos_two_piles": 9,
-                                    "nlos_big_small_pile": 10},
-         "vision_only_median_picks": 6.5}
-
-
-def episode_key(seed: int, bank_index: int, episode: int) -> jax.Array:
-    """The key of one episode: fold_in(fold_in(key(seed), bank), episode)."""
-    return jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), bank_index), episode)
 
 
 def policy_localizer(env: SearchEnv, policy: Callable[[jax.Array], jax.Array]) -> Localize:
@@ -71,7 +56,7 @@ def policy_localizer(env: SearchEnv, policy: Callable[[jax.Array], jax.Array]) -
 
 def localization_tracer(env: SearchEnv, policy: Callable[[jax.Array], jax.Array]):
     """(key, task) -> (final state, trace): one localization round step by step with the keys
-    of `agents.evaluate.rollout` (so it ends where run_policy does), and per vantage point the
+    of `agents.search.rollout.rollout` (so it ends where run_policy does), and per vantage point the
     wrist, the reading, the candidates left (Eq. 2 on the carved cloud) and the estimate.
     Reset, step and policy are jitted once for every call."""
     reset, policy = jax.jit(env.reset), jax.jit(policy)
@@ -103,7 +88,7 @@ def grasp_planner(cfg: Config, network, params) -> tuple[View, Plan]:
     """(view, plan): the grasping view above an aim point and GG-CNN with the RF attention
     mask, away from the grasps that just failed (agents/grasp.py), both jitted once: the
     `avoid` buffer has the fixed shape of `envs.retrieval.RetrievalState`'s."""
-    from agents.grasp import grasp_camera_pose, plan_grasp
+    from agents.grasping.planner import grasp_camera_pose, plan_grasp
     view = jax.jit(lambda aim: grasp_camera_pose(cfg, aim))
     plan = jax.jit(lambda depth, cam_pos, cam_rot, aim, avoid: plan_grasp(
         network, params, cfg, depth, cam_pos, cam_rot, aim, avoid=avoid))
@@ -194,9 +179,9 @@ def run_retrieval_eval(cfg: Config | None, policy_path, ggcnn_path, bank_paths, 
     `grasp` and `retrieval` sections. Fig. 10 uses the LOS banks among `bank_paths`.
     `planner` (view, plan) replaces GG-CNN from `ggcnn_path` (a planner ablation, tests).
     """
-    from agents.dqn import greedy_policy, load_policy
-    from agents.ggcnn import load_ggcnn
-    from agents.grasp import grasp_intrinsics
+    from agents.grasping.ggcnn import load_ggcnn
+    from agents.grasping.planner import grasp_intrinsics
+    from agents.search.dqn import greedy_policy, load_policy
     from envs.scenes import load_bank
     from rfusion_jax.viz_retrieval import save_fig10, save_fig14, save_table2
 
@@ -218,7 +203,7 @@ def run_retrieval_eval(cfg: Config | None, policy_path, ggcnn_path, bank_paths, 
             raise ValueError(f"{path}: retrieval needs an evaluation bank, got "
                              f"{bank.category!r}")
         n, c = bank.num_scenes, bank.category
-        keys = [episode_key(seed, b, i) for i in range(n)]
+        keys = list(bank_episode_keys(seed, b, n))
         say(f"{c}: localizing {n} scenes with the policy, retrieving, then vision-only "
             f"mechanical search")
         estimates = np.stack([localize(k, bank.task(i)) for i, k in enumerate(keys)])
@@ -233,13 +218,13 @@ def run_retrieval_eval(cfg: Config | None, policy_path, ggcnn_path, bank_paths, 
                     renv, bank, injected_estimates(bank, e, seed), keys, view, plan))
     fig14 = {"rfusion": by_category(ours, picks_summary),
              "vision_only": by_category(vision, picks_summary),
-             "paper_median_picks": PAPER["fig14_median_picks"],
-             "paper_vision_only_median_picks": PAPER["vision_only_median_picks"]}
+             "paper_median_picks": RETRIEVAL["fig14_median_picks"],
+             "paper_vision_only_median_picks": RETRIEVAL["vision_only_median_picks"]}
     table2 = {"rfusion": by_category(ours, picks_summary),
-              "paper_successes_of_10": PAPER["table2_successes_of_10"]}
+              "paper_successes_of_10": RETRIEVAL["table2_successes_of_10"]}
     fig10 = {"rfusion": {f"{100 * e:.0f}": efficiency_summary(injected[e])
                          for e in FIG10_ERRORS if injected[e] is not None},
-             "paper_mean_efficiency": PAPER["fig10_mean_efficiency"]}
+             "paper_mean_efficiency": RETRIEVAL["fig10_mean_efficiency"]}
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     files = {}
@@ -267,9 +252,9 @@ def demo_retrieval(cfg: Config, qnet, qparams, ggcnn_path, bank: Bank, index: in
     candidates left, estimate), then grasp, verify, set aside, re-range and re-localize until
     the target is out (printing each step), on scene `index` of `bank`; writes an animated
     GIF of the episode to `gif_path`. Returns the episode's metrics and the GIF's path."""
-    from agents.dqn import greedy_policy
-    from agents.ggcnn import load_ggcnn
-    from agents.grasp import grasp_intrinsics
+    from agents.grasping.ggcnn import load_ggcnn
+    from agents.grasping.planner import grasp_intrinsics
+    from agents.search.dqn import greedy_policy
     from envs.scenes import LIBRARY
     from envs.search import antennas
     from rfusion_jax.rf import round_trip_distance

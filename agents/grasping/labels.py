@@ -10,10 +10,11 @@ family per graspable object, antipodal for a parallel jaw:
     about the axis (standing within `max_tilt_deg` of vertical);
   sphere: across the diameter at any angle;
   other primitives (ellipsoids, which the object library does not use): none.
-An object is graspable when its opening fits `agents.grasp.grasp_reach` (the stroke plus the
-grip compliance that `envs.retrieval.held_object` allows, so that labels and the held-item rule
-agree) and a box lies within `max_tilt_deg` of flat; only pixels that see the object itself are
-labelled (occluded parts are not). Where any angle works the angle maps get no loss weight.
+An object is graspable when its opening fits `agents.grasping.planner.grasp_reach` (the stroke
+plus the grip compliance that `envs.retrieval.held_object` allows, so that labels and the
+held-item rule agree) and a box lies within `max_tilt_deg` of flat; only pixels that see the
+object itself are labelled (occluded parts are not). Where any angle works the angle maps get
+no loss weight.
 
 Augmentation is done by the camera, exactly: rotation is the camera's yaw, zoom its height
 (scaled about `grasp.view_height`), and the crop centre is the tag plus an estimate error.
@@ -28,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from agents.grasp import (
+from agents.grasping.planner import (
     grasp_camera_pose,
     grasp_intrinsics,
     grasp_reach,

@@ -18,7 +18,7 @@ import chex
 import jax
 import jax.numpy as jnp
 
-from agents.ggcnn import GGCNN, post_process, select_peak
+from agents.grasping.ggcnn import GGCNN, post_process, select_peak
 from rfusion_jax.camera import deproject, top_down_rotation
 from rfusion_jax.config import Config
 from rfusion_jax.types import GraspPose, Intrinsics
@@ -113,7 +113,7 @@ def grasp_at_pixel(cfg: Config, intrinsics: Intrinsics, maps: dict[str, jax.Arra
 def grasp_reach(cfg: Config) -> float:
     """The widest item the open fingertips clear (m): `grasp.stroke` plus
     `retrieval.grip_compliance`, as `envs.retrieval.held_object` holds items and as the GG-CNN
-    labels count them graspable (`agents.grasp_data.object_grasps`)."""
+    labels count them graspable (`agents.grasping.labels.object_grasps`)."""
     return cfg.grasp.stroke + cfg.retrieval.grip_compliance
 
 

@@ -24,25 +24,20 @@ import numpy as np
 from jax.experimental import multihost_utils
 
 from agents.checkpoint import CheckpointError, load, save
-from agents.dqn import greedy_policy, load_policy, make_train, save_policy
-from agents.evaluate import evaluate, greedy_episode, summary
+from agents.search.dqn import greedy_policy, load_policy, make_train, save_policy
+from agents.search.rollout import evaluate, greedy_episode, summary
 from envs.scenes import load_bank
 from envs.search import SearchEnv
 from rfusion_jax.config import Config, config_hash, to_dict
+from rfusion_jax.files import repo_path
 
-ROOT = Path(__file__).resolve().parents[1]
 CHECKPOINT = "checkpoint.msgpack"
 POLICY = "policy.msgpack"
 
 
-def bank_path(name: str) -> Path:
-    path = Path(name)
-    return path if path.is_absolute() else ROOT / path
-
-
 def eval_tasks(cfg: Config):
     """The first `eval_episodes` episodes of the evaluation bank (cycling if it has fewer)."""
-    bank = load_bank(bank_path(cfg.train.eval_bank))
+    bank = load_bank(repo_path(cfg.train.eval_bank))
     scenes, targets = bank.episodes()
     idx = np.arange(cfg.train.eval_episodes) % len(scenes)
     return bank.tasks(scenes[idx], targets[idx])
@@ -59,7 +54,7 @@ def run_training(cfg: Config, out_dir: Path, resume: bool = False,
     """
     out_dir = Path(out_dir)
     t = cfg.train
-    bank = load_bank(bank_path(t.bank), expect_category="train")
+    bank = load_bank(repo_path(t.bank), expect_category="train")
     tasks = bank.tasks(*bank.episodes())
     train = make_train(cfg, tasks, report=on_progress)
     env = SearchEnv(cfg)  # evaluated under the deployed stopping rule, `localize.stop_*`

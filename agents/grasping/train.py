@@ -25,12 +25,12 @@ import numpy as np
 import optax
 
 from agents.checkpoint import CheckpointError, load, save
-from agents.ggcnn import GGCNN, MAPS, init_ggcnn, post_process, save_ggcnn, select_peak
-from agents.grasp import attention_mask, grasp_intrinsics
-from agents.grasp_data import CropSet, grasp_correct, render_crops
-from agents.trainer import bank_path
+from agents.grasping.ggcnn import GGCNN, MAPS, init_ggcnn, post_process, save_ggcnn, select_peak
+from agents.grasping.labels import CropSet, grasp_correct, render_crops
+from agents.grasping.planner import attention_mask, grasp_intrinsics
 from envs.scenes import load_bank
 from rfusion_jax.config import Config, ConfigError, config_hash, to_dict
+from rfusion_jax.files import repo_path
 
 CHECKPOINT = "checkpoint.msgpack"
 WEIGHTS = "ggcnn.msgpack"
@@ -40,7 +40,7 @@ def training_crops(cfg: Config, progress=None) -> CropSet:
     """`grasp_train.train_crops` augmented crops of (scene, object) pairs drawn uniformly from
     the training bank."""
     t = cfg.grasp_train
-    bank = load_bank(bank_path(t.bank), expect_category="train")
+    bank = load_bank(repo_path(t.bank), expect_category="train")
     scenes, targets = bank.episodes()
     pick = np.random.default_rng(t.seed).integers(0, len(scenes), t.train_crops)
     return render_crops(jax.random.PRNGKey(t.seed), bank.tasks(scenes[pick], targets[pick]),
@@ -49,7 +49,7 @@ def training_crops(cfg: Config, progress=None) -> CropSet:
 
 def validation_crops(cfg: Config, progress=None) -> CropSet:
     """The grasping view above every designated target of the validation banks."""
-    paths = sorted(glob.glob(str(bank_path(cfg.grasp_train.val_banks))))
+    paths = sorted(glob.glob(str(repo_path(cfg.grasp_train.val_banks))))
     if not paths:
         raise FileNotFoundError(f"grasp_train.val_banks = {cfg.grasp_train.val_banks!r} "
                                 f"matches no file")

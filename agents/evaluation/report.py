@@ -1,8 +1,9 @@
 """The evaluation report: the paper's §8-§9 figures and tables from per-episode results, each
 as JSON (the numbers) and PNG (the plot), and `report.md` beside the paper's numbers.
 
-Everything here is computed from the arrays `agents.evaluate.run_eval` collects; `report.md`
-is rendered from the JSON files alone (`render_report`), so it can be recomputed and checked.
+Everything here is computed from the arrays `agents.evaluation.evaluate.run_eval` collects;
+`report.md` is rendered from the JSON files alone (`render_report`), so it can be recomputed and
+checked.
 """
 
 from __future__ import annotations
@@ -13,8 +14,14 @@ from pathlib import Path
 
 import numpy as np
 
-from agents.evaluate import STOPPING_CRITERIA, TAG_ORIENTATIONS_DEG
-from rfusion_jax.files import one_line, read_npz
+from agents.evaluation.paper import (
+    FIG10_ERRORS,
+    RETRIEVAL,
+    SEARCH,
+    STOPPING_CRITERIA,
+    TAG_ORIENTATIONS_DEG,
+)
+from rfusion_jax.files import one_line, read_npz, write_atomic
 
 
 class ReportError(ValueError):
@@ -113,21 +120,6 @@ LABELS = {"rfusion": "RFusion", "array": "9-point array scan", "no_rl_vision":
           "RFusion (No RL, Vision)", "rl_no_vision": "RFusion (RL, No Vision)",
           "no_rotation": "RFusion w/o rotation", "random": "random moves"}
 
-# The paper's numbers (RFusion, SenSys 2021), metres; None where it reports a failure.
-PAPER = {
-    "fig8": {"median_error_m": {3: 0.010, 13: 0.0043}, "p90_error_m": {3: 0.035, 6: 0.020}},
-    "fig11": {"median_error_xyz_m": (0.001, 0.0026, 0.006),
-              "p90_error_xyz_m": (0.0307, 0.0285, 0.0216)},
-    "fig12": {"rfusion": {"median_travel_m": 1.18, "p90_travel_m": 1.8},
-              "array": {"median_travel_m": 2.31, "p90_travel_m": 2.45}},
-    "errors": {"rfusion": 0.0118, "array": 0.0102},  # §9.2a
-    "fig13": {"median_travel_m": {"rfusion": 1.18, "no_rl_vision": 1.63, "rl_no_vision": 1.76},
-              "median_error_m": {"rfusion": 0.011, "rl_no_vision": 0.0075},
-              "p90_error_m": {"no_rl_vision": 0.2622}},
-    "fig9": {"travel_ratio_1cm_over_4cm_2x": 1.20},
-    "table1": {"rfusion": (0.0109, 0.0135, 0.0162, 0.0141, 0.0272, 0.026),
-               "no_rotation": (0.0181, 0.0041, None, None, None, 0.011)},
-}
 
 
 def bootstrap_ci(stat: Callable[..., float], *samples: np.ndarray, seed: int = 0,
@@ -253,20 +245,20 @@ def report_rows(infos: dict, steps: dict | None, stopped: dict | None) -> list[d
     if "rfusion" in infos:
         xyz = infos["rfusion"]["error_xyz"]
         for i, a in enumerate("xyz"):
-            for name, f, paper in (("median", med, PAPER["fig11"]["median_error_xyz_m"][i]),
-                                   ("p90", p90, PAPER["fig11"]["p90_error_xyz_m"][i])):
+            for name, f, paper in (("median", med, SEARCH["fig11"]["median_error_xyz_m"][i]),
+                                   ("p90", p90, SEARCH["fig11"]["p90_error_xyz_m"][i])):
                 rows.append(_row(f"RFusion {name} error in {a}", "§9.1, Fig. 11", f(xyz[:, i]),
                                  paper, len(xyz), bootstrap_ci(f, xyz[:, i])))
     for m in ("rfusion", "array"):
         if m in infos:
             t, e = infos[m]["travelled"], infos[m]["error"]
             rows.append(_row(f"{LABELS[m]} median travel", "§9.2a, Fig. 12", med(t),
-                             PAPER["fig12"][m]["median_travel_m"], len(t), bootstrap_ci(med, t),
+                             SEARCH["fig12"][m]["median_travel_m"], len(t), bootstrap_ci(med, t),
                              "m"))
             rows.append(_row(f"{LABELS[m]} p90 travel", "§9.2a, Fig. 12", p90(t),
-                             PAPER["fig12"][m]["p90_travel_m"], len(t), bootstrap_ci(p90, t),
+                             SEARCH["fig12"][m]["p90_travel_m"], len(t), bootstrap_ci(p90, t),
                              "m"))
-            rows.append(_row(f"{LABELS[m]} median error", "§9.2a", med(e), PAPER["errors"][m],
+            rows.append(_row(f"{LABELS[m]} median error", "§9.2a", med(e), SEARCH["errors"][m],
                              len(e), bootstrap_ci(med, e)))
     if "rfusion" in infos and "array" in infos:
         a, r = infos["array"], infos["rfusion"]
@@ -280,13 +272,13 @@ def report_rows(infos: dict, steps: dict | None, stopped: dict | None) -> list[d
         if m in infos:
             t, e = infos[m]["travelled"], infos[m]["error"]
             rows.append(_row(f"{LABELS[m]} median travel", "§9.2b, Fig. 13", med(t),
-                             PAPER["fig13"]["median_travel_m"][m], len(t), bootstrap_ci(med, t),
+                             SEARCH["fig13"]["median_travel_m"][m], len(t), bootstrap_ci(med, t),
                              "m"))
             rows.append(_row(f"{LABELS[m]} median error", "§9.2b, Fig. 13", med(e),
-                             PAPER["fig13"]["median_error_m"].get(m), len(e),
+                             SEARCH["fig13"]["median_error_m"].get(m), len(e),
                              bootstrap_ci(med, e)))
             rows.append(_row(f"{LABELS[m]} p90 error", "§9.2b, Fig. 13", p90(e),
-                             PAPER["fig13"]["p90_error_m"].get(m), len(e), bootstrap_ci(p90, e)))
+                             SEARCH["fig13"]["p90_error_m"].get(m), len(e), bootstrap_ci(p90, e)))
     if steps is not None:
         vps = steps["vantage_points"][0]
         for n, stat_name, f in ((3, "median", med), (13, "median", med), (3, "p90", p90),
@@ -296,12 +288,12 @@ def report_rows(infos: dict, steps: dict | None, stopped: dict | None) -> list[d
             col = int(np.flatnonzero(vps == n)[0])
             x = steps["error"][:, col]
             rows.append(_row(f"{stat_name} error after {n} vantage points", "§8.1, Fig. 8",
-                             f(x), PAPER["fig8"][f"{stat_name}_error_m"][n], len(x),
+                             f(x), SEARCH["fig8"][f"{stat_name}_error_m"][n], len(x),
                              bootstrap_ci(f, x)))
     if stopped is not None:
         t1, t4 = stopped[(0.01, 2)]["travelled"], stopped[(0.04, 2)]["travelled"]
         rows.append(_row("travel ratio, (1 cm, 2×) / (4 cm, 2×)", "§8.2, Fig. 9",
-                         ratio(t1, t4), PAPER["fig9"]["travel_ratio_1cm_over_4cm_2x"], len(t1),
+                         ratio(t1, t4), SEARCH["fig9"]["travel_ratio_1cm_over_4cm_2x"], len(t1),
                          bootstrap_ci(ratio, t1, t4), "×"))
     return rows
 
@@ -359,7 +351,7 @@ def render_report(out_dir) -> str:
                      for e, f in zip(r["median_error_m"], r["failed_rate"])]
             lines.append(f"| {LABELS.get(m, m)} (n = {r['n'][0]} each) | " + " | ".join(cells)
                          + " |")
-            paper = PAPER["table1"].get(m)
+            paper = SEARCH["table1"].get(m)
             if paper:
                 lines.append(f"| paper: {LABELS.get(m, m)} | "
                              + " | ".join(_fmt(p, "cm") for p in paper) + " |")
@@ -462,7 +454,6 @@ def write_report(out_dir, infos: dict, steps: dict | None, stopped: dict | None,
                  oriented: dict | None) -> dict:
     """Every figure's JSON and PNG, `report.json` and `report.md` under `out_dir`; returns
     the figures' JSON by name."""
-    from agents.checkpoint import write_atomic
     out = Path(out_dir)
     figures = {}
     if steps is not None:
@@ -485,13 +476,11 @@ def write_report(out_dir, infos: dict, steps: dict | None, stopped: dict | None,
     return figures
 
 
-# --- retrieval (§8.3, §9.3, §9.5), from agents.retrieve.run_retrieval_eval's files -------------
+# --- retrieval (§8.3, §9.3, §9.5), from the files of `retrieval.run_retrieval_eval` ---------
 
 def retrieval_rows(retrieval_dir) -> list[dict]:
     """Report rows for the retrieval evaluation: success and picks per scenario against
     Table 2 and Fig. 14, vision-only mechanical search against [5], Fig. 10's efficiencies."""
-    from agents.retrieve import FIG10_ERRORS
-    from agents.retrieve import PAPER as RETRIEVAL_PAPER
     from envs.scenes import CATEGORIES
 
     ep = read_retrieval_episodes(Path(retrieval_dir) / "episodes.npz")
@@ -501,11 +490,11 @@ def retrieval_rows(retrieval_dir) -> list[dict]:
             continue
         ok = ep[f"rfusion.{c}.success"].astype(bool)
         rows.append(_row(f"{c}: success rate", "§9.5, Table 2", float(ok.mean()),
-                         RETRIEVAL_PAPER["table2_successes_of_10"][c] / 10, len(ok),
+                         RETRIEVAL["table2_successes_of_10"][c] / 10, len(ok),
                          bootstrap_ci(np.mean, ok.astype(float)), "%"))
-        for m, label, paper in (("rfusion", "RFusion", RETRIEVAL_PAPER["fig14_median_picks"][c]),
+        for m, label, paper in (("rfusion", "RFusion", RETRIEVAL["fig14_median_picks"][c]),
                                 ("vision_only", "vision-only mechanical search",  # [5]: piles
-                                 RETRIEVAL_PAPER["vision_only_median_picks"]
+                                 RETRIEVAL["vision_only_median_picks"]
                                  if c.startswith("nlos") else None)):
             good = ep[f"{m}.{c}.success"].astype(bool)
             picks = ep[f"{m}.{c}.picks"][good].astype(float)
@@ -519,7 +508,7 @@ def retrieval_rows(retrieval_dir) -> list[dict]:
             x = ep[key].astype(float)
             rows.append(_row(f"mean retrieval efficiency, {100 * e:.0f} cm injected error",
                              "§8.3, Fig. 10", float(x.mean()),
-                             RETRIEVAL_PAPER["fig10_mean_efficiency"][f"{100 * e:.0f}"], len(x),
+                             RETRIEVAL["fig10_mean_efficiency"][f"{100 * e:.0f}"], len(x),
                              bootstrap_ci(np.mean, x), "%"))
     return rows
 
@@ -528,7 +517,6 @@ def read_retrieval_episodes(path: str | Path) -> dict[str, np.ndarray]:
     """The arrays of the retrieval evaluation's `episodes.npz`, checked: each category's
     `rfusion` and `vision_only` groups hold matching `success` and `picks` arrays, each
     injected-error group an `efficiency` array; `ReportError` naming the file otherwise."""
-    from agents.retrieve import FIG10_ERRORS
     from envs.scenes import CATEGORIES
     ep = read_episodes(path)
     groups = {f"{m}.{c}": ("success", "picks") for c in CATEGORIES
@@ -559,7 +547,6 @@ def add_retrieval(out_dir, retrieval: dict) -> None:
     """Adds the retrieval evaluation (its files under `out_dir/retrieval`) to `summary.json`
     (the "retrieval" entry: per category n, success rate, median and p90 picks),
     `report.json` and `report.md`."""
-    from agents.checkpoint import write_atomic
     out = Path(out_dir)
     summary = read_json(out / "summary.json", SUMMARY_SCHEMA)
     finite = lambda v: v if np.isfinite(v) else None  # noqa: E731  (no picks: nothing succeeded)
