@@ -61,16 +61,11 @@ def cmd_demo(args) -> int:
     from agents.search.rollout import greedy_episode
     from envs.scenes import CATEGORIES, load_bank
     from envs.search import SearchEnv
+    from envs.viewer import save_search_figure
     from rfusion_jax.config import load_config, with_sections
-    from rfusion_jax.viz import save_demo_figure
 
     if args.episodes < 1:
         raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
-    print("1. Dense RF-visual fusion on a small pile (render, carve, Eq. 2, k-means) ...",
-          flush=True)
-    figure = save_demo_figure(Path(args.out) / "fusion.png", seed=args.seed)
-    print(f"   figure: {figure}")
-
     cfg, network, params, header = load_policy(args.policy)
     cfg = with_sections(cfg, load_config(DEFAULT_CONFIG), GRASPING, args.overrides)
     env = SearchEnv(cfg)
@@ -78,12 +73,13 @@ def cmd_demo(args) -> int:
     methods = {"rfusion": jax.jit(jax.vmap(greedy_episode(env, policy))),
                "array scan": jax.jit(jax.vmap(lambda k, t: array_scan(env, k, t)))}
     info = jax.jit(jax.vmap(env.info))
-    print(f"2. Search with the shipped policy ({args.policy}, iteration "
+    print(f"1. Search with the shipped policy ({args.policy}, iteration "
           f"{header.get('iteration')}) and the 9-point array scan (§9.2) on the first "
           f"{args.episodes} built-in scenes of each category (compiling ...)", flush=True)
     print(f"   {'category':<20} {'method':<11} {'median error':>12} {'median travel':>14} "
           f"{'vantage points':>15}")
     totals = {m: {"error": [], "travelled": []} for m in methods}
+    drawn = {}  # the first NLOS one-pile episode of each method, for the figure
     for c, category in enumerate(CATEGORIES):
         bank = load_bank(REPO_ROOT / "data" / f"eval_{category}.npz", expect_category=category)
         scenes, targets = bank.episodes()
@@ -92,6 +88,8 @@ def cmd_demo(args) -> int:
         keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(args.seed), c), n)
         for name, run in methods.items():
             states = run(keys, tasks)
+            if category == "nlos_one_pile":
+                drawn[name] = jax.tree.map(lambda x: x[0], states)
             r = jax.tree.map(np.asarray, info(states))
             totals[name]["error"] += list(r["error"])
             totals[name]["travelled"] += list(r["travelled"])
@@ -102,6 +100,14 @@ def cmd_demo(args) -> int:
           f"({scan / ours:.1f}x less), median error "
           f"{100 * np.median(totals['rfusion']['error']):.1f} cm against "
           f"{100 * np.median(totals['array scan']['error']):.1f} cm")
+
+    figure = save_search_figure(
+        Path(args.out) / "fusion.png", env, list(drawn.items()),
+        "Dense RF-visual geometric fusion (RFusion §3) in the first NLOS one-pile episode: the "
+        "views carve away the space they see free, the table bounds the rest, and each range "
+        "reading cuts a shell\nthrough that dense cloud (Eq. 2); the policy (top) buys the "
+        "aperture it needs in fewer moves than the 9-point array scan (bottom).")
+    print(f"2. The fusion of both searches in the first NLOS one-pile episode: {figure}")
 
     bank = load_bank(REPO_ROOT / "data" / "eval_nlos_two_piles.npz",
                      expect_category="nlos_two_piles")

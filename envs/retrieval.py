@@ -41,7 +41,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from envs.scenes import LIBRARY, _top, build_model, in_workspace, settle, target_visibility
+from envs.scenes import LIBRARY, build_model, in_workspace, settle, target_visibility, top_height
 from envs.search import Task, antennas, range_with_rotation, yaw_matrix
 from rfusion_jax.camera import intrinsics_from_config, ray_geom, render_depth
 from rfusion_jax.config import Config
@@ -460,7 +460,7 @@ def top_of_largest_pile(scene: Scene, items: np.ndarray) -> int:
     label = piles(scene, items)
     counts = np.bincount(label[label >= 0])
     members = np.flatnonzero(label == int(np.argmax(counts)))
-    tops = [_top(int(scene.geom_type[j]), np.asarray(scene.size[j], float),
+    tops = [top_height(int(scene.geom_type[j]), np.asarray(scene.size[j], float),
                  np.asarray(scene.pos[j], float), np.asarray(scene.rot[j], float))
             for j in members]
     return int(members[int(np.argmax(tops))])
@@ -490,7 +490,7 @@ def run_mechanical_search(env: RetrievalEnv, key: jax.Array, state: RetrievalSta
         visible = target_visible(scene, t, env.cfg)
         slot = t if visible else top_of_largest_pile(scene, state.items)
         aim = np.asarray(scene.pos)[slot].copy()
-        aim[2] = _top(int(scene.geom_type[slot]), np.asarray(scene.size[slot], float),
+        aim[2] = top_height(int(scene.geom_type[slot]), np.asarray(scene.size[slot], float),
                       np.asarray(scene.pos[slot], float), np.asarray(scene.rot[slot], float))
         state, held, grasp, seen = grasp_once(env, k_view, state, view, plan, aim)
         events.append({"kind": "grasp", "grasp": grasp, "held": held, "estimate": aim,

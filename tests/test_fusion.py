@@ -255,10 +255,3 @@ def test_fuse_jit_vmap_agree_and_trace_once():
         np.testing.assert_allclose(np.asarray(out[1][i]), np.asarray(plain[1]), atol=1e-5)
         np.testing.assert_array_equal(np.asarray(out[2][i]), np.asarray(plain[2]))
     batch(possible, tx + 0.01, rx, readings, keys)
-
-
-def test_demo_figure_writes_a_png(tmp_path):
-    from rfusion_jax.viz import save_demo_figure
-
-    path = save_demo_figure(tmp_path / "fusion.png", voxel_size=0.04, width=32, height=20)
-    assert path.exists() and path.read_bytes()[:4] == b"\x89PNG"

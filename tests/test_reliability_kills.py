@@ -109,7 +109,7 @@ def test_killed_bank_writer_leaves_a_complete_loadable_bank(tmp_path):
         _kill_at_random(write_banks, (path,), rng, 0.3)
         got = load_bank(path)
         want = bank_version(original, int(got.attempts[0]))
-        for k in scenes._ARRAYS:
+        for k in scenes.BANK_ARRAYS:
             np.testing.assert_array_equal(getattr(got, k), getattr(want, k), err_msg=k)
         torn += _stale_temporaries(tmp_path)
     OUTCOMES["bank", "SIGKILL", "inside a write"] += torn

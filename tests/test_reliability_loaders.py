@@ -24,7 +24,7 @@ from agents.evaluation.report import (
 )
 from agents.grasping.ggcnn import load_ggcnn
 from agents.search.dqn import load_policy
-from envs.scenes import _ARRAYS, BankError, load_bank
+from envs.scenes import BANK_ARRAYS, BankError, load_bank
 from hardware.recording import Recorder, SessionError, encode, read_session
 from rfusion_jax.config import ConfigError, load_config, to_dict
 from rfusion_jax.files import with_checksum
@@ -167,7 +167,7 @@ def test_checksum_catches_a_flip_that_msgpack_alone_would_load(tmp_path, policy)
 @pytest.fixture(scope="module")
 def bank():
     b = load_bank(BANK)
-    return BANK.read_bytes(), b.header, {k: getattr(b, k) for k in _ARRAYS}
+    return BANK.read_bytes(), b.header, {k: getattr(b, k) for k in BANK_ARRAYS}
 
 
 @FUZZ
@@ -176,7 +176,7 @@ def test_corrupted_bank_loads_intact_or_raises_bank_error(tmp_path, bank, corrup
     blob, header, arrays = bank
     _fuzz(tmp_path, "bank.npz", blob, corruption, "bank", load_bank, BankError,
           lambda got: got.header == header and
-          _leaves_equal({k: getattr(got, k) for k in _ARRAYS}, arrays))
+          _leaves_equal({k: getattr(got, k) for k in BANK_ARRAYS}, arrays))
 
 
 def _resave(path, header, arrays):

@@ -10,20 +10,23 @@ import mujoco
 import numpy as np
 import pytest
 
-from envs import scenes as S
 from envs.scenes import (
     CATEGORIES,
     LIBRARY,
     TRAIN,
     BankError,
+    banks,
     build_model,
     check_settled,
+    drops,
     generate_bank,
+    library,
     load_bank,
     sample_drop,
     save_bank,
     settle,
     slot_layout,
+    visibility,
 )
 from rfusion_jax.config import load_config
 from rfusion_jax.types import GEOM_BOX, GEOM_CAPSULE, GEOM_SPHERE
@@ -64,7 +67,7 @@ def test_model_geoms_are_the_library_items_slot_for_slot():
     assert model.ngeom == 1 + len(drop.items) and model.geom_type[0] == mujoco.mjtGeom.mjGEOM_PLANE
     for j, k in enumerate(drop.items):
         it = LIBRARY[k]
-        assert model.geom_type[1 + j] == it.geom_type == S.slot_layout(len(drop.items))[j]
+        assert model.geom_type[1 + j] == it.geom_type == library.slot_layout(len(drop.items))[j]
         np.testing.assert_allclose(model.geom_size[1 + j][:len(it.size)], it.size)
         assert model.body_mass[1 + j] == pytest.approx(it.mass)
 
@@ -102,8 +105,8 @@ def test_settling_check_catches_an_unsettled_and_an_interpenetrating_scene():
 
 def _mj_scene(bank, i):
     """A MuJoCo model and data holding bank scene i's active objects at their poses."""
-    layout = S.slot_layout(bank.max_objects)
-    items = [k if k >= 0 else S._items_of(int(t))[0] for k, t in zip(bank.item[i], layout)]
+    layout = library.slot_layout(bank.max_objects)
+    items = [k if k >= 0 else library.items_of(int(t))[0] for k, t in zip(bank.item[i], layout)]
     model = build_model(items, CFG)
     data = mujoco.MjData(model)
     q = np.zeros((bank.max_objects, 7))
@@ -112,7 +115,7 @@ def _mj_scene(bank, i):
             q[j, :3] = bank.pos[i, j]
             mujoco.mju_mat2Quat(q[j, 3:], bank.rot[i, j].astype(np.float64).reshape(-1))
         else:  # parked at rest far outside the workspace, as the generator does
-            z, q[j, 3:] = S._rest_pose(LIBRARY[items[j]], 0.0)
+            z, q[j, 3:] = drops._rest_pose(LIBRARY[items[j]], 0.0)
             q[j, :3] = (3.0 + 0.6 * j, 3.0, z)
     data.qpos[:] = q.reshape(-1)
     mujoco.mj_kinematics(model, data)
@@ -135,17 +138,17 @@ def test_shipped_nlos_targets_are_hidden_and_los_targets_seen_by_mujocos_ray_cas
     under 1% of 24 fresh points), so this allows slivers below 1% in at most 2 of 10 scenes."""
     bank = load_bank(DATA / f"eval_{category}.npz", expect_category=category)
     rng = np.random.default_rng(0)
-    cone = S.view_cone_cos(CFG)
+    cone = visibility.view_cone_cos(CFG)
     hi = CFG.workspace.reach_upper
     slivers = 0
     for i in range(10):
         model, data = _mj_scene(bank, i)
         t = int(bank.target[i])
-        pts = bank.pos[i, t] + S._interior_points(rng, int(bank.geom_type[i, t]), bank.size[i, t],
-                                                  24) @ bank.rot[i, t].T
+        pts = bank.pos[i, t] + visibility._interior_points(
+            rng, int(bank.geom_type[i, t]), bank.size[i, t], 24) @ bank.rot[i, t].T
         if category.startswith("nlos"):  # the generator's camera grid, other target points
             seen = [_first_hit(model, data, c, p) == t
-                    for c in S.camera_positions(CFG).astype(np.float64) for p in pts
+                    for c in visibility.camera_positions(CFG).astype(np.float64) for p in pts
                     if -(p - c)[2] >= cone * np.linalg.norm(p - c)]
             assert np.mean(seen) < 0.01, (i, np.mean(seen))
             slivers += any(seen)
@@ -181,7 +184,7 @@ def test_shipped_tags_sit_on_the_surface_with_tangent_dipoles():
 
 def _assert_banks_equal(a, b):
     assert a.header == b.header
-    for k in S._ARRAYS:
+    for k in banks.BANK_ARRAYS:
         np.testing.assert_array_equal(getattr(a, k), getattr(b, k), err_msg=k)
 
 
@@ -237,7 +240,7 @@ def _set_header(key, value):
     (lambda a: a.update(rot=a["rot"][:, :-1]), "rot"),
     (lambda a: a.update(size=a["size"].astype(np.float64)), "size"),
     (lambda a: a.pop("header"), "header"),
-    (_set_header("generator_version", S.GENERATOR_VERSION + 1), "header.generator_version"),
+    (_set_header("generator_version", banks.GENERATOR_VERSION + 1), "header.generator_version"),
     (_set_header("format_version", 99), "header.format_version"),
     (_set_header("count", 4), "geom_type"),
     (_set_header("category", "kitchen"), "header.category"),

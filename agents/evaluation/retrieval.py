@@ -179,11 +179,11 @@ def run_retrieval_eval(cfg: Config | None, policy_path, ggcnn_path, bank_paths, 
     `grasp` and `retrieval` sections. Fig. 10 uses the LOS banks among `bank_paths`.
     `planner` (view, plan) replaces GG-CNN from `ggcnn_path` (a planner ablation, tests).
     """
+    from agents.evaluation.figures import save_fig10, save_fig14, save_table2
     from agents.grasping.ggcnn import load_ggcnn
     from agents.grasping.planner import grasp_intrinsics
     from agents.search.dqn import greedy_policy, load_policy
     from envs.scenes import load_bank
-    from rfusion_jax.viz_retrieval import save_fig10, save_fig14, save_table2
 
     say = progress or (lambda msg: None)
     pcfg, qnet, qparams, _ = load_policy(policy_path)
@@ -257,8 +257,8 @@ def demo_retrieval(cfg: Config, qnet, qparams, ggcnn_path, bank: Bank, index: in
     from agents.search.dqn import greedy_policy
     from envs.scenes import LIBRARY
     from envs.search import antennas
+    from envs.viewer import overview_depth, save_episode_gif
     from rfusion_jax.rf import round_trip_distance
-    from rfusion_jax.viz_retrieval import overview_depth, save_episode_gif
 
     network, params, _ = load_ggcnn(ggcnn_path, cfg)
     trace_round = localization_tracer(SearchEnv(cfg), greedy_policy(qnet, qparams))

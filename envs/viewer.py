@@ -1,26 +1,30 @@
-"""Figures of the dense RF-visual fusion (in the spirit of the paper's Fig. 2a and Fig. 3c).
+"""Viewers of the environments' own states: the dense RF-visual fusion of a `SearchState` (in
+the spirit of the paper's Fig. 2a and Fig. 3c) and an animated top-down view of a retrieval
+episode. matplotlib is imported inside the functions (Agg backend), so importing this module is
+cheap.
 
-matplotlib is imported inside the functions (Agg backend), so importing this module is cheap.
-
-    path = save_demo_figure("fusion.png")   # a synthetic pile, four vantage points
+    save_search_figure("fusion.png", env, [("RFusion", state), ("array scan", other)])
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
+import jax
 import numpy as np
 
+from envs.search import SearchEnv, SearchState, camera_pose
+from rfusion_jax.camera import pixel_rays, render_depth, top_down_rotation
+from rfusion_jax.cloud import voxel_centres
+from rfusion_jax.fusion import cluster_labels
 from rfusion_jax.types import Intrinsics, RangeReading, Scene, VoxelGrid
 
 _CLUSTER_COLOURS = ("tab:red", "tab:blue", "tab:green", "tab:purple", "tab:orange", "tab:brown")
 
 
-def _pyplot():
-    try:
-        import matplotlib
-    except ImportError as e:  # pragma: no cover - matplotlib is a declared dependency
-        raise ImportError("figures need matplotlib: pip install matplotlib") from e
+def pyplot():
+    """matplotlib.pyplot on the Agg backend (files, no display)."""
+    import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     return plt
@@ -33,7 +37,7 @@ def _round_trip(x, tx, rx):
 def fusion_figure(depth, intrinsics: Intrinsics, cam_pos, cam_rot, grid: VoxelGrid, possible,
                   candidates, cluster_ids, tx, rx, readings: RangeReading, tag=None,
                   centres=None, centre_valid=None, delta: float = 0.035, section_y=None,
-                  axes=None, stage: str = "", show_view: int = -1):
+                  axes=None, stage: str = "", show_view: int = -1, estimate=None):
     """A three-panel figure: what the camera saw, the fusion in an x-z section, the top view.
 
     Args:
@@ -47,10 +51,11 @@ def fusion_figure(depth, intrinsics: Intrinsics, cam_pos, cam_rot, grid: VoxelGr
       axes: optional three matplotlib axes to draw into (a row of a larger figure).
       stage: a prefix for the panel titles, e.g. "1 vantage point".
       show_view: which depth image (and camera) panel (a) shows.
+      estimate: optional (3,) position estimate (trilateration, §4.3).
 
     Returns the matplotlib Figure. Surface points of every view are drawn in the section.
     """
-    plt = _pyplot()
+    plt = pyplot()
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
@@ -105,7 +110,6 @@ def fusion_figure(depth, intrinsics: Intrinsics, cam_pos, cam_rot, grid: VoxelGr
         rgb[sel] = plt.matplotlib.colors.to_rgba(_CLUSTER_COLOURS[c % len(_CLUSTER_COLOURS)])
     ax.imshow(rgb, origin="lower", extent=ext, aspect="auto", interpolation="nearest")
     # the observed surface: deprojected depth points near the section (Fig. 3b's black line)
-    from rfusion_jax.camera import pixel_rays
     for view in range(min(len(depths), len(cam_pos))):
         z = depths[view].reshape(-1, 1)
         pts = cam_pos[view] + (pixel_rays(intrinsics) * z) @ cam_rot[view].T
@@ -126,6 +130,8 @@ def fusion_figure(depth, intrinsics: Intrinsics, cam_pos, cam_rot, grid: VoxelGr
         ax.plot(cen[:, 0], cen[:, 2], "X", color="white", mec="k", ms=7, alpha=0.8)
     if tag is not None:
         ax.plot(tag[0], tag[2], "*", color="gold", mec="k", ms=13, alpha=0.9)
+    if estimate is not None:
+        ax.plot(estimate[0], estimate[2], "P", color="tab:pink", mec="k", ms=11)
     ax.axhline(0.0, color="k", lw=2.5)
     ax.set_xlim(x0, x1)
     ax.set_ylim(-0.02, z1 + 0.25)
@@ -145,6 +151,7 @@ def fusion_figure(depth, intrinsics: Intrinsics, cam_pos, cam_rot, grid: VoxelGr
         Line2D([], [], color="white", marker="X", mec="k", ls="",
                label="k-means cluster centres (projected)"),
         Line2D([], [], color="gold", marker="*", mec="k", ms=12, ls="", label="true tag"),
+        Line2D([], [], color="tab:pink", marker="P", mec="k", ls="", label="estimate (§4.3)"),
     ]
 
     # (c) top view: candidates through the whole height, clusters, antennas, tag
@@ -167,6 +174,8 @@ def fusion_figure(depth, intrinsics: Intrinsics, cam_pos, cam_rot, grid: VoxelGr
         ax.plot(cen[:, 0], cen[:, 1], "X", color="white", mec="k", ms=7, alpha=0.8)
     if tag is not None:
         ax.plot(tag[0], tag[1], "*", color="gold", mec="k", ms=13, alpha=0.9)
+    if estimate is not None:
+        ax.plot(estimate[0], estimate[1], "P", color="tab:pink", mec="k", ms=11)
     ax.axhline(section_y, color="k", ls="--", lw=0.8)
     ax.set_xlim(x0 - 0.02, x1 + 0.02)
     ax.set_ylim(y0 - 0.02, y1 + 0.02)
@@ -186,125 +195,120 @@ def _finish(fig, bottom: float = 0.1):
     fig.tight_layout(rect=(0, bottom, 1, 0.95))
 
 
-def save_fusion_figure(path, *args, **kwargs) -> Path:
-    """`fusion_figure(*args, **kwargs)` written as a PNG to `path`; returns the path."""
-    plt = _pyplot()
-    fig = fusion_figure(*args, **kwargs)
-    _finish(fig)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+
+def state_panels(env: SearchEnv, state: SearchState) -> dict:
+    """What `fusion_figure` draws of one environment's state, as keyword arguments: its views
+    (re-rendered without noise from the state's scene at its vantage points), its carved cloud,
+    the candidates of Eq. 2 (`SearchEnv.candidates`) coloured by their nearest cluster centre,
+    its readings and its estimate."""
+    t = int(state.t)
+    cam_pos, cam_rot = jax.vmap(lambda w, y: camera_pose(env.cfg, w, y))(state.wrists[:t],
+                                                                           state.yaws[:t])
+    depth = jax.vmap(lambda p, r: render_depth(state.task.scene, p, r, env.intrinsics,
+                                               env.cfg.camera.max_range))(cam_pos, cam_rot)
+    candidates = env.candidates(state)
+    ids = cluster_labels(voxel_centres(env.grid), candidates, state.centres, state.centre_valid)
+    panels = dict(depth=depth, cam_pos=cam_pos, cam_rot=cam_rot, possible=state.possible,
+                  candidates=candidates, cluster_ids=ids, tx=state.tx[:t], rx=state.rx[:t],
+                  tag=state.task.tag, centres=state.centres, centre_valid=state.centre_valid,
+                  readings=RangeReading(round_trip=state.round_trip[:t],
+                                        snr_db=np.zeros(t, np.float32), valid=state.valid[:t]),
+                  estimate=state.estimate if bool(state.estimate_ok) else None)
+    return {**jax.tree.map(np.asarray, panels), "intrinsics": env.intrinsics, "grid": env.grid,
+            "delta": env.cfg.rf.delta}
 
 
-def demo_scene() -> tuple[Scene, np.ndarray]:
-    """A small pile: two boxes stacked over the tagged item, a cylinder, a ball, a loose box.
-
-    Returns the Scene and the tag position (inside the bottom box, under the pile).
-    """
-    from rfusion_jax.types import GEOM_BOX, GEOM_CYLINDER, GEOM_SPHERE
-
-    def yaw(a):
-        c, s = np.cos(a), np.sin(a)
-        return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], np.float32)
-
-    objects = [  # (type, size, pos, rot)
-        (GEOM_BOX, (0.07, 0.05, 0.03), (0.05, 0.05, 0.03), yaw(0.3)),         # tagged item
-        (GEOM_BOX, (0.09, 0.07, 0.025), (0.06, 0.04, 0.085), yaw(-0.2)),      # on top of it
-        (GEOM_CYLINDER, (0.035, 0.06, 0), (-0.12, -0.15, 0.06), yaw(0.0)),
-        (GEOM_SPHERE, (0.04, 0, 0), (0.2, -0.25, 0.04), yaw(0.0)),
-        (GEOM_BOX, (0.05, 0.05, 0.04), (-0.18, 0.25, 0.04), yaw(0.7)),
-        (GEOM_CYLINDER, (0.05, 0.02, 0), (0.15, 0.3, 0.02), yaw(0.0)),
-    ]
-    n = 8
-    geom_type = np.full(n, GEOM_SPHERE, np.int32)
-    size = np.full((n, 3), 0.01, np.float32)
-    pos = np.zeros((n, 3), np.float32)
-    rot = np.tile(np.eye(3, dtype=np.float32), (n, 1, 1))
-    active = np.zeros(n, bool)
-    for i, (t, s, p, r) in enumerate(objects):
-        geom_type[i], size[i], pos[i], rot[i], active[i] = t, s, p, r, True
-    scene = Scene(geom_type=geom_type, size=size, pos=pos, rot=rot, active=active,
-                  table_active=np.asarray(True), table_half=np.zeros(2, np.float32))
-    return scene, np.array([0.06, 0.05, 0.02], np.float32)
-
-
-def save_demo_figure(path, seed: int = 0, voxel_size: float = 0.01, width: int = 160,
-                     height: int = 96) -> Path:
-    """Runs render → deproject → RANSAC → carve → Eq. 2 → k-means on `demo_scene` and saves a
-    two-row figure: after the first vantage point (one view, one reading: Fig. 3c) and after
-    four. Returns the path. Takes about ten seconds on a CPU."""
-    import jax
-    import jax.numpy as jnp
-
-    from rfusion_jax.camera import deproject, look_at, render_depth
-    from rfusion_jax.cloud import carve, empty_grid, fit_table_plane, voxel_centres
-    from rfusion_jax.config import RFConfig
-    from rfusion_jax.fusion import candidate_mask, cluster_labels, masked_kmeans
-    from rfusion_jax.rf import sample_range
-
-    plt = _pyplot()
-    scene, tag = demo_scene()
-    intr = Intrinsics.d415(width, height)
-    grid = VoxelGrid(bounds=((-0.35, -0.5, 0.0), (0.35, 0.5, 0.3)), resolution=voxel_size)
-    wrists = np.array([[-0.15, -0.1, 0.45], [0.25, -0.3, 0.4], [0.2, 0.3, 0.45],
-                       [-0.25, 0.3, 0.4]], np.float32)
-    cam_pos = wrists + np.array([0.0, 0.06, 0.0], np.float32)
-    cam_rot = np.stack([np.asarray(look_at(p, (0.0, 0.0, 0.0))) for p in cam_pos])
-    tx = wrists + np.array([0.04, 0.0, 0.0], np.float32)
-    rx = wrists - np.array([0.04, 0.0, 0.0], np.float32)
-    n = len(wrists)
-    k_range, k_depth, k_plane, k_means = jax.random.split(jax.random.key(seed), 4)
-
-    def fuse_stage(possible, readings, used):
-        centres_v = voxel_centres(grid)  # inside the program: no folded (V, 3) constant
-        readings = readings.replace(valid=readings.valid & (jnp.arange(n) < used))
-        mask = candidate_mask(possible, centres_v, tx, rx, readings, delta=0.035,
-                              voxel_size=voxel_size, max_outliers=0)
-        centres, centre_valid = masked_kmeans(k_means, centres_v, mask, k=4, iters=10)
-        ids = cluster_labels(centres_v, mask, centres, centre_valid)
-        return dict(possible=possible, candidates=mask, cluster_ids=ids, readings=readings,
-                    centres=centres, centre_valid=centre_valid)
-
-    @jax.jit
-    def pipeline():
-        possible, depths, stages = empty_grid(grid), [], []
-        readings = jax.vmap(sample_range, in_axes=(0, None, 0, 0, None, None, None))(
-            jax.random.split(k_range, n), jnp.asarray(tag), jnp.asarray(tx), jnp.asarray(rx),
-            jnp.array([1.0, 0.0, 0.0]), jnp.array([1.0, 0.0, 0.0]), RFConfig(outlier_rate=0.0))
-        for i in range(n):
-            depth = render_depth(scene, cam_pos[i], cam_rot[i], intr,
-                                 key=jax.random.fold_in(k_depth, i), noise_coeff=0.005,
-                                 dropout=0.01)
-            points, valid = deproject(depth, intr, cam_pos[i], cam_rot[i])
-            plane, _ = fit_table_plane(jax.random.fold_in(k_plane, i), points, valid)
-            possible = carve(grid, possible, depth, intr, cam_pos[i], cam_rot[i], plane)
-            depths.append(depth)
-            if i == 0:
-                stages.append(fuse_stage(possible, readings, 1))
-        stages.append(fuse_stage(possible, readings, n))
-        return jnp.stack(depths), stages
-
-    depths, (first, last) = pipeline()
-    fig, axes = plt.subplots(2, 3, figsize=(17, 11.5),
+def save_search_figure(path, env: SearchEnv, rows: list[tuple[str, SearchState]],
+                       title: str = "") -> Path:
+    """One row of `fusion_figure` per (label, state) of `env`, written as a PNG; returns the
+    path."""
+    plt = pyplot()
+    fig, axes = plt.subplots(len(rows), 3, figsize=(17, 5.75 * len(rows)), squeeze=False,
                              gridspec_kw={"width_ratios": [1.0, 1.25, 0.95]})
-    fig.suptitle("Dense RF-visual geometric fusion (RFusion §3). Top: one vantage point, as in "
-                 "Fig. 3c: the view carves away the space it sees free, the table bounds the "
-                 "rest,\nand one range reading cuts a shell through that dense cloud; the tag "
-                 "hidden under the pile stays a candidate. Bottom: four vantage points narrow "
-                 "it to the tag.", fontsize=12)
-    fusion_figure(depths[:1], intr, cam_pos[:1], cam_rot[:1], grid, tx=tx[:1], rx=rx[:1],
-                  tag=tag, axes=axes[0], stage="1 vantage point", show_view=0,
-                  **{k: v for k, v in first.items() if k not in ("readings",)},
-                  readings=first["readings"].replace(
-                      round_trip=first["readings"].round_trip[:1],
-                      valid=first["readings"].valid[:1]))
-    fusion_figure(depths, intr, cam_pos, cam_rot, grid, tx=tx, rx=rx, tag=tag, axes=axes[1],
-                  stage=f"{n} vantage points", show_view=-1, **last)
-    _finish(fig, bottom=0.06)
+    if title:
+        fig.suptitle(title, fontsize=12)
+    for ax, (label, state) in zip(axes, rows):
+        fusion_figure(axes=ax, stage=f"{label}, {int(state.t)} vantage points",
+                      **state_panels(env, state))
+    _finish(fig, bottom=0.12 / len(rows))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+
+
+def overview_camera(height: float = 1.25, size: int = 160) -> tuple[np.ndarray, np.ndarray,
+                                                                     Intrinsics]:
+    """(cam_pos, cam_rot, intrinsics) of a camera straight above the workspace centre at
+    `height`, image x along world x, wide enough for the 0.7 m x 1 m table."""
+    return (np.array([0.0, 0.0, height], np.float32), np.asarray(top_down_rotation(0.0)),
+            Intrinsics.from_fov(size, size, 45.0, 45.0))
+
+
+def _pixel(p, cam_pos, intr: Intrinsics):
+    """Pixel (u, v) of world points (..., 3) in the overview (top-down, yaw 0) camera."""
+    p = np.asarray(p, float)
+    z = cam_pos[2] - p[..., 2]
+    return intr.cx + intr.fx * (p[..., 0] - cam_pos[0]) / z, \
+        intr.cy - intr.fy * (p[..., 1] - cam_pos[1]) / z
+
+
+def save_episode_gif(path, frames: list[dict], fps: float = 1.0) -> Path:
+    """An animated GIF of a retrieval episode, one frame per step, top-down.
+
+    Each frame: {"depth": (H, W) overview depth image, "cam_pos": the overview camera's
+    position, "intrinsics", "title", and optionally "tag", "estimate" (3,), "grasp"
+    (centre, yaw, width) and "wrists" (N, 3) vantage points so far}.
+    """
+    plt = pyplot()
+    from matplotlib.animation import FuncAnimation, PillowWriter
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
+
+    fig, ax = plt.subplots(figsize=(5.6, 5.6))
+    fig.colorbar(ScalarMappable(Normalize(0.0, 0.3), "viridis"), ax=ax, shrink=0.8,
+                 label="height above the table (m)")
+
+    def draw(k):
+        f = frames[k]
+        ax.clear()
+        cam_pos, intr = np.asarray(f["cam_pos"]), f["intrinsics"]
+        depth = np.where(f["depth"] > 0, f["depth"], np.nan)
+        ax.imshow(cam_pos[2] - depth, cmap="viridis", vmin=0.0, vmax=0.3)
+        if f.get("wrists") is not None and len(f["wrists"]):
+            u, v = _pixel(f["wrists"], cam_pos, intr)
+            ax.plot(u, v, "w.-", lw=1, ms=6, label="vantage points")
+        if f.get("tag") is not None:
+            u, v = _pixel(f["tag"], cam_pos, intr)
+            ax.plot(u, v, "r*", ms=12, label="tag (truth)")
+        if f.get("estimate") is not None:
+            u, v = _pixel(f["estimate"], cam_pos, intr)
+            ax.plot(u, v, "X", ms=10, mfc="w", mec="k", label="RF estimate")
+        if f.get("grasp") is not None:
+            c, yaw, w = f["grasp"]
+            d = 0.5 * w * np.array([np.cos(yaw), np.sin(yaw), 0.0])
+            u, v = _pixel(np.stack([np.asarray(c) - d, np.asarray(c) + d]), cam_pos, intr)
+            ax.plot(u, v, "m-", lw=3, label="closing line")
+        ax.set_title(f["title"], fontsize=9)
+        ax.set_xticks([])
+        ax.set_yticks([])
+        ax.legend(loc="lower center", fontsize=7, ncol=2, bbox_to_anchor=(0.5, -0.16))
+        return []
+
+    anim = FuncAnimation(fig, draw, frames=len(frames), blit=False)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp.gif")
+    anim.save(tmp, writer=PillowWriter(fps=fps))
+    tmp.replace(path)
+    plt.close(fig)
+    return path
+
+
+def overview_depth(scene: Scene, height: float = 1.25, size: int = 160) -> dict:
+    """The overview camera's depth image of `scene` and its pose, as a frame's fields."""
+    cam_pos, cam_rot, intr = overview_camera(height, size)
+    depth = np.asarray(jax.jit(render_depth, static_argnums=(3, 4))(scene, cam_pos, cam_rot,
+                                                                     intr, 3.0))
+    return {"depth": depth, "cam_pos": cam_pos, "intrinsics": intr}
