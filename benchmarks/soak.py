@@ -43,7 +43,7 @@ from agents.search.dqn import greedy_policy, load_policy  # noqa: E402
 from envs.scenes import load_bank  # noqa: E402
 from envs.search import OBS_SIZE, SearchEnv, auto_reset  # noqa: E402
 from rfusion_jax.config import config_from_dict, config_hash, load_config, to_dict  # noqa: E402
-from rfusion_jax.files import write_atomic  # noqa: E402
+from rfusion_jax.files import repo_relative, write_atomic  # noqa: E402
 
 COUNTS = ("nonfinite_obs", "nonfinite_reward", "nonfinite_estimate", "wrist_out_of_reach",
           "negative_travel")
@@ -137,7 +137,7 @@ def soak(cfg, policy, banks: list[Path], steps: int, num_envs: int, chunk: int, 
         for a, source in enumerate(ACTIONS):
             key = jax.random.fold_in(jax.random.PRNGKey(seed), 2 * b + a)
             state, obs = start_state(env, tasks, num_envs)
-            seg = {"bank": str(path.relative_to(ROOT) if path.is_relative_to(ROOT) else path),
+            seg = {"bank": repo_relative(path),
                    "category": bank.category, "actions": source, "steps": 0,
                    **{k: 0 for k in (*COUNTS, "episodes")}}
             result["segments"].append(seg)

@@ -35,6 +35,7 @@ from agents.search.rollout import concatenate, evaluate, greedy_episode
 from envs.scenes import load_bank
 from envs.search import SearchEnv
 from rfusion_jax.config import config_hash, load_config
+from rfusion_jax.files import repo_relative
 
 ROOT = Path(__file__).resolve().parents[1]
 TRAVEL_RATIO_BAR, ERROR_GAP_BAR = 1.9, 0.005  # issue 5, point 4
@@ -74,7 +75,7 @@ def main(argv=None) -> dict:
     carry, _ = jax.block_until_ready(run(carry))
     seconds = time.perf_counter() - t0
     result = {"device": jax.devices()[0].device_kind, "backend": jax.default_backend(),
-              "config": str(args.config), "overrides": args.overrides,
+              "config": repo_relative(args.config), "overrides": args.overrides,
               "config_hash": config_hash(cfg), "num_envs": cfg.train.num_envs,
               "updates_per_iteration": cfg.train.updates_per_iteration,
               "init_compile_s": round(init_compile, 2),
@@ -118,7 +119,7 @@ def check_policy(path: Path) -> dict:
     env, tasks, k_eval = SearchEnv(cfg), _eval_tasks(), jax.random.PRNGKey(1)
     array = _array(env, tasks, k_eval)
     return {"device": jax.devices()[0].device_kind, "backend": jax.default_backend(),
-            "policy": str(path), "policy_iteration": header.get("iteration"),
+            "policy": repo_relative(path), "policy_iteration": header.get("iteration"),
             "config_hash": config_hash(cfg), "array_median_error_m": array[0],
             "array_median_travel_m": array[1],
             **bar_point(env, greedy_policy(network, params), tasks, k_eval, array)}

@@ -156,8 +156,8 @@ train:  # DQN training
 
 scenes:  # pile generator and scene banks
   timestep: 0.002  # physics timestep of the settling simulation (s)
-  settle_steps: 1000  # physics steps a drop is settled for (DESIGN §5: 600-1000)
-  solver_iterations: 4  # Newton solver iterations per step (DESIGN §5)
+  settle_steps: 1000  # physics steps a drop is settled for
+  solver_iterations: 4  # Newton solver iterations per step
   ls_iterations: 8  # Newton line-search iterations per step
   angular_damping: 0.002  # damping on the free joints' rotational dofs (N m s)
   train_objects: 35  # objects per training scene (§6.2)

@@ -1,1 +1,2 @@
-"""envs: see DESIGN.md §3."""
+"""The simulators: scenes and banks (`scenes`), the search environment (`search`, §4), the
+retrieval environment (`retrieval`, §5) and viewers of their states (`viewer`)."""

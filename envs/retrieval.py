@@ -21,9 +21,10 @@ grasps since the last lift or localization round (`RetrievalState.avoid`).
 
 Physics choice: the re-settle runs host-side between jitted steps on MuJoCo's C engine
 (`envs.scenes.settle` with the 'rollout' backend), whatever the accelerator. It is one scene at
-a time between grasps, where the C engine is 50-100x faster than MJX on a CPU (DESIGN §5) and
-where MJX would recompile for every new set of remaining items. The geometry (which item the
-fingers hold, depth images, readings) is jitted once per environment.
+a time between grasps, where the C engine is 50-100x faster than MJX on a CPU
+(docs/architecture.md §5) and where MJX would recompile for every new set of remaining items.
+The geometry (which item the fingers hold, depth images, readings) is jitted once per
+environment.
 
 `run_mechanical_search` is the vision-only baseline on the same physics (§9.3, [5]): no RF;
 remove the top item of the largest pile until the target is visible from above, then grasp it.

@@ -17,7 +17,7 @@ previous estimate and the candidates' centre, inside the candidates' box; builds
 (RF-DOP Eq. 3-5, visual extent, displacement Eq. 6, plus a few justified extras, see
 `observation`); and tests the (4 cm, 2×) stopping rule (§8.2). An episode ends when the rule
 fires or the vantage-point slots run out; it is then paid `episode_reward` (§4.2) with the
-travel to the pre-grasp pose above the estimate included (DESIGN §3).
+travel to the pre-grasp pose above the estimate included (docs/architecture.md §3).
 
 Only the newest view and reading are fused at each step: carving and Eq. 2 are both monotone
 (a voxel once carved or once inconsistent with a reading stays so), so the state keeps the
@@ -333,7 +333,7 @@ class SearchEnv:
         return s, self.observation(s)
 
     def clip_to_reach(self, target: jax.Array) -> jax.Array:
-        """A wrist target clipped to the reach box (DESIGN §2)."""
+        """A wrist target clipped to the reach box (docs/architecture.md §2)."""
         ws = self.cfg.workspace
         return jnp.clip(target, jnp.asarray(ws.reach_lower), jnp.asarray(ws.reach_upper))
 

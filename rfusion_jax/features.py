@@ -32,7 +32,7 @@ def rf_dop(antenna_positions: jax.Array, half_ranges: jax.Array, centre: jax.Arr
 
     Args:
       antenna_positions: (N, 3) antenna position a_i of each vantage point. For the bistatic
-        pair pass the midpoint of tx and rx (DESIGN §3; equal to Eq. 3 when tx = rx).
+        pair pass the midpoint of tx and rx (docs/architecture.md §2; equal to Eq. 3 when tx = rx).
       half_ranges: (N,) R_i, half of each round-trip estimate.
       centre: (3,) geometric centre of the candidates (x_u, y_u, z_u).
       valid: (N,) bool mask of the slots that hold a reading.

@@ -94,7 +94,7 @@ def with_slot_types(scene: Scene) -> Scene:
 
 @dataclasses.dataclass(frozen=True)
 class Intrinsics:
-    """Pinhole intrinsics, OpenCV convention (DESIGN §2); static and hashable.
+    """Pinhole intrinsics, OpenCV convention (docs/architecture.md §2); static and hashable.
 
     Pixel (u, v) has its centre at integer coordinates, so the image spans u ∈ [-0.5, W - 0.5];
     its ray in the optical frame (z forward, x right, y down) is ((u - cx)/fx, (v - cy)/fy, 1).

@@ -46,7 +46,7 @@ def random_mjcf(rng: np.random.Generator, n_objects: int, table_half=(0.45, 0.6)
 
 
 def mujoco_depth(model, data, cam_pos, cam_rot, intrinsics, max_range):
-    """float64 z-depth from mujoco.mj_ray per pixel with the same rays (DESIGN §5)."""
+    """float64 z-depth from mujoco.mj_ray per pixel with the same rays (docs/architecture.md §5)."""
     rays = pixel_rays(intrinsics).astype(np.float64) @ np.asarray(cam_rot, np.float64).T
     geomid = np.zeros(1, np.int32)
     out = np.array([mujoco.mj_ray(model, data, np.asarray(cam_pos, np.float64), r, None, 1, -1,

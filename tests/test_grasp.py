@@ -60,7 +60,8 @@ def _scene(objects):
 
 
 def _rays_world(cam_rot):
-    """float64 world rays of every pixel (row-major), from the pinhole model of DESIGN §2."""
+    """float64 world rays of every pixel (row-major), from the pinhole model of
+    docs/architecture.md §2."""
     v, u = np.mgrid[0:INTR.height, 0:INTR.width]
     d = np.stack([(u - INTR.cx) / INTR.fx, (v - INTR.cy) / INTR.fy, np.ones(u.shape)], -1)
     return d.reshape(-1, 3) @ np.asarray(cam_rot, np.float64).T

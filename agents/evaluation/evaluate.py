@@ -27,7 +27,7 @@ from agents.search.rollout import (
     summary,
 )
 from envs.search import SearchEnv, SearchState, Task
-from rfusion_jax.files import REPO_ROOT
+from rfusion_jax.files import REPO_ROOT, repo_relative
 from rfusion_jax.localize import should_stop
 
 
@@ -194,12 +194,14 @@ def run_eval(policy_path, bank_paths, methods, seed: int, out_dir,
             oriented[m] = {d: jax.tree.map(lambda x, i=i: x[i * n:(i + 1) * n], info)
                            for i, d in enumerate(TAG_ORIENTATIONS_DEG)}
     result = {"methods": {m: summary(info) for m, info in infos.items()},
-              "bank": [{"path": str(p), "category": bk.category, "scenes": bk.num_scenes,
+              "bank": [{"path": repo_relative(p), "category": bk.category, "scenes": bk.num_scenes,
                         "generator_version": bk.header["generator_version"]}
                        for p, bk in zip(bank_paths, banks)],
               "commit": _git_commit(), "config_hash": config_hash(cfg), "seed": seed,
-              "policy": str(policy_path), "policy_iteration": header.get("iteration"),
-              "no_vision_policy": None if no_vision_policy is None else str(no_vision_policy),
+              "policy": repo_relative(policy_path),
+              "policy_iteration": header.get("iteration"),
+              "no_vision_policy": (None if no_vision_policy is None
+                                   else repo_relative(no_vision_policy)),
               "episodes_per_bank": episodes, "overrides": list(overrides)}
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

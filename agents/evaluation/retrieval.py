@@ -39,7 +39,7 @@ from envs.retrieval import (
 from envs.scenes import CATEGORIES, Bank
 from envs.search import SearchEnv
 from rfusion_jax.config import Config, with_sections
-from rfusion_jax.files import write_atomic, write_npz_atomic
+from rfusion_jax.files import repo_relative, write_atomic, write_npz_atomic
 
 # The config sections of grasping and the retrieval loop: not the search policy's (it never
 # sees them), so they come from the config in use rather than the policy file's header.
@@ -238,7 +238,7 @@ def run_retrieval_eval(cfg: Config | None, policy_path, ggcnn_path, bank_paths, 
                    if eps is not None for k, v in eps.items()})
     write_npz_atomic(out / "episodes.npz", arrays)
     return {"fig10": fig10, "fig14": fig14, "table2": table2, "files": files, "seed": seed,
-            "banks": [str(p) for p in bank_paths], "policy": str(policy_path),
+            "banks": [repo_relative(p) for p in bank_paths], "policy": repo_relative(policy_path),
             "grasp_planner": planner_name}
 
 

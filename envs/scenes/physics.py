@@ -27,7 +27,7 @@ def model_xml(items: Sequence[int], cfg) -> str:
         '<mujoco model="rfusion_pile">',
         f'  <option timestep="{sc.timestep!r}" iterations="{sc.solver_iterations}" '
         f'ls_iterations="{sc.ls_iterations}" solver="Newton"/>',
-        # MJX sizes its contact buffers from these (DESIGN §5); MuJoCo's C engine ignores them.
+        # MJX sizes its contact buffers from these; MuJoCo's C engine ignores them.
         '  <custom><numeric name="max_contact_points" data="128"/>'
         '<numeric name="max_geom_pairs" data="256"/></custom>',
         '  <worldbody>',
@@ -54,7 +54,7 @@ def build_model(items: Sequence[int], cfg) -> mujoco.MjModel:
 
 
 def default_backend() -> str:
-    """'mjx' on an accelerator, 'rollout' (MuJoCo's C engine) on CPU (DESIGN §5)."""
+    """'mjx' on an accelerator, 'rollout' (MuJoCo's C engine) on CPU (docs/architecture.md §5)."""
     import jax
     return "rollout" if jax.default_backend() == "cpu" else "mjx"
 

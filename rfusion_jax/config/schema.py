@@ -78,7 +78,7 @@ Vec3 = tuple[float, float, float]
 
 @_frozen
 class WorkspaceConfig(_Section):
-    """World-frame boxes (DESIGN §2): objects on the table, and the wrist's reach."""
+    """World-frame boxes (docs/architecture.md §2): objects on the table, and the wrist's reach."""
 
     lower: Vec3 = _field((-0.35, -0.5, 0.0), "object workspace lower corner (m), §7")
     upper: Vec3 = _field((0.35, 0.5, 0.3), "object workspace upper corner (m), 0.7 x 1 x 0.3 m")
@@ -413,9 +413,9 @@ class ScenesConfig(_Section):
 
     timestep: float = _field(0.002, "physics timestep of the settling simulation (s)",
                              lo=0.0, lo_open=True)
-    settle_steps: int = _field(1000, "physics steps a drop is settled for (DESIGN §5: 600-1000)",
+    settle_steps: int = _field(1000, "physics steps a drop is settled for",
                                lo=1)
-    solver_iterations: int = _field(4, "Newton solver iterations per step (DESIGN §5)", lo=1)
+    solver_iterations: int = _field(4, "Newton solver iterations per step", lo=1)
     ls_iterations: int = _field(8, "Newton line-search iterations per step", lo=1)
     angular_damping: float = _field(0.002, "damping on the free joints' rotational dofs (N m s)",
                                     lo=0.0)
