@@ -1,5 +1,5 @@
 # rfusion-jax default configuration: what the vectorized setting does best.
-# Every key is documented in rfusion_jax/config.py; run `rfusion config` to list them.
+# Every key is documented in rfusion_jax/config/; run `rfusion config` to list them.
 # configs/paper.yaml holds the paper's constants; configs/smoke.yaml is sized for tests.
 
 workspace:  # workspace and reach boxes

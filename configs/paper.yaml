@@ -1,5 +1,5 @@
 # Every constant that RFusion (SenSys 2021) states, with the section it comes from.
-# Keys not listed here take their defaults (rfusion_jax/config.py).
+# Keys not listed here take their defaults (rfusion_jax/config/).
 
 workspace:
   lower: [-0.35, -0.5, 0.0]      # §7: workspace 0.7 m x 1 m x 0.3 m atop the table

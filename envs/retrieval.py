@@ -30,7 +30,7 @@ environment.
 remove the top item of the largest pile until the target is visible from above, then grasp it.
 
 Layering: this module imports `rfusion_jax` and `envs` only; localization and grasp planning
-come in as callables (`agents/retrieve.py` builds them from the policy and GG-CNN).
+come in as callables (`agents/evaluation/retrieval.py` builds them from the policy and GG-CNN).
 """
 
 from __future__ import annotations
@@ -469,7 +469,7 @@ def top_of_largest_pile(scene: Scene, items: np.ndarray) -> int:
 
 def target_visible(scene: Scene, target: int, cfg: Config, seed: int = 0) -> bool:
     """A camera straight above the target, at the top of the reach box, sees at least
-    `scenes.los_visible` of the target's interior points (the LOS test of envs/scenes.py)."""
+    `scenes.los_visible` of the target's interior points (the LOS test of envs/scenes/)."""
     p = np.asarray(scene.pos)[target]
     above = np.array([[p[0], p[1], cfg.workspace.reach_upper[2]]], np.float32)
     seen = target_visibility(scene, target, above, np.random.default_rng(seed), cfg)

@@ -50,7 +50,7 @@ class Estimate:
     ok: jax.Array         # () bool: enough inliers and a well-conditioned fix
 
 
-# --- Scene geometry, camera and voxel grid (camera.py, cloud.py, fusion.py, envs/scenes.py) ---
+# --- Scene geometry, camera and voxel grid (camera.py, cloud.py, fusion.py, envs/scenes/) ---
 
 # MuJoCo's mjtGeom codes, so that a MuJoCo model converts slot for slot.
 GEOM_PLANE, GEOM_SPHERE, GEOM_CAPSULE, GEOM_ELLIPSOID, GEOM_CYLINDER, GEOM_BOX = 0, 2, 3, 4, 5, 6
@@ -160,7 +160,8 @@ class VoxelGrid:
 @pytree_dataclass
 class GraspPose:
     """A top-down parallel-jaw grasp in the world frame (§5): what the grasp planner
-    (`agents/grasp.py`) hands to the retrieval loop (`envs/retrieval.py`) and to the robot.
+    (`agents/grasping/planner.py`) hands to the retrieval loop (`envs/retrieval.py`) and to the
+    robot.
 
     The fingers close along the horizontal line through `centre` at angle `yaw` from world x
     (closing direction (cos yaw, sin yaw, 0)); yaw and yaw + π are the same grasp.

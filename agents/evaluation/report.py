@@ -318,8 +318,8 @@ def render_report(out_dir) -> str:
              + ", ".join(f"{b['category']} ({b['scenes']} scenes, generator v"
                          f"{b['generator_version']})" for b in summary["bank"]) + ".", "",
              "Every number is recomputed from the JSON files beside this one "
-             "(`agents/report.py: render_report`); intervals are percentile-bootstrap 95% "
-             f"intervals over episodes ({BOOTSTRAP_RESAMPLES} resamples, paired where two "
+             "(`agents/evaluation/report.py: render_report`); intervals are percentile-bootstrap "
+             f"95% intervals over episodes ({BOOTSTRAP_RESAMPLES} resamples, paired where two "
              "methods are compared). Ratio = ours / paper.", "",
              "## Methods", "",
              "| method | n | median error | p90 error | median travel | p90 travel | "

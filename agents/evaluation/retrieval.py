@@ -86,7 +86,7 @@ def localization_tracer(env: SearchEnv, policy: Callable[[jax.Array], jax.Array]
 
 def grasp_planner(cfg: Config, network, params) -> tuple[View, Plan]:
     """(view, plan): the grasping view above an aim point and GG-CNN with the RF attention
-    mask, away from the grasps that just failed (agents/grasp.py), both jitted once: the
+    mask, away from the grasps that just failed (agents/grasping/planner.py), both jitted once: the
     `avoid` buffer has the fixed shape of `envs.retrieval.RetrievalState`'s."""
     from agents.grasping.planner import grasp_camera_pose, plan_grasp
     view = jax.jit(lambda aim: grasp_camera_pose(cfg, aim))

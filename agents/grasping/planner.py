@@ -343,7 +343,7 @@ def plan_grasp(network: GGCNN, params, cfg: Config, depth: jax.Array, cam_pos: j
     """The best grasp inside the RF attention mask (§5, Fig. 6), away from grasps that failed.
 
     Args:
-      network, params: GG-CNN (agents/ggcnn.py `load_ggcnn`).
+      network, params: GG-CNN (agents/grasping/ggcnn.py `load_ggcnn`).
       cfg: the config (static): grasp crop, smoothing, mask, gripper.
       depth: (crop_size, crop_size) z-depth (m) from `cam_pos`, `cam_rot` with
         `grasp_intrinsics(cfg)`; 0 where there is no return.

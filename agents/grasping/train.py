@@ -1,4 +1,4 @@
-"""`rfusion train-grasp`: GG-CNN trained with optax on simulated crops (agents/grasp_data.py).
+"""`rfusion train-grasp`: GG-CNN trained with optax on simulated crops (agents/grasping/labels.py).
 
 Training crops come from the training bank (each drawn (scene, object) gives a crop above its
 tag with the augmentations of `render_crop`); validation crops are the grasping view above the

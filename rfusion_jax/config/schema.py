@@ -294,7 +294,7 @@ class GraspConfig(_Section):
 
 @_frozen
 class GraspTrainConfig(_Section):
-    """GG-CNN training on simulated top-down crops (agents/grasp_train.py)."""
+    """GG-CNN training on simulated top-down crops (agents/grasping/train.py)."""
 
     seed: int = _field(0, "PRNG seed")
     bank: str = _field("data/train.npz", "scenes of the training crops, relative to the "
@@ -409,7 +409,7 @@ class TrainConfig(_Section):
 
 @_frozen
 class ScenesConfig(_Section):
-    """Pile generator, evaluation categories and scene banks (§6.2, §7; envs/scenes.py)."""
+    """Pile generator, evaluation categories and scene banks (§6.2, §7; envs/scenes/)."""
 
     timestep: float = _field(0.002, "physics timestep of the settling simulation (s)",
                              lo=0.0, lo_open=True)
