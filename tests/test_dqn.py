@@ -125,7 +125,7 @@ RESUME_SETTINGS = ["train.checkpoint_interval=10", "train.eval_episodes=2"]
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory):
     """The run directory of one uninterrupted smoke run on one device."""
-    from agents import trainer
+    from agents.search import trainer
 
     out = tmp_path_factory.mktemp("full")
     trainer.run_training(load_config(ROOT / "configs/smoke.yaml", RESUME_SETTINGS), out)
@@ -141,7 +141,7 @@ def _metrics(run_dir):
 
 
 def test_resume_gives_the_same_result_as_an_uninterrupted_run(tmp_path, uninterrupted):
-    from agents import trainer
+    from agents.search import trainer
 
     cfg = load_config(ROOT / "configs/smoke.yaml", RESUME_SETTINGS)
 
@@ -179,10 +179,11 @@ jax.config.update("jax_cpu_collectives_implementation", "gloo")
 jax.distributed.initialize(f"localhost:{port}", num_processes=num, process_id=pid)
 jax.config.update("jax_compilation_cache_dir", os.path.join(out, f"cache{pid}"))  # the resume
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)  # compiles nothing again
-from agents import trainer
+from agents.search import trainer
 from agents.search.dqn import make_train
 from envs.scenes import load_bank
 from rfusion_jax.config import load_config
+from rfusion_jax.files import repo_path
 cfg = load_config(os.path.join(root, "configs/smoke.yaml"), SETTINGS)
 
 class Stop(Exception):
@@ -196,7 +197,7 @@ try:
 except Stop:
     pass
 trainer.run_training(cfg, out, resume=True)
-bank = load_bank(trainer.bank_path(cfg.train.bank))
+bank = load_bank(repo_path(cfg.train.bank))
 carry = jax.jit(make_train(cfg, bank.tasks(*bank.episodes())).init)(jax.random.PRNGKey(0))
 print("env state on", len(carry.env_state.possible.sharding.device_set), "of",
       jax.device_count(), "devices in", jax.process_count(), "processes")

@@ -316,7 +316,7 @@ def test_train_killed_between_its_last_checkpoint_and_policy_resumes_to_the_same
         tmp_path, monkeypatch):
     import jax
 
-    from agents import trainer
+    from agents.search import trainer
     from agents.search.dqn import load_policy
     from rfusion_jax.config import load_config
     cfg = load_config(ROOT / "configs" / "smoke.yaml", SMOKE_RESUME)
