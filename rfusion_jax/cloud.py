@@ -20,7 +20,7 @@ import chex
 import jax
 import jax.numpy as jnp
 
-from rfusion_jax.camera import deproject, to_frame
+from rfusion_jax.camera import to_frame
 from rfusion_jax.config import FusionConfig, WorkspaceConfig
 from rfusion_jax.types import Intrinsics, VoxelGrid
 
@@ -199,15 +199,3 @@ def carve(grid: VoxelGrid, possible: jax.Array, depth: jax.Array, intrinsics: In
     chex.assert_shape([possible], (grid.num_voxels,))
     keep = view_keep(grid, depth, intrinsics, cam_pos, cam_rot, margin)
     return possible & keep & above_plane(grid, plane)
-
-
-def dense_cloud(key: jax.Array, grid: VoxelGrid, possible: jax.Array, depth: jax.Array,
-                intrinsics: Intrinsics, cam_pos: jax.Array, cam_rot: jax.Array,
-                hypotheses: int = 64, threshold: float = 0.01) -> tuple[jax.Array, jax.Array]:
-    """One view end to end: deproject, fit the table (prior z = 0 if that fails), carve.
-
-    Returns the new (V,) possible mask and the (4,) plane used.
-    """
-    points, valid = deproject(depth, intrinsics, cam_pos, cam_rot)
-    plane, _ = fit_table_plane(key, points, valid, hypotheses, threshold)
-    return carve(grid, possible, depth, intrinsics, cam_pos, cam_rot, plane), plane

@@ -151,17 +151,6 @@ def kmeans_inertia(points: jax.Array, mask: jax.Array, centres: jax.Array) -> ja
     return jnp.sum(jnp.where(mask, jnp.min(_sq_dist(points, centres), -1), 0.0))
 
 
-def fuse(possible: jax.Array, voxel_centres: jax.Array, tx: jax.Array, rx: jax.Array,
-         readings: RangeReading, key: jax.Array, delta: float = 0.035, voxel_size: float = 0.0,
-         max_outliers: int | jax.Array = 1, k: int = 4, iters: int = 10
-         ) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """Eq. 2 then fn. 2: candidate mask (V,), cluster centres C (k, 3) and their validity (k,)."""
-    mask = candidate_mask(possible, voxel_centres, tx, rx, readings, delta, voxel_size,
-                          max_outliers)
-    centres, valid = masked_kmeans(key, voxel_centres, mask, k, iters)
-    return mask, centres, valid
-
-
 def cluster_labels(points: jax.Array, mask: jax.Array, centres: jax.Array,
                    centre_valid: jax.Array) -> jax.Array:
     """(P,) int32 index of the nearest valid centre for masked points, -1 elsewhere."""

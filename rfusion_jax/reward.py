@@ -2,31 +2,8 @@
 
 from __future__ import annotations
 
-import chex
 import jax
 import jax.numpy as jnp
-
-from rfusion_jax.rf import safe_norm
-
-
-def path_length(waypoints: jax.Array, valid: jax.Array) -> jax.Array:
-    """Length of the straight-line path through the valid waypoints, in slot order.
-
-    Args:
-      waypoints: (T, 3) positions; invalid slots are skipped (the path joins the valid ones).
-      valid: (T,) bool.
-    """
-    chex.assert_rank([waypoints, valid], [2, 1])
-    valid = valid & jnp.all(jnp.isfinite(waypoints), axis=-1)
-    # Carry the last valid waypoint forward so that gaps add no length.
-    def step(last, wp_ok):
-        wp, ok = wp_ok
-        seg = jnp.where(ok & last[1], safe_norm(wp - last[0]), 0.0)
-        new_last = (jnp.where(ok, wp, last[0]), last[1] | ok)
-        return new_last, seg
-    init = (jnp.zeros(3, waypoints.dtype), jnp.asarray(False))
-    _, segs = jax.lax.scan(step, init, (jnp.where(valid[:, None], waypoints, 0.0), valid))
-    return jnp.sum(segs)
 
 
 def episode_reward(success: jax.Array, travelled: jax.Array, n_actions: jax.Array,

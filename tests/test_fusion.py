@@ -25,7 +25,6 @@ from test_cloud import (
 from rfusion_jax.fusion import (
     add_reading,
     candidate_mask,
-    fuse,
     kmeans_inertia,
     masked_kmeans,
 )
@@ -227,7 +226,7 @@ def test_masked_kmeans_degenerate_inputs_are_flagged_and_finite():
     assert np.all(np.isfinite(np.asarray(centres)))
 
 
-def test_fuse_jit_vmap_agree_and_trace_once():
+def test_eq2_then_kmeans_jit_vmap_agree_and_trace_once():
     rng = np.random.default_rng(2)
     centres = jnp.asarray(GRID.centres())
     possibles, txs, rxs, rts, vals = [], [], [], [], []
@@ -241,7 +240,8 @@ def test_fuse_jit_vmap_agree_and_trace_once():
     keys = jax.random.split(jax.random.key(0), 3)
 
     def one(possible, tx, rx, readings, key):
-        return fuse(possible, centres, tx, rx, readings, key, DELTA, GRID.resolution, 1, 4, 10)
+        mask = candidate_mask(possible, centres, tx, rx, readings, DELTA, GRID.resolution, 1)
+        return (mask, *masked_kmeans(key, centres, mask, 4, 10))
 
     @jax.jit
     @chex.assert_max_traces(n=1)

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rfusion_jax.reward import episode_reward, path_length
+from rfusion_jax.reward import episode_reward
 
 
 @settings(max_examples=60, deadline=None)
@@ -30,17 +30,3 @@ def test_episode_reward_never_nan_and_weights_can_be_traced():
     sweep = jax.vmap(lambda z, b: episode_reward(jnp.asarray(True), 1.0, 2, z, b, 0.1))(
         jnp.array([5.0, 6.0]), jnp.array([1.0, 2.0]))
     np.testing.assert_allclose(np.asarray(sweep), [3.8, 3.8], rtol=1e-6)
-
-
-@settings(max_examples=60, deadline=None)
-@given(st.integers(0, 2**31 - 1))
-def test_path_length_skips_invalid_waypoints(seed):
-    rng = np.random.default_rng(seed)
-    pts = rng.uniform(-1, 1, (8, 3))
-    valid = rng.random(8) < 0.7
-    kept = pts[valid]
-    expect = np.sum(np.linalg.norm(np.diff(kept, axis=0), axis=1)) if len(kept) > 1 else 0.0
-    pts_in = pts.copy()
-    pts_in[~valid] = np.nan
-    got = float(path_length(jnp.asarray(pts_in, jnp.float32), jnp.asarray(valid)))
-    assert got == pytest.approx(expect, rel=1e-5, abs=1e-6)
