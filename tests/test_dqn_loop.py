@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from agents.search.dqn import HParams, make_train, training_config
+from agents.search.dqn import HParams, make_train, td_loss, training_config
 from envs.scenes import load_bank
 from rfusion_jax.config import load_config
 
@@ -39,8 +39,14 @@ def test_train_runs_jitted_and_learns_something(tasks):
     assert int(carry.replay.size) == round(live) and int(carry.replay.size) > steps // 2
     for leaf in jax.tree.leaves(carry.params):
         assert np.all(np.isfinite(np.asarray(leaf)))
-    changed = jax.tree.map(lambda a, b: bool(jnp.any(a != b)), carry.params, carry0.params)
-    assert any(jax.tree.leaves(changed))  # gradient steps happened after min_buffer
+    # learned: on every transition it saw, against the final target network, the trained
+    # Q-network's TD loss is below the untrained one's (20% below on this seed)
+    n = int(carry.replay.size)
+    seen = tuple(x[:n] for x in (carry.replay.obs, carry.replay.action, carry.replay.reward,
+                                 carry.replay.next_obs, carry.replay.done))
+    loss = [float(td_loss(p, carry.target_params, train.network, seen, CFG.train.gamma,
+                          CFG.train.double_dqn)) for p in (carry0.params, carry.params)]
+    assert loss[1] < 0.9 * loss[0], loss
     assert np.isfinite(float(summary["loss"])) and float(summary["episodes"]) > 0
 
 

@@ -11,7 +11,7 @@ import pytest
 
 from agents.checkpoint import CheckpointError, save
 from agents.evaluation.evaluate import METHODS, run_eval, stop_index
-from agents.evaluation.paper import STOPPING_CRITERIA
+from agents.evaluation.paper import RETRIEVAL, STOPPING_CRITERIA
 from agents.evaluation.report import bootstrap_ci, render_report
 from agents.search.baselines import SQUARE_SIDE, square_points
 from agents.search.dqn import QNetwork, save_policy
@@ -87,10 +87,19 @@ def test_post_hoc_stopping_reproduces_the_environments_own_rule(evaluation):
         result["methods"]["rfusion"]["median_travel_m"], rel=0.05)
 
 
+def _rendered_from_the_json_alone(out: Path, tmp: Path) -> str:
+    """`render_report` in a directory that holds only the run's JSON files (no episodes)."""
+    alone = tmp / "json_only"
+    alone.mkdir()
+    for f in out.glob("*.json"):
+        (alone / f.name).write_bytes(f.read_bytes())
+    return render_report(alone)
+
+
 @pytest.mark.slow
-def test_report_is_recomputed_from_the_json_files(evaluation):
+def test_report_is_recomputed_from_the_json_files(evaluation, tmp_path):
     out, result, ep = evaluation
-    assert (out / "report.md").read_text() == render_report(out)
+    assert (out / "report.md").read_text() == _rendered_from_the_json_alone(out, tmp_path)
     rows = {r["quantity"]: r for r in json.loads((out / "report.json").read_text())["rows"]}
     med = np.median
     assert rows["RFusion median travel"]["ours"] == pytest.approx(med(ep["rfusion.travelled"]))
@@ -233,7 +242,9 @@ def test_retrieval_results_join_the_summary_and_the_report(evaluation, tmp_path)
     assert summary["retrieval"]["nlos_one_pile"]["median_picks"] == pytest.approx(
         np.median(eps["nlos_one_pile"]["picks"][ok]))
     rows = {r["quantity"]: r for r in json.loads((out / "report.json").read_text())["rows"]}
-    assert rows["nlos_one_pile: success rate"]["paper"] == 0.9  # Table 2: 9 of 10
-    assert rows["mean retrieval efficiency, 1 cm injected error"]["paper"] == 0.67
-    assert (out / "report.md").read_text() == render_report(out)
+    for c in eps:  # each row beside the paper's own number for its scenario (Table 2, Fig. 10)
+        assert rows[f"{c}: success rate"]["paper"] == RETRIEVAL["table2_successes_of_10"][c] / 10
+    assert rows["mean retrieval efficiency, 1 cm injected error"]["paper"] == RETRIEVAL[
+        "fig10_mean_efficiency"]["1"]
+    assert (out / "report.md").read_text() == _rendered_from_the_json_alone(out, tmp_path)
     assert "RFusion median travel" in rows  # the search rows stay

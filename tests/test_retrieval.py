@@ -523,20 +523,23 @@ def test_end_to_end_retrieval_and_figures(tiny_banks, tmp_path):
     """The shipped policy localizes and the loop declutters a shipped NLOS scene (a cover
     first) and retrieves its target, with the depth planner above in place of GG-CNN (whose
     grasps the demo runs); the JSON numbers recompute from episodes.npz."""
-    result = run_retrieval_eval(None, ROOT / "checkpoints/policy.msgpack", None, tiny_banks, 0,
-                                tmp_path, planner=(view, depth_planner()))
+    run_retrieval_eval(None, ROOT / "checkpoints/policy.msgpack", None, tiny_banks, 0,
+                       tmp_path, planner=(view, depth_planner()))
     eps = np.load(tmp_path / "episodes.npz")
     assert bool(eps["rfusion.nlos_two_piles.success"][0])
     assert int(eps["rfusion.nlos_two_piles.picks"][0]) >= 2   # a cover first, then the target
+    # what was written recomputes from the per-episode arrays
+    written = {}
     for name in ("fig10", "fig14", "table2"):
         assert (tmp_path / f"{name}.png").stat().st_size > 0
-        assert json.loads((tmp_path / f"{name}.json").read_text()) == json.loads(
-            json.dumps(result[name]))
+        written[name] = json.loads((tmp_path / f"{name}.json").read_text())
     for method in ("rfusion", "vision_only"):
         for cat in ("nlos_two_piles", "los_scattered"):
             per = {k: eps[f"{method}.{cat}.{k}"] for k in ("picks", "success")}
-            assert result["fig14"][method][cat] == pytest.approx(picks_summary(per),
-                                                                nan_ok=True)
-    for cm, row in result["fig10"]["rfusion"].items():
+            assert written["fig14"][method][cat] == pytest.approx(picks_summary(per),
+                                                                 nan_ok=True)
+    assert written["table2"]["rfusion"]["nlos_two_piles"]["success_rate"] == pytest.approx(
+        float(np.mean(eps["rfusion.nlos_two_piles.success"])))
+    for cm, row in written["fig10"]["rfusion"].items():
         assert row["mean_efficiency"] == pytest.approx(
             float(np.mean(eps[f"injected_{cm}cm.efficiency"])))

@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from rfusion_jax.config import RFConfig
@@ -51,12 +51,10 @@ def test_round_trip_is_eq1_when_foci_coincide():
 @settings(max_examples=60, deadline=None)
 @given(vec3, vec3, vec3, vec3)
 def test_polarization_coupling_matches_angle_reference(p, antenna, tag_axis, antenna_axis):
-    if (np.linalg.norm(p - antenna) < 0.05 or np.linalg.norm(tag_axis) < 0.05
-            or np.linalg.norm(antenna_axis) < 0.05):
-        return
+    assume(np.linalg.norm(p - antenna) >= 0.05 and np.linalg.norm(tag_axis) >= 0.05
+           and np.linalg.norm(antenna_axis) >= 0.05)
     los = unit(p - antenna)
-    if abs(np.dot(unit(antenna_axis), los)) > 0.99:  # antenna axis along the line of sight
-        return
+    assume(abs(np.dot(unit(antenna_axis), los)) <= 0.99)  # not along the line of sight
     expect = coupling_reference(p, antenna, tag_axis, antenna_axis)
     got = polarization_coupling(*(jnp.asarray(x, jnp.float32)
                                   for x in (p, antenna, tag_axis, antenna_axis)))

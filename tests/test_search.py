@@ -87,7 +87,7 @@ def test_shapes_and_dtypes(rollouts):
     assert state0.possible.shape == (16, ENV.grid.num_voxels)
     assert state0.violations.dtype == jnp.uint8 and state0.t.dtype == jnp.int32
     assert info["error_xyz"].shape == (16, t, 3)
-    assert ENV.num_actions == 75 or ENV.num_actions == int(np.prod(CFG.env.grid_shape))
+    assert ENV.num_actions == int(np.prod(CFG.env.grid_shape)) == 75  # §4.2, fn. 6: 5 x 5 x 3
 
 
 def test_no_nan_over_long_random_rollouts(rollouts):
