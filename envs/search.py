@@ -64,9 +64,14 @@ class Task:
 
 @pytree_dataclass
 class SearchState:
-    """Everything one environment carries between steps (fixed shapes)."""
+    """Everything one environment carries between steps (fixed shapes).
 
-    task: Task
+    `task` is the simulator's truth (the scene to render, the tag to range); every other field
+    is the belief built from the views and readings. `update`, `observation` and `is_done` read
+    only the belief, so the robot, which has no truth, runs them on a state whose task is
+    None."""
+
+    task: Task | None
     wrist: jax.Array         # (3,) current vantage point
     yaw: jax.Array           # () gripper yaw
     t: jax.Array             # () int32: vantage points taken
@@ -294,8 +299,9 @@ class SearchEnv:
 
     # --- the API --------------------------------------------------------------------------------
 
-    def blank_state(self, task: Task, wrist: jax.Array, yaw: jax.Array) -> SearchState:
-        """The state at `wrist`, `yaw` before any vantage point (nothing carved or read)."""
+    def blank_state(self, task: Task | None, wrist: jax.Array, yaw: jax.Array) -> SearchState:
+        """The state at `wrist`, `yaw` before any vantage point (nothing carved or read); the
+        robot passes no task (see `SearchState`)."""
         cfg = self.cfg
         t_max, v, k = cfg.env.max_vantage_points, self.grid.num_voxels, cfg.fusion.k
         hist = cfg.localize.stop_consecutive

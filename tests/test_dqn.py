@@ -11,6 +11,8 @@ import pytest
 
 from agents.checkpoint import CheckpointError, load, read_header, save
 from agents.search.dqn import (
+    POLICY_FORMAT,
+    POLICY_SECTIONS,
     QNetwork,
     epsilon,
     load_policy,
@@ -21,10 +23,11 @@ from agents.search.dqn import (
     td_loss,
 )
 from envs.search import OBS_SIZE
-from rfusion_jax.config import load_config
+from rfusion_jax.config import load_config, to_dict
 
 ROOT = Path(__file__).resolve().parents[1]
 CFG = load_config(ROOT / "configs/smoke.yaml", ["train.log_interval=5"])
+DEFAULTS = load_config(ROOT / "configs/default.yaml")
 
 
 def test_replay_is_a_ring_buffer():
@@ -107,11 +110,37 @@ def test_policy_files_round_trip_and_refuse_other_observation_sizes(tmp_path):
     params = net.init(jax.random.PRNGKey(0), jnp.zeros((1, OBS_SIZE)))
     path = save_policy(tmp_path / "p.msgpack", net, params, CFG, 7)
     cfg, net2, params2, header = load_policy(path)
-    assert cfg == CFG and header["iteration"] == 7
+    assert header["iteration"] == 7 and header["policy_format"] == POLICY_FORMAT
+    assert set(header["config"]) == set(POLICY_SECTIONS)
+    for section in to_dict(CFG):  # the search sections as trained, the others at defaults
+        expect = CFG if section in POLICY_SECTIONS else DEFAULTS
+        assert getattr(cfg, section) == getattr(expect, section), section
     x = jnp.ones((1, OBS_SIZE))
     np.testing.assert_allclose(np.asarray(net2.apply(params2, x)), np.asarray(net.apply(params, x)))
     with pytest.raises(CheckpointError, match="obs_size"):
         load_policy(path, obs_size=OBS_SIZE + 3)
+
+
+def test_policy_files_survive_changes_to_sections_they_do_not_depend_on(tmp_path):
+    """A format-1 header holds the whole config: a key renamed since, outside the search
+    sections, does not make it unloadable; an unknown format is refused by name."""
+    net = QNetwork(75, tuple(CFG.train.hidden))
+    params = net.init(jax.random.PRNGKey(0), jnp.zeros((1, OBS_SIZE)))
+    config = to_dict(CFG)
+    config["hardware"]["a_key_renamed_since"] = config["hardware"].pop("camera_width")
+    header = {"kind": "dqn-policy", "obs_size": OBS_SIZE, "num_actions": 75,
+              "hidden": list(CFG.train.hidden), "config": config, "iteration": 3}
+    old = save(tmp_path / "v1.msgpack", {"params": params}, header)
+    cfg, _, loaded, _ = load_policy(old)
+    assert cfg.env == CFG.env and cfg.fusion == CFG.fusion and cfg.hardware == DEFAULTS.hardware
+    np.testing.assert_array_equal(jax.tree.leaves(loaded)[0], jax.tree.leaves(params)[0])
+    config["env"]["a_key_renamed_since"] = 1  # a search section must still match exactly
+    bad = save(tmp_path / "bad.msgpack", {"params": params}, {**header, "config": config})
+    with pytest.raises(CheckpointError, match="a_key_renamed_since"):
+        load_policy(bad)
+    new = save(tmp_path / "v9.msgpack", {"params": params}, {**header, "policy_format": 9})
+    with pytest.raises(CheckpointError, match="'policy_format' is 9"):
+        load_policy(new)
 
 
 def test_shipped_policy_loads():
@@ -182,7 +211,7 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)  # compiles n
 from agents.search import trainer
 from agents.search.dqn import make_train
 from envs.scenes import load_bank
-from rfusion_jax.config import load_config
+from rfusion_jax.config import load_config, to_dict
 from rfusion_jax.files import repo_path
 cfg = load_config(os.path.join(root, "configs/smoke.yaml"), SETTINGS)
 

@@ -304,33 +304,59 @@ def greedy_policy(network: QNetwork, params) -> Callable[[jax.Array], jax.Array]
 
 
 POLICY_KIND = "dqn-policy"
+# The config sections a policy depends on: the environment it was trained in and its training
+# run. Grasping, retrieval, scene generation and the robot come from the config in use, so a
+# change to them never makes a saved policy unloadable.
+POLICY_SECTIONS = ("workspace", "wrist", "rf", "camera", "fusion", "features", "localize",
+                   "reward", "env", "train")
+POLICY_FORMAT = 2  # 2: the header's config holds POLICY_SECTIONS only; 1: the whole config
+POLICY_FORMATS = (1, 2)
 
 
 def save_policy(path, network: QNetwork, params, cfg: Config, iteration: int,
                 extra: dict | None = None):
-    """The greedy policy as a checkpoint: the network's parameters, its shape and the config
-    it was trained with (the environment must be built from the same one)."""
+    """The greedy policy as a checkpoint: the network's parameters, its shape and the
+    `POLICY_SECTIONS` of the config it was trained with (the environment must be built from
+    them)."""
     from agents.checkpoint import save
     from rfusion_jax.config import config_hash, to_dict
-    header = {"kind": POLICY_KIND, "obs_size": OBS_SIZE, "num_actions": network.num_actions,
-              "hidden": list(network.hidden), "config": to_dict(cfg),
-              "config_hash": config_hash(cfg), "iteration": int(iteration), **(extra or {})}
+    config = {k: v for k, v in to_dict(cfg).items() if k in POLICY_SECTIONS}
+    header = {"kind": POLICY_KIND, "policy_format": POLICY_FORMAT, "obs_size": OBS_SIZE,
+              "num_actions": network.num_actions, "hidden": list(network.hidden),
+              "config": config, "config_hash": config_hash(cfg), "iteration": int(iteration),
+              **(extra or {})}
     return save(path, {"params": params}, header)
 
 
-def load_policy(path, obs_size: int = OBS_SIZE):
-    """(cfg, network, params, header) of a saved policy; refuses one trained for another
-    observation size, action set or format, naming the field."""
-    from agents.checkpoint import CheckpointError, load, read_header
+def policy_config(path) -> Config:
+    """The config a saved policy was trained with, from its header alone (no network built):
+    its `POLICY_SECTIONS`, other sections at their defaults, in either format. Raises
+    `CheckpointError` naming the field for another kind of file, an unknown format or a config
+    that does not parse."""
+    from agents.checkpoint import CheckpointError, read_header
     from rfusion_jax.config import ConfigError, config_from_dict
     header, _ = read_header(path)
     if header.get("kind") != POLICY_KIND:
         raise CheckpointError(f"{path}: header field 'kind' is {header.get('kind')!r}, "
                               f"expected {POLICY_KIND!r}")
+    version = header.get("policy_format", 1)  # files without the field predate it
+    if version not in POLICY_FORMATS:
+        raise CheckpointError(f"{path}: header field 'policy_format' is {version!r}; this "
+                              f"version reads {list(POLICY_FORMATS)} (a newer rfusion-jax "
+                              f"wrote it?)")
     try:
-        cfg = config_from_dict(header["config"])
-    except (KeyError, ConfigError) as e:
+        return config_from_dict({k: v for k, v in header["config"].items()
+                                 if k in POLICY_SECTIONS})
+    except (KeyError, AttributeError, ConfigError) as e:
         raise CheckpointError(f"{path}: header field 'config' is not a valid config ({e})")
+
+
+def load_policy(path, obs_size: int = OBS_SIZE):
+    """(cfg, network, params, header) of a saved policy (`policy_config`); refuses one trained
+    for another observation size or action set, naming the field."""
+    from agents.checkpoint import load, read_header
+    cfg = policy_config(path)
+    header, _ = read_header(path)
     env_actions = int(jnp.prod(jnp.array(cfg.env.grid_shape)))
     network = QNetwork(env_actions, tuple(header.get("hidden", ())))
     template = {"params": network.init(jax.random.PRNGKey(0), jnp.zeros((1, obs_size)))}
