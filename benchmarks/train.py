@@ -30,7 +30,7 @@ import jax
 import numpy as np
 
 from agents.search.baselines import array_scan
-from agents.search.dqn import greedy_policy, load_policy, make_train
+from agents.search.dqn import greedy_policy, load_policy, make_train, save_policy
 from agents.search.rollout import concatenate, evaluate, greedy_episode
 from envs.scenes import load_bank
 from envs.search import SearchEnv
@@ -55,6 +55,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--policy", type=Path, help="only check this saved policy against the bar")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path)
+    ap.add_argument("--save-policy", type=Path,
+                    help="with --to-bar: write the first policy that meets the bar here")
     args = ap.parse_args(argv)
     if args.policy:
         return _emit(check_policy(args.policy), args.out)
@@ -83,7 +85,7 @@ def main(argv=None) -> dict:
               "env_steps_per_s": round(n * cfg.train.num_envs / seconds, 1),
               "iterations_per_s": round(n / seconds, 2)}
     if args.to_bar:
-        result.update(to_bar(cfg, train, key, start))
+        result.update(to_bar(cfg, train, key, start, args.save_policy))
     return _emit(result, args.out)
 
 
@@ -125,8 +127,9 @@ def check_policy(path: Path) -> dict:
             **bar_point(env, greedy_policy(network, params), tasks, k_eval, array)}
 
 
-def to_bar(cfg, train, key, start: float) -> dict:
-    """Train from scratch in chunks; evaluate against the array scan after each."""
+def to_bar(cfg, train, key, start: float, save_to: Path | None = None) -> dict:
+    """Train from scratch in chunks; evaluate against the array scan after each; the first
+    policy that meets the bar is written to `save_to` (if given)."""
     tasks, k_eval = _eval_tasks(), jax.random.PRNGKey(1)
     env = SearchEnv(cfg)  # the deployed stopping rule, `localize.stop_*`
     array = _array(env, tasks, k_eval)
@@ -140,6 +143,9 @@ def to_bar(cfg, train, key, start: float) -> dict:
         print(json.dumps(curve[-1]), file=sys.stderr, flush=True)  # survives a timeout
         if point["bar_met"] and met is None:
             met = curve[-1]
+            if save_to:
+                save_policy(save_to, train.network, carry.params, cfg, it,
+                            {"trained_by": "benchmarks/train.py --to-bar", "bar": met})
     return {"array_median_error_m": array[0], "array_median_travel_m": array[1],
             "curve": curve, "bar_met_at": met}
 
