@@ -43,7 +43,7 @@ import mujoco
 import numpy as np
 
 from envs.scenes import LIBRARY, build_model, in_workspace, settle, target_visibility, top_height
-from envs.search import Task, antennas, range_with_rotation, yaw_matrix
+from envs.search import Task, antennas, fingertips, range_with_rotation, yaw_matrix
 from rfusion_jax.camera import intrinsics_from_config, ray_geom, render_depth
 from rfusion_jax.config import Config
 from rfusion_jax.rf import sample_range
@@ -226,7 +226,7 @@ class RetrievalEnv:
             tx, rx, axis = antennas(cfg, wrist, grasp.yaw)
             readings = jax.vmap(lambda k: sample_range(k, tag, tx, rx, tag_axis, axis, cfg.rf))(
                 jax.random.split(key, r.verify_readings))
-            fingertip = grasp.centre + jnp.array([0.0, 0.0, r.lift_height])
+            fingertip = self.lifted_fingertips(grasp)
             index, ok = any_hold_verified(readings, fingertip, tx, rx, r.verify_tolerance)
             return jax.tree.map(lambda x: x[index], readings), ok
 
@@ -254,7 +254,7 @@ class RetrievalEnv:
             pile, yaw = range_with_rotation(k_pile, cfg, tag, tag_axis, wrist, grasp.yaw)
             reading = jax.tree.map(lambda a, b: jnp.where(held_target, a, b), held, pile)
             tx, rx, _ = antennas(cfg, wrist, jnp.where(held_target, grasp.yaw, yaw))
-            fingertip = wrist + yaw_matrix(grasp.yaw) @ jnp.asarray(r.fingertip_offset)
+            fingertip = fingertips(cfg, wrist, grasp.yaw)
             return reading, fingertip, tx, rx
 
         def absent(key, tag, tag_axis, estimate, grasp, held_target):
@@ -329,6 +329,11 @@ class RetrievalEnv:
         r = self.cfg.retrieval
         wrist = grasp.centre - yaw_matrix(grasp.yaw) @ jnp.asarray(r.fingertip_offset)
         return wrist + jnp.array([0.0, 0.0, r.lift_height])
+
+    def lifted_fingertips(self, grasp: GraspPose) -> jax.Array:
+        """The fingertips at `lifted_wrist`: the grasp centre lifted by `retrieval.lift_height`
+        (`envs.search.fingertips` of the lifted wrist)."""
+        return grasp.centre + jnp.array([0.0, 0.0, self.cfg.retrieval.lift_height])
 
     def verify(self, key: jax.Array, state: RetrievalState, grasp: GraspPose
                ) -> tuple[RangeReading, bool]:

@@ -110,6 +110,12 @@ def antennas(cfg: Config, wrist: jax.Array, yaw: jax.Array):
             rot @ jnp.asarray(cfg.wrist.antenna_axis))
 
 
+def fingertips(cfg: Config, wrist: jax.Array, yaw: jax.Array) -> jax.Array:
+    """World position of the fingertips' centre for a wrist position and yaw
+    (`retrieval.fingertip_offset` in the wrist frame)."""
+    return wrist + yaw_matrix(yaw) @ jnp.asarray(cfg.retrieval.fingertip_offset)
+
+
 def camera_pose(cfg: Config, wrist: jax.Array, yaw: jax.Array):
     """World position and world-from-optical rotation of the wrist camera (looking down)."""
     return wrist + yaw_matrix(yaw) @ jnp.asarray(cfg.wrist.camera_offset), top_down_rotation(yaw)

@@ -306,7 +306,7 @@ def demo_retrieval(cfg: Config, qnet, qparams, ggcnn_path, bank: Bank, index: in
             if e["held"] != NO_ITEM:
                 wrist = renv.lifted_wrist(jax.tree.map(jnp.asarray, g))
                 tx, rx, _ = antennas(cfg, wrist, jnp.asarray(g.yaw))
-                fingertip = jnp.asarray(g.centre) + jnp.array([0, 0, cfg.retrieval.lift_height])
+                fingertip = renv.lifted_fingertips(jax.tree.map(jnp.asarray, g))
                 r = e["reading"]
                 rt = f"{float(r.round_trip):.3f} m" if bool(r.valid) else "no read"
                 beside = " (then ranged from beside the pile)" if "absent_reading" in e else ""
