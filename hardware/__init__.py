@@ -1,7 +1,9 @@
 """hardware: the robot of §6.1 (DESIGN.md §3 Hardware).
 
 interfaces.py (Protocols, readings, errors), safety.py (limits, watchdog, freshness),
-recording.py (session files), runner.py (the loop, `rfusion run` and `rfusion replay`),
-sim.py (stand-ins backed by envs), cli.py (the commands), calibrate.py (hand-eye), and the
-drivers ur5e.py, robotiq.py, realsense.py, llrp_ranger.py, bladerf_ranger.py (ranging.py).
+recording.py (session files), pipeline.py (the jitted search step and grasp planner),
+backends.py (live and replayed device calls), runner.py (the loop), session.py (`rfusion run`
+and `rfusion replay`), sim.py (stand-ins backed by envs), cli.py (the commands), calibrate.py
+(hand-eye), and the drivers ur5e.py, robotiq.py, realsense.py, llrp_ranger.py,
+bladerf_ranger.py (ranging.py).
 """

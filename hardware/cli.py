@@ -83,7 +83,7 @@ def _robot_config_args(p, root: Path, what: str = "the robot's config") -> None:
 
 
 def cmd_run(args) -> int:
-    from hardware.runner import run_robot
+    from hardware.session import run_robot
     use_compilation_cache()
     print(f"rfusion run --robot {args.robot}{' (dry run)' if args.dry_run else ''}: "
           f"policy {args.policy}, seed {args.seed}", flush=True)
@@ -98,7 +98,7 @@ def cmd_run(args) -> int:
 
 
 def cmd_replay(args) -> int:
-    from hardware.runner import replay_session
+    from hardware.session import replay_session
     use_compilation_cache()
     r = replay_session(args.session, log=lambda m: None)
     if r["identical"]:

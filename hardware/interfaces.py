@@ -200,12 +200,6 @@ class HandEye:
                 "camera_offset": fmt(self.camera), "antenna_axis": fmt(self.antenna_axis)}
 
 
-def wrist_rotation(yaw: float) -> np.ndarray:
-    """World-from-wrist rotation of the top-down gripper at `yaw` (as envs.search.yaw_matrix)."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
 def wrist_yaw(rotation: np.ndarray) -> float:
     """The yaw of a top-down wrist rotation, in (-π, π]."""
     return math.atan2(float(rotation[1, 0]), float(rotation[0, 0]))

@@ -30,232 +30,36 @@ error or interrupt the arm is stopped first, then the gripper, then the error is
 naming the device and its address. With `dry_run` the devices are read and the first moves are
 printed, and none is sent.
 
-Recording and replay. Every device call (arguments, result or error, and the time its
-freshness was judged at), every decision and the outcome go to the session file
-(hardware/recording.py). `replay` runs this same loop on a `Replay` backend that answers each
-call from the recording, checks that the loop asks for exactly the recorded calls (so the
-commands are the same), and compares the decisions.
+Recording and replay. Every device call goes through a backend (hardware/backends.py): `Live`
+records each call, every decision and the outcome go to the session file (hardware/recording.py);
+on a `Replay` backend this same loop is answered from a recording (hardware/session.py
+`replay_session` compares the decisions).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
-import hashlib
-import json
 import math
-import time
 from collections.abc import Callable
-from pathlib import Path
-from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs.search import SearchEnv, Task, antennas, camera_pose
-from hardware.interfaces import (
-    DepthFrame,
-    DeviceTimeout,
-    DeviceUnreachable,
-    HardwareError,
-    Pose,
-    ProtectiveStop,
-    SafetyLimit,
-    SafetyState,
-    StaleData,
-    TagReading,
-    tilt,
-    wrist_rotation,
-    wrist_yaw,
-)
-from hardware.recording import MemoryRecorder, Recorder, decode, encode, read_session
-from hardware.safety import MAX_TILT, check_fresh, check_move, with_watchdog, wrist_box
-from rfusion_jax.config import Config, HardwareConfig
-from rfusion_jax.types import GraspPose, Intrinsics, RangeReading, Scene
-
-ROOT = Path(__file__).resolve().parents[1]
-DEVICES = ("arm", "gripper", "camera", "ranger")
-RECORDED_TYPES = {c.__name__: c for c in (Pose, SafetyState, DepthFrame, TagReading, Intrinsics)}
-ERRORS = {c.__name__: c for c in (HardwareError, DeviceUnreachable, DeviceTimeout, StaleData,
-                                  ProtectiveStop, SafetyLimit)}
-DECISION_KINDS = ("decision", "command", "grasp", "verify", "set_aside", "rerange", "localize",
-                  "outcome")
+from envs.search import antennas, camera_pose, yaw_matrix
+from hardware.interfaces import HardwareError, ProtectiveStop, SafetyLimit, tilt, wrist_yaw
+from hardware.pipeline import Pipeline, resample_depth, to_range_reading
+from hardware.safety import MAX_TILT, check_fresh, check_move, wrist_box
+from rfusion_jax.config import Config
+from rfusion_jax.types import GraspPose, Intrinsics, RangeReading
 
 
 class RunAborted(RuntimeError):
     """The run stopped on an error; the arm was stopped first (the message says how)."""
 
 
-class ReplayMismatch(RuntimeError):
-    """The pipeline asked a replayed device for something other than what was recorded."""
-
-
 class _DryRunDone(Exception):
     """Raised at the first move of a dry run, after it has been printed."""
-
-
-def resample_depth(depth: np.ndarray, src: Intrinsics, dst: Intrinsics) -> np.ndarray:
-    """The z-depth image `dst` would see from the same optical centre and axes as `src`:
-    nearest `src` pixel of each `dst` ray, 0 where the ray leaves the `src` image.
-
-    Z-depth is the same in both images (one optical frame), so values are copied, not scaled.
-    """
-    depth = np.asarray(depth, np.float32)
-    if depth.shape != (src.height, src.width):
-        raise ValueError(f"depth frame has shape {depth.shape}, its intrinsics say "
-                         f"{(src.height, src.width)}")
-    v, u = np.mgrid[0:dst.height, 0:dst.width]
-    us = np.rint(src.fx * (u - dst.cx) / dst.fx + src.cx).astype(np.int64)
-    vs = np.rint(src.fy * (v - dst.cy) / dst.fy + src.cy).astype(np.int64)
-    inside = (us >= 0) & (us < src.width) & (vs >= 0) & (vs < src.height)
-    out = depth[np.clip(vs, 0, src.height - 1), np.clip(us, 0, src.width - 1)]
-    return np.where(inside & np.isfinite(out), out, 0.0).astype(np.float32)
-
-
-def to_range_reading(cfg: Config, tag: TagReading) -> RangeReading:
-    """The device's reading as the pipeline's `RangeReading`, with the training rule for
-    validity (`rf.sample_range`: SNR at least `rf.snr_threshold_db`, finite)."""
-    ok = bool(tag.valid and math.isfinite(tag.round_trip) and math.isfinite(tag.snr_db)
-              and tag.snr_db >= cfg.rf.snr_threshold_db)
-    return RangeReading(round_trip=jnp.float32(tag.round_trip if ok else 0.0),
-                        snr_db=jnp.float32(tag.snr_db if math.isfinite(tag.snr_db) else 0.0),
-                        valid=jnp.asarray(ok))
-
-
-def _blank_task() -> Task:
-    """A placeholder task: on the robot nothing in the pipeline reads the scene or the tag."""
-    z = jnp.zeros
-    return Task(scene=Scene(geom_type=z(1, jnp.int32), size=z((1, 3)), pos=z((1, 3)),
-                            rot=z((1, 3, 3)), active=z(1, bool), table_active=jnp.asarray(True),
-                            table_half=z(2)),
-                tag=z(3), tag_axis=jnp.array([0.0, 0.0, 1.0]))
-
-
-class Pipeline:
-    """The functions training used, jitted once (`load_pipeline` caches them per config and
-    policy file): `decide(state, key, wrist, yaw, depth, reading, fit_plane)` -> (state, obs,
-    action) and `target(state, action)` -> the clipped wrist target."""
-
-    def __init__(self, cfg: Config, network, params):
-        from agents.dqn import greedy_policy
-        self.cfg, self.env = cfg, SearchEnv(cfg)
-        env, policy = self.env, greedy_policy(network, params)
-
-        def decide(s, key, wrist, yaw, depth, reading, fit_plane):
-            k_plane, k_fuse = jax.random.split(key)
-            s = env.update(s, wrist, yaw, depth, reading, k_plane, k_fuse, fit_plane)
-            s = s.replace(done=env.is_done(s))
-            obs = env.observation(s)
-            return s, obs, policy(obs)
-
-        self.decide = jax.jit(decide, static_argnames="fit_plane")
-        self.target = jax.jit(lambda s, a: env.clip_to_reach(s.wrist + env.actions[a]))
-
-    def blank(self, wrist: np.ndarray, yaw: float):
-        return self.env.blank_state(_blank_task(), jnp.asarray(wrist, jnp.float32),
-                                    jnp.asarray(yaw, jnp.float32))
-
-    def warm_up(self) -> None:
-        """Compiles everything before any device is touched (no long pause mid-run)."""
-        i = self.env.intrinsics
-        s = self.blank(np.zeros(3), 0.0)
-        depth = jnp.zeros((i.height, i.width))
-        reading = RangeReading(jnp.float32(0.0), jnp.float32(0.0), jnp.asarray(False))
-        key = jax.random.PRNGKey(0)
-        for first in (True, False):
-            s1, _, a = self.decide(s, key, s.wrist, s.yaw, depth, reading, fit_plane=first)
-        jax.block_until_ready(self.target(s1, a))
-
-
-@functools.lru_cache(maxsize=4)
-def _pipeline(cfg: Config, policy: str, sha256: str) -> Pipeline:
-    from agents.dqn import load_policy
-    _, network, params, _ = load_policy(policy)
-    return Pipeline(cfg, network, params)
-
-
-def load_pipeline(cfg: Config, policy) -> Pipeline:
-    """The pipeline of `cfg` with the policy file `policy`, compiled once per process (replays
-    and repeated runs reuse it; the `hardware` section, which it never reads, is left out of
-    the key)."""
-    return _pipeline(dataclasses.replace(cfg, hardware=HardwareConfig()), str(policy),
-                     file_hash(policy))
-
-
-@functools.lru_cache(maxsize=4)
-def load_planner(cfg: Config) -> Callable[..., GraspPose]:
-    """GG-CNN (`hardware.ggcnn`) with the RF attention mask, the planner of the simulated loop
-    (`agents.retrieve.grasp_planner`), jitted once per config: `planner(depth, cam_pos,
-    cam_rot, estimate, avoid) -> GraspPose` (`envs.retrieval.Plan`)."""
-    from agents.ggcnn import load_ggcnn
-    from agents.retrieve import grasp_planner
-    network, params, _ = load_ggcnn(ROOT / cfg.hardware.ggcnn, cfg)
-    return grasp_planner(cfg, network, params)[1]
-
-
-class Live:
-    """Calls the devices, each under its watchdog, and records every call."""
-
-    def __init__(self, cfg: Config, devices: dict[str, Any], recorder,
-                 clock: Callable[[], float] = time.monotonic):
-        self.cfg, self.devices, self.recorder, self.clock = cfg, devices, recorder, clock
-
-    def address(self, device: str) -> tuple[str, str]:
-        d = self.devices[device]
-        return d.name, d.address
-
-    def call(self, device: str, method: str, *args) -> tuple[Any, float]:
-        dev, hw = self.devices[device], self.cfg.hardware
-        timeout = hw.call_timeout_s + (hw.move_timeout_s if method == "move_linear" else
-                                       dev.dwell_s if method == "read" else 0.0)
-        try:
-            result = with_watchdog(dev.name, dev.address, method, timeout, getattr(dev, method),
-                                   *args)
-        except Exception as e:
-            err = e if isinstance(e, HardwareError) else HardwareError(
-                dev.name, dev.address, f"{method} failed: {type(e).__name__}: {e}")
-            self.recorder.write("call", device=device, method=method, args=list(args),
-                                error={"type": type(err).__name__, "device": err.device,
-                                       "address": err.address, "why": err.why})
-            raise err from e
-        now = self.clock()
-        self.recorder.write("call", device=device, method=method, args=list(args),
-                            result=result, now=now, name=dev.name, address=dev.address)
-        return result, now
-
-
-class Replay:
-    """Answers the loop's device calls from a recording, in order, checking each request."""
-
-    def __init__(self, events: list[dict]):
-        self.calls = [e for e in events if e["kind"] == "call"]
-        self.index = 0
-        self.names = {e["device"]: (e["name"], e["address"]) for e in self.calls if "name" in e}
-
-    def address(self, device: str) -> tuple[str, str]:
-        return self.names.get(device, (device, "replay"))
-
-    def call(self, device: str, method: str, *args) -> tuple[Any, float]:
-        if self.index >= len(self.calls):
-            raise ReplayMismatch(f"the recording ends after {self.index} calls, the pipeline "
-                                 f"asked for {device}.{method} next")
-        e = self.calls[self.index]
-        asked = json.loads(json.dumps(encode(list(args))))
-        if (e["device"], e["method"]) != (device, method) or e["args"] != asked:
-            raise ReplayMismatch(f"call {self.index + 1}: recorded {e['device']}.{e['method']}"
-                                 f"{_brief(e['args'])}, the pipeline asked for {device}."
-                                 f"{method}{_brief(asked)}")
-        self.index += 1
-        if "error" in e:
-            err = e["error"]
-            raise ERRORS.get(err["type"], HardwareError)(err["device"], err["address"], err["why"])
-        return decode(e["result"], RECORDED_TYPES), e["now"]
-
-
-def _brief(args: Any) -> str:
-    text = json.dumps(args)
-    return f"({text[:120]}{'...' if len(text) > 120 else ''})"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -306,15 +110,15 @@ class Runner:
         commanded one (kept as `self.commanded`, the anchor of a turn in place)."""
         hw = self.cfg.hardware
         position = np.asarray(position, np.float64)
-        rotation = wrist_rotation(yaw)
+        rotation = np.asarray(yaw_matrix(yaw), np.float64)
         check_move(self.cfg, *self.backend.address("arm"), position, rotation, hw.speed,
                    hw.acceleration)
         self.rec.write("command", why=why, position=position, yaw=yaw, speed=hw.speed,
                        acceleration=hw.acceleration, sent=not self.dry_run)
         if self.dry_run:
-            self.log(f"  dry run: would move to {_xyz(position)} m, yaw {math.degrees(yaw):.0f}°,"
-                     f" {hw.speed:g} m/s, {hw.acceleration:g} m/s² ({why}); checks passed, "
-                     f"nothing sent")
+            self.log(f"  dry run: would move to {xyz_text(position)} m, yaw "
+                     f"{math.degrees(yaw):.0f}°, {hw.speed:g} m/s, {hw.acceleration:g} m/s² "
+                     f"({why}); checks passed, nothing sent")
             raise _DryRunDone
         start, _ = self.pose()
         self.backend.call("arm", "move_linear", position, rotation, hw.speed, hw.acceleration)
@@ -360,8 +164,9 @@ class Runner:
         lo, hi = np.array(cfg.workspace.reach_lower), np.array(cfg.workspace.reach_upper)
         tol = cfg.hardware.arrive_tolerance
         if np.any(wrist < lo - tol) or np.any(wrist > hi + tol):
-            raise SafetyLimit(*self.backend.address("arm"), f"the start pose {_xyz(wrist)} m is "
-                              f"outside the reach box {_xyz(lo)}-{_xyz(hi)}; jog the arm into it")
+            raise SafetyLimit(*self.backend.address("arm"), f"the start pose {xyz_text(wrist)} m "
+                              f"is outside the reach box {xyz_text(lo)}-{xyz_text(hi)}; jog the "
+                              "arm into it")
         self.commanded = (np.clip(wrist, lo, hi), yaw)
         key = jax.random.fold_in(self.key, self.rounds)  # each localization round its own
         self.rounds += 1
@@ -379,8 +184,8 @@ class Runner:
                            estimate_ok=np.asarray(s.estimate_ok), done=np.asarray(s.done),
                            obs=np.asarray(obs), action=np.asarray(action))
             rt = _rt(reading)
-            est = _xyz(np.asarray(s.estimate)) if bool(s.estimate_ok) else "none yet"
-            self.log(f"  vp {t + 1:2d}  wrist {_xyz(wrist)}  round trip {rt:>9}  estimate "
+            est = xyz_text(np.asarray(s.estimate)) if bool(s.estimate_ok) else "none yet"
+            self.log(f"  vp {t + 1:2d}  wrist {xyz_text(wrist)}  round trip {rt:>9}  estimate "
                      f"{est}{'  (stop)' if bool(s.done) else ''}")
             if bool(s.done):
                 break
@@ -398,7 +203,7 @@ class Runner:
         cfg = self.cfg
         view_pos, view_rot = grasp_camera_pose(cfg, jnp.asarray(estimate, jnp.float32))
         view_yaw = wrist_yaw(np.asarray(view_rot) @ np.diag([1.0, -1.0, -1.0]))
-        view_wrist = np.clip(np.asarray(view_pos) - wrist_rotation(view_yaw) @ np.asarray(
+        view_wrist = np.clip(np.asarray(view_pos) - np.asarray(yaw_matrix(view_yaw)) @ np.asarray(
             cfg.wrist.camera_offset), *wrist_box(cfg))  # near the box's faces: as close as it may
         wrist, yaw = self.move(view_wrist, view_yaw, "pre-grasp view above the estimate (§5)")
         cam_pos, cam_rot = camera_pose(cfg, jnp.asarray(wrist, jnp.float32),
@@ -407,14 +212,14 @@ class Runner:
         g = jax.tree.map(np.asarray, self.planner(depth, cam_pos, cam_rot, estimate, avoid))
         self.rec.write("grasp", centre=g.centre, yaw=g.yaw, width=g.width, quality=g.quality,
                        valid=g.valid)
-        self.log(f"  grasp at {_xyz(g.centre)} m, yaw {math.degrees(float(g.yaw)):.0f}°, width "
+        self.log(f"  grasp at {xyz_text(g.centre)} m, yaw {math.degrees(float(g.yaw)):.0f}°, width "
                  f"{100 * float(g.width):.1f} cm, quality {float(g.quality):.2f}")
         if not bool(g.valid):
             return g, False
         at, above = self.grasp_wrist(g)
         lo, hi = wrist_box(cfg)
         if np.any(at < lo) or np.any(at > hi):  # e.g. a pixel past the table's edge
-            self.log(f"  the grasp needs the wrist at {_xyz(at)} m, outside the reach box")
+            self.log(f"  the grasp needs the wrist at {xyz_text(at)} m, outside the reach box")
             return g, False
         g_yaw = _wrap(float(g.yaw), math.pi)
         self.backend.call("gripper", "open", float(g.width))
@@ -430,8 +235,8 @@ class Runner:
         `retrieval.lift_height` (at most to the top of the reach box). Yaw and yaw + π are
         the same grasp."""
         r = self.cfg.retrieval
-        at = np.asarray(g.centre, np.float64) - wrist_rotation(_wrap(float(g.yaw), math.pi)) @ \
-            np.asarray(r.fingertip_offset)
+        at = np.asarray(g.centre, np.float64) - np.asarray(
+            yaw_matrix(_wrap(float(g.yaw), math.pi))) @ np.asarray(r.fingertip_offset)
         above = at + np.array([0.0, 0.0, r.lift_height])
         above[2] = min(above[2], self.cfg.workspace.reach_upper[2])
         return at, above
@@ -440,7 +245,8 @@ class Runner:
         """(fingertip, tx, rx) of the wrist pose (`wrist`, `yaw`), as jax arrays."""
         tx, rx, _ = antennas(self.cfg, jnp.asarray(wrist, jnp.float32),
                              jnp.asarray(yaw, jnp.float32))
-        fingertip = wrist + wrist_rotation(yaw) @ np.asarray(self.cfg.retrieval.fingertip_offset)
+        fingertip = wrist + np.asarray(yaw_matrix(yaw)) @ np.asarray(
+            self.cfg.retrieval.fingertip_offset)
         return jnp.asarray(fingertip, jnp.float32), tx, rx
 
     def verify_hold(self, estimate: np.ndarray) -> bool:
@@ -483,7 +289,7 @@ class Runner:
         self.backend.call("gripper", "open", None)
         self.move(np.array([place[0], place[1], top]), yaw, "rise from the set-aside place")
         self.rec.write("set_aside", position=place)
-        self.log(f"  not the target: set aside at {_xyz(place)} m")
+        self.log(f"  not the target: set aside at {xyz_text(place)} m")
 
     def rerange(self, estimate: np.ndarray, yaw: float) -> bool:
         """A reading from the pre-grasp pose above `estimate` before a retry; whether it says
@@ -590,7 +396,7 @@ def beside_wrist(cfg: Config, estimate: np.ndarray, turn: float) -> np.ndarray:
     `turn` about z, at the pre-grasp height, inside the reach box."""
     xy = -np.asarray(estimate[:2], np.float64)
     toward = xy / np.linalg.norm(xy) if np.linalg.norm(xy) > 1e-6 else np.array([1.0, 0.0])
-    toward = wrist_rotation(turn)[:2, :2] @ toward
+    toward = np.asarray(yaw_matrix(turn))[:2, :2] @ toward
     offset = np.array([*(cfg.retrieval.absent_offset * toward), cfg.env.pregrasp_height])
     return np.clip(np.asarray(estimate, np.float64) + offset, cfg.workspace.reach_lower,
                    cfg.workspace.reach_upper)
@@ -614,161 +420,6 @@ def _wrap(angle: float, period: float = 2 * math.pi) -> float:
     return (angle + period / 2) % period - period / 2
 
 
-def _xyz(v) -> str:
+def xyz_text(v) -> str:
+    """A 3-vector as `(+x.xxx, +y.yyy, +z.zzz)` (m, mm resolution) for messages."""
     return "(" + ", ".join(f"{float(x):+.3f}" for x in v) + ")"
-
-
-# --- devices, sessions, the two commands ---------------------------------------------------------
-
-def check_robot(cfg: Config, robot: str) -> None:
-    """Refuses, before anything connects or compiles, a config that `robot` cannot run."""
-    if robot not in ("sim", "ur5e"):
-        raise ValueError(f"--robot must be 'sim' or 'ur5e', got {robot!r}")
-    if robot == "ur5e" and cfg.hardware.ranger == "bladerf":
-        raise ValueError("hardware.ranger = bladerf: the BladeRF ranger is experimental and "
-                         "refused until a test on recorded samples shows a sane round trip "
-                         "(hardware/bladerf_ranger.py lists what it lacks); use "
-                         "hardware.ranger=llrp")
-    lo, hi = wrist_box(cfg)
-    place = np.asarray(cfg.hardware.set_aside_position)
-    if np.any(place < lo) or np.any(place > hi):
-        raise ValueError(f"hardware.set_aside_position {_xyz(place)} m is outside the wrist's "
-                         f"box {_xyz(lo)}-{_xyz(hi)} (reach box and hardware.min_fingertip_z)")
-    if robot == "ur5e" and not cfg.hardware.epc:
-        raise ValueError("hardware.epc is empty: give the target tag's EPC, e.g. --set "
-                         "hardware.epc=E2801160600002084A3F1A2B")
-
-
-def make_devices(cfg: Config, robot: str, seed: int) -> dict[str, Any]:
-    """The four devices of `robot` ('sim' or 'ur5e'), connected; unreachable ones fail within
-    `hardware.connect_timeout_s` naming themselves and their address."""
-    check_robot(cfg, robot)
-    if robot == "sim":
-        from hardware.sim import SimArm, SimCamera, SimGripper, SimRanger, SimWorld
-        world = SimWorld(cfg, jax.random.fold_in(jax.random.PRNGKey(seed), 1))
-        return {"arm": SimArm(world), "gripper": SimGripper(world), "camera": SimCamera(world),
-                "ranger": SimRanger(world)}
-    from hardware.llrp_ranger import LLRPRanger
-    from hardware.realsense import RealSenseCamera
-    from hardware.robotiq import RobotiqGripper
-    from hardware.ur5e import UR5eArm
-    devices: dict[str, Any] = {}
-    try:
-        for name, cls in (("arm", UR5eArm), ("gripper", RobotiqGripper),
-                          ("camera", RealSenseCamera), ("ranger", LLRPRanger)):
-            devices[name] = cls(cfg)
-    except BaseException:
-        close_devices(devices)
-        raise
-    return devices
-
-
-def close_devices(devices: dict[str, Any]) -> None:
-    for name in ("arm", "gripper", "camera", "ranger"):
-        dev = devices.get(name)
-        if dev is not None:
-            try:
-                (dev.shutdown if name == "gripper" else dev.close)()
-            except Exception:  # closing is best effort; the arm was stopped before
-                pass
-
-
-def file_hash(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
-def robot_config(policy_cfg: Config, robot_cfg: Config, overrides=()) -> Config:
-    """The policy's config (what it was trained with) with the robot's own sections
-    (`workspace`, `wrist`, `grasp`, `retrieval`, `hardware`) from the robot's config, then
-    `overrides`."""
-    from rfusion_jax.config import with_sections
-    return with_sections(policy_cfg, robot_cfg,
-                         ("workspace", "wrist", "grasp", "retrieval", "hardware"), overrides)
-
-
-def policy_config(policy_path) -> Config:
-    """The config a policy was trained with, from its header alone: building its network
-    (`agents.dqn.load_policy`, seconds) waits until the devices answer. A header whose config
-    does not parse is left to `load_policy`, which names the field."""
-    from agents.checkpoint import read_header
-    from agents.dqn import load_policy
-    from rfusion_jax.config import ConfigError, config_from_dict
-    header, _ = read_header(policy_path)
-    try:
-        return config_from_dict(header["config"])
-    except (KeyError, ConfigError):
-        return load_policy(policy_path)[0]
-
-
-def run_robot(robot: str, config_path, overrides, policy_path, seed: int, out_dir,
-              dry_run: bool = False, grasp: bool = True, planner=None,
-              log: Callable[[str], None] = print) -> Outcome:
-    """`rfusion run`: check the config, connect every device, then compile and run the loop
-    once, recording it; returns the outcome. A bad config or an unreachable device fails
-    before the (tens of seconds of) compiling."""
-    from rfusion_jax.config import load_config, to_dict
-    cfg = robot_config(policy_config(policy_path), load_config(config_path), overrides)
-    check_robot(cfg, robot)
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    path = Path(out_dir) / f"session-{stamp}-{robot}-seed{seed}.jsonl"
-    n = 1
-    while path.exists():
-        n += 1
-        path = Path(out_dir) / f"session-{stamp}-{robot}-seed{seed}-{n}.jsonl"
-    recorder = Recorder(path, {"config": to_dict(cfg), "policy": str(policy_path),
-                               "policy_sha256": file_hash(policy_path), "seed": seed,
-                               "robot": robot, "dry_run": dry_run, "grasp": grasp,
-                               "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
-    devices: dict[str, Any] = {}
-    try:
-        log(f"connecting to the {robot} devices ...")
-        devices = make_devices(cfg, robot, seed)
-        if grasp and planner is None:
-            planner = load_planner(cfg)
-        pipeline = load_pipeline(cfg, policy_path)
-        if not dry_run:  # a dry run sends no move, so a pause to compile harms nothing
-            log("compiling the pipeline ...")
-            pipeline.warm_up()
-    except BaseException as e:
-        recorder.write("error", type=type(e).__name__, message=str(e), stop="nothing was moving")
-        close_devices(devices)
-        recorder.close()
-        raise
-    try:
-        runner = Runner(cfg, Live(cfg, devices, recorder), pipeline, recorder, seed, dry_run,
-                        planner if grasp else None, log)
-        return runner.run(str(path))
-    finally:
-        close_devices(devices)
-        recorder.close()
-
-
-def replay_session(path, planner=None, log: Callable[[str], None] = print) -> dict:
-    """`rfusion replay`: re-runs the recorded session offline through the same loop and
-    compares every decision (actions, estimates, grasp, outcome) with the recorded ones."""
-    from rfusion_jax.config import config_from_dict
-    header, events = read_session(path)
-    cfg = config_from_dict(header["config"])
-    policy = Path(header["policy"])
-    if not policy.exists() or file_hash(policy) != header["policy_sha256"]:
-        raise ReplayMismatch(f"{path}: the recorded policy {policy} is missing or has changed "
-                             "(sha256 differs)")
-    if header["grasp"] and planner is None and any(e["kind"] == "grasp" for e in events):
-        planner = load_planner(cfg)
-    recorder = MemoryRecorder()
-    runner = Runner(cfg, Replay(events), load_pipeline(cfg, policy), recorder, header["seed"],
-                    header["dry_run"], planner if header["grasp"] else None, log)
-    try:
-        runner.run()
-    except RunAborted as e:
-        if isinstance(e.__cause__, ReplayMismatch):
-            raise e.__cause__ from None
-    recorded = [e for e in events if e["kind"] in DECISION_KINDS]
-    replayed = [e for e in recorder.events if e["kind"] in DECISION_KINDS]
-    strip = lambda e: {k: v for k, v in e.items() if k != "wall"}
-    first = next((i for i, (a, b) in enumerate(zip(recorded, replayed)) if strip(a) != strip(b)),
-                 None)
-    if first is None and len(recorded) != len(replayed):
-        first = min(len(recorded), len(replayed))
-    return {"session": str(path), "decisions": len(recorded), "identical": first is None,
-            "first_difference": first, "recorded": recorded, "replayed": replayed}

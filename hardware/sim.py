@@ -29,8 +29,8 @@ import numpy as np
 
 from envs.retrieval import NO_ITEM, carry_tag, held_object, resettle
 from envs.scenes import load_bank
-from envs.search import antennas, camera_pose
-from hardware.interfaces import DepthFrame, Pose, SafetyState, TagReading, wrist_rotation, wrist_yaw
+from envs.search import antennas, camera_pose, yaw_matrix
+from hardware.interfaces import DepthFrame, Pose, SafetyState, TagReading, wrist_yaw
 from rfusion_jax.camera import render_depth
 from rfusion_jax.config import CameraConfig, Config, RetrievalConfig, RFConfig
 from rfusion_jax.rf import sample_range
@@ -98,7 +98,7 @@ class SimWorld:
         return jax.random.fold_in(self._key, self._draws)
 
     def fingertip(self) -> np.ndarray:
-        return self.position + wrist_rotation(self.yaw) @ np.asarray(
+        return self.position + np.asarray(yaw_matrix(self.yaw)) @ np.asarray(
             self.cfg.retrieval.fingertip_offset)
 
     def visible_scene(self) -> Scene:
@@ -166,7 +166,8 @@ class SimArm:
 
     def tool_pose(self) -> Pose:
         w = self.world
-        return Pose(w.position.copy(), wrist_rotation(w.yaw), time.monotonic())
+        return Pose(w.position.copy(), np.asarray(yaw_matrix(w.yaw), np.float64),
+                    time.monotonic())
 
     def move_linear(self, position, rotation, speed, acceleration) -> None:
         self.world.move_to(np.asarray(position), wrist_yaw(np.asarray(rotation)))

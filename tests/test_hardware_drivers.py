@@ -19,7 +19,6 @@ from hardware.interfaces import (
     HardwareError,
     ProtectiveStop,
     StaleData,
-    wrist_rotation,
 )
 from hardware.ranging import C, phase_slope_round_trip
 from rfusion_jax.config import WristConfig, config_from_dict
@@ -27,6 +26,11 @@ from rfusion_jax.config import WristConfig, config_from_dict
 
 def _cfg(**hardware):
     return config_from_dict({"hardware": hardware})
+
+
+def _top_down(yaw: float) -> np.ndarray:
+    """The world-from-wrist rotation of a gripper looking straight down at `yaw` (scipy's)."""
+    return Rotation.from_euler("z", yaw).as_matrix()
 
 
 def _closed_port() -> int:
@@ -400,10 +404,10 @@ def controller(monkeypatch):
 def test_ur5e_moves_in_world_coordinates_and_reports_the_pose(controller):
     fake, arm = controller(world_yaw_deg=30.0)
     target, yaw = np.array([0.05, -0.03, 0.35]), 0.4
-    arm.move_linear(target, wrist_rotation(yaw), 0.25, 0.5)
+    arm.move_linear(target, _top_down(yaw), 0.25, 0.5)
     pose = arm.tool_pose()
     np.testing.assert_allclose(pose.position, target, atol=1e-3)
-    np.testing.assert_allclose(pose.rotation, wrist_rotation(yaw), atol=1e-9)
+    np.testing.assert_allclose(pose.rotation, _top_down(yaw), atol=1e-9)
     # the base pose sent: world turned by 30° about z and shifted, flange z down
     sent = fake.pose
     r30 = Rotation.from_euler("z", 30, degrees=True)
@@ -417,9 +421,9 @@ def test_ur5e_turn_in_place_returns_only_after_the_controller_ran_it(controller)
     """In place the flange is at the target before the move starts: only the async operation
     status tells the move apart from done."""
     fake, arm = controller()
-    arm.move_linear(np.array([0.0, 0.0, 0.4]), wrist_rotation(0.5), 0.25, 0.5)
+    arm.move_linear(np.array([0.0, 0.0, 0.4]), _top_down(0.5), 0.25, 0.5)
     assert fake.op_id == 1 and fake.move is None
-    np.testing.assert_allclose(arm.tool_pose().rotation, wrist_rotation(0.5), atol=1e-9)
+    np.testing.assert_allclose(arm.tool_pose().rotation, _top_down(0.5), atol=1e-9)
 
 
 @pytest.mark.parametrize("failure,error,message", [
@@ -431,7 +435,7 @@ def test_ur5e_stops_the_move_on_a_stop_a_stall_a_reconnect_or_no_start(controlle
                                                                       error, message):
     fake, arm = controller(failure)
     with pytest.raises(error, match=f"UR5e arm at 127.0.0.1:{fake.server.port}: .*{message}"):
-        arm.move_linear(np.array([0.1, 0.05, 0.35]), wrist_rotation(0.0), 0.25, 0.5)
+        arm.move_linear(np.array([0.1, 0.05, 0.35]), _top_down(0.0), 0.25, 0.5)
     assert "stopL" in fake.commands
     if failure == "drop":  # latched: the link came back, the session does not
         time.sleep(FakeController.DROP_S)
@@ -460,7 +464,7 @@ def test_ur5e_refused_watchdog_fails_at_connect(controller):
 def test_ur5e_stop_cancels_the_move_in_flight_and_close_sends_nothing_more(controller):
     fake, arm = controller()
     mover = threading.Thread(target=arm.move_linear, args=(
-        np.array([0.1, 0.1, 0.35]), wrist_rotation(0.0), 0.25, 0.5))
+        np.array([0.1, 0.1, 0.35]), _top_down(0.0), 0.25, 0.5))
     mover.start()
     time.sleep(0.1)
     arm.stop()

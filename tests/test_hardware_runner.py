@@ -12,20 +12,14 @@ import numpy as np
 import pytest
 
 from envs.retrieval import held_object
-from hardware.interfaces import DepthFrame, SafetyLimit, wrist_rotation, wrist_yaw
+from envs.search import yaw_matrix
+from hardware.backends import Live, ReplayMismatch
+from hardware.interfaces import DepthFrame, SafetyLimit, wrist_yaw
+from hardware.pipeline import file_hash, load_pipeline, resample_depth
 from hardware.recording import MemoryRecorder, Recorder, decode, encode, read_session
-from hardware.runner import (
-    Live,
-    ReplayMismatch,
-    RunAborted,
-    Runner,
-    load_pipeline,
-    make_devices,
-    replay_session,
-    resample_depth,
-    robot_config,
-)
+from hardware.runner import RunAborted, Runner
 from hardware.safety import check_move, wrist_box
+from hardware.session import make_devices, replay_session, robot_config
 from hardware.sim import SimRanger
 from rfusion_jax.config import load_config
 from rfusion_jax.types import GraspPose, Intrinsics
@@ -53,7 +47,6 @@ def pipeline(cfg):
 
 
 def _header(cfg, seed=0, grasp=True):
-    from hardware.runner import file_hash
     from rfusion_jax.config import to_dict
     return {"config": to_dict(cfg), "policy": str(POLICY), "policy_sha256": file_hash(POLICY),
             "seed": seed, "robot": "sim", "dry_run": False, "grasp": grasp}
@@ -346,7 +339,8 @@ def test_sim_world_matches_the_search_environments_sensing(cfg):
     got = devices["ranger"].read("")
     assert got.round_trip == pytest.approx(float(r.round_trip), abs=1e-6)
     assert got.valid == bool(r.valid)
-    np.testing.assert_allclose(devices["arm"].tool_pose().rotation, wrist_rotation(world.yaw))
+    np.testing.assert_allclose(devices["arm"].tool_pose().rotation,
+                               np.asarray(yaw_matrix(world.yaw)))
 
 
 def test_a_grasp_beyond_the_reach_box_is_not_attempted(cfg, pipeline):

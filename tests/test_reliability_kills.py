@@ -166,7 +166,7 @@ def test_a_write_removes_the_temporaries_of_dead_writers_only(tmp_path):
 def test_recording_cut_mid_line_replays_up_to_its_last_complete_call(tmp_path):
     """`rfusion replay`'s Replay answers every complete recorded call and then says where the
     recording ends."""
-    from hardware.runner import Replay, ReplayMismatch
+    from hardware.backends import Replay, ReplayMismatch
     path = tmp_path / "s.jsonl"
     rec = Recorder(path, {"seed": 0})
     for i in range(5):

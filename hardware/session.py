@@ -1,0 +1,174 @@
+"""Robot sessions: the checks and connections before a run, `rfusion run` (`run_robot`: connect
+every device, compile, run the loop once and record it) and `rfusion replay` (`replay_session`:
+the same loop on the recorded readings, every decision compared)."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from hardware.backends import Live, Replay, ReplayMismatch
+from hardware.pipeline import file_hash, load_pipeline, load_planner
+from hardware.recording import MemoryRecorder, Recorder, read_session
+from hardware.runner import Outcome, RunAborted, Runner, xyz_text
+from hardware.safety import wrist_box
+from rfusion_jax.config import Config
+
+DECISION_KINDS = ("decision", "command", "grasp", "verify", "set_aside", "rerange", "localize",
+                  "outcome")
+
+
+def check_robot(cfg: Config, robot: str) -> None:
+    """Refuses, before anything connects or compiles, a config that `robot` cannot run."""
+    if robot not in ("sim", "ur5e"):
+        raise ValueError(f"--robot must be 'sim' or 'ur5e', got {robot!r}")
+    if robot == "ur5e" and cfg.hardware.ranger == "bladerf":
+        raise ValueError("hardware.ranger = bladerf: the BladeRF ranger is experimental and "
+                         "refused until a test on recorded samples shows a sane round trip "
+                         "(hardware/bladerf_ranger.py lists what it lacks); use "
+                         "hardware.ranger=llrp")
+    lo, hi = wrist_box(cfg)
+    place = np.asarray(cfg.hardware.set_aside_position)
+    if np.any(place < lo) or np.any(place > hi):
+        raise ValueError(f"hardware.set_aside_position {xyz_text(place)} m is outside the "
+                         f"wrist's box {xyz_text(lo)}-{xyz_text(hi)} (reach box and "
+                         "hardware.min_fingertip_z)")
+    if robot == "ur5e" and not cfg.hardware.epc:
+        raise ValueError("hardware.epc is empty: give the target tag's EPC, e.g. --set "
+                         "hardware.epc=E2801160600002084A3F1A2B")
+
+
+def make_devices(cfg: Config, robot: str, seed: int) -> dict[str, Any]:
+    """The four devices of `robot` ('sim' or 'ur5e'), connected; unreachable ones fail within
+    `hardware.connect_timeout_s` naming themselves and their address."""
+    check_robot(cfg, robot)
+    if robot == "sim":
+        from hardware.sim import SimArm, SimCamera, SimGripper, SimRanger, SimWorld
+        world = SimWorld(cfg, jax.random.fold_in(jax.random.PRNGKey(seed), 1))
+        return {"arm": SimArm(world), "gripper": SimGripper(world), "camera": SimCamera(world),
+                "ranger": SimRanger(world)}
+    from hardware.llrp_ranger import LLRPRanger
+    from hardware.realsense import RealSenseCamera
+    from hardware.robotiq import RobotiqGripper
+    from hardware.ur5e import UR5eArm
+    devices: dict[str, Any] = {}
+    try:
+        for name, cls in (("arm", UR5eArm), ("gripper", RobotiqGripper),
+                          ("camera", RealSenseCamera), ("ranger", LLRPRanger)):
+            devices[name] = cls(cfg)
+    except BaseException:
+        close_devices(devices)
+        raise
+    return devices
+
+
+def close_devices(devices: dict[str, Any]) -> None:
+    for name in ("arm", "gripper", "camera", "ranger"):
+        dev = devices.get(name)
+        if dev is not None:
+            try:
+                (dev.shutdown if name == "gripper" else dev.close)()
+            except Exception:  # closing is best effort; the arm was stopped before
+                pass
+
+
+def robot_config(policy_cfg: Config, robot_cfg: Config, overrides=()) -> Config:
+    """The policy's config (what it was trained with) with the robot's own sections
+    (`workspace`, `wrist`, `grasp`, `retrieval`, `hardware`) from the robot's config, then
+    `overrides`."""
+    from rfusion_jax.config import with_sections
+    return with_sections(policy_cfg, robot_cfg,
+                         ("workspace", "wrist", "grasp", "retrieval", "hardware"), overrides)
+
+
+def policy_config(policy_path) -> Config:
+    """The config a policy was trained with, from its header alone: building its network
+    (`agents.dqn.load_policy`, seconds) waits until the devices answer. A header whose config
+    does not parse is left to `load_policy`, which names the field."""
+    from agents.checkpoint import read_header
+    from agents.dqn import load_policy
+    from rfusion_jax.config import ConfigError, config_from_dict
+    header, _ = read_header(policy_path)
+    try:
+        return config_from_dict(header["config"])
+    except (KeyError, ConfigError):
+        return load_policy(policy_path)[0]
+
+
+def run_robot(robot: str, config_path, overrides, policy_path, seed: int, out_dir,
+              dry_run: bool = False, grasp: bool = True, planner=None,
+              log: Callable[[str], None] = print) -> Outcome:
+    """`rfusion run`: check the config, connect every device, then compile and run the loop
+    once, recording it; returns the outcome. A bad config or an unreachable device fails
+    before the (tens of seconds of) compiling."""
+    from rfusion_jax.config import load_config, to_dict
+    cfg = robot_config(policy_config(policy_path), load_config(config_path), overrides)
+    check_robot(cfg, robot)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    path = Path(out_dir) / f"session-{stamp}-{robot}-seed{seed}.jsonl"
+    n = 1
+    while path.exists():
+        n += 1
+        path = Path(out_dir) / f"session-{stamp}-{robot}-seed{seed}-{n}.jsonl"
+    recorder = Recorder(path, {"config": to_dict(cfg), "policy": str(policy_path),
+                               "policy_sha256": file_hash(policy_path), "seed": seed,
+                               "robot": robot, "dry_run": dry_run, "grasp": grasp,
+                               "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+    devices: dict[str, Any] = {}
+    try:
+        log(f"connecting to the {robot} devices ...")
+        devices = make_devices(cfg, robot, seed)
+        if grasp and planner is None:
+            planner = load_planner(cfg)
+        pipeline = load_pipeline(cfg, policy_path)
+        if not dry_run:  # a dry run sends no move, so a pause to compile harms nothing
+            log("compiling the pipeline ...")
+            pipeline.warm_up()
+    except BaseException as e:
+        recorder.write("error", type=type(e).__name__, message=str(e), stop="nothing was moving")
+        close_devices(devices)
+        recorder.close()
+        raise
+    try:
+        runner = Runner(cfg, Live(cfg, devices, recorder), pipeline, recorder, seed, dry_run,
+                        planner if grasp else None, log)
+        return runner.run(str(path))
+    finally:
+        close_devices(devices)
+        recorder.close()
+
+
+def replay_session(path, planner=None, log: Callable[[str], None] = print) -> dict:
+    """`rfusion replay`: re-runs the recorded session offline through the same loop and
+    compares every decision (actions, estimates, grasp, outcome) with the recorded ones."""
+    from rfusion_jax.config import config_from_dict
+    header, events = read_session(path)
+    cfg = config_from_dict(header["config"])
+    policy = Path(header["policy"])
+    if not policy.exists() or file_hash(policy) != header["policy_sha256"]:
+        raise ReplayMismatch(f"{path}: the recorded policy {policy} is missing or has changed "
+                             "(sha256 differs)")
+    if header["grasp"] and planner is None and any(e["kind"] == "grasp" for e in events):
+        planner = load_planner(cfg)
+    recorder = MemoryRecorder()
+    runner = Runner(cfg, Replay(events), load_pipeline(cfg, policy), recorder, header["seed"],
+                    header["dry_run"], planner if header["grasp"] else None, log)
+    try:
+        runner.run()
+    except RunAborted as e:
+        if isinstance(e.__cause__, ReplayMismatch):
+            raise e.__cause__ from None
+    recorded = [e for e in events if e["kind"] in DECISION_KINDS]
+    replayed = [e for e in recorder.events if e["kind"] in DECISION_KINDS]
+    strip = lambda e: {k: v for k, v in e.items() if k != "wall"}
+    first = next((i for i, (a, b) in enumerate(zip(recorded, replayed)) if strip(a) != strip(b)),
+                 None)
+    if first is None and len(recorded) != len(replayed):
+        first = min(len(recorded), len(replayed))
+    return {"session": str(path), "decisions": len(recorded), "identical": first is None,
+            "first_difference": first, "recorded": recorded, "replayed": replayed}
