@@ -102,8 +102,9 @@ def cmd_replay(args) -> int:
     use_compilation_cache()
     r = replay_session(args.session, log=lambda m: None)
     if r["identical"]:
+        upto = f" up to where the session stopped ({r['stopped']})" if r["stopped"] else ""
         print(f"replay of {r['session']}: all {r['decisions']} decisions and commands "
-              "reproduced exactly")
+              f"reproduced exactly{upto}")
         return 0
     i = r["first_difference"]
     rec = r["recorded"][i] if i < len(r["recorded"]) else None

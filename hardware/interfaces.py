@@ -55,6 +55,11 @@ class SafetyLimit(HardwareError):
     """A command was refused before it was sent (reach box, speed, acceleration, pose)."""
 
 
+class BadReading(HardwareError):
+    """A device returned a reading that cannot be true (not finite, or a negative depth or
+    round trip)."""
+
+
 @dataclasses.dataclass(frozen=True)
 class Pose:
     """The wrist in the world: position (3,) m and world-from-wrist rotation (3, 3)."""

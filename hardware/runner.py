@@ -49,8 +49,9 @@ import numpy as np
 from envs.search import antennas, camera_pose, yaw_matrix
 from hardware.interfaces import HardwareError, ProtectiveStop, SafetyLimit, tilt, wrist_yaw
 from hardware.pipeline import Pipeline, resample_depth, to_range_reading
-from hardware.safety import MAX_TILT, check_fresh, check_move, wrist_box
+from hardware.safety import MAX_TILT, check_fresh, check_move, check_reading, wrist_box
 from rfusion_jax.config import Config
+from rfusion_jax.files import one_line
 from rfusion_jax.types import GraspPose, Intrinsics, RangeReading
 
 
@@ -91,10 +92,12 @@ class Runner:
     # --- guarded device access ----------------------------------------------------------------
 
     def _fresh(self, device: str, method: str, *args):
+        """The reading `device.method(*args)`, refused unless it is fresh and can be true."""
         result, now = self.backend.call(device, method, *args)
         name, address = self.backend.address(device)
         check_fresh(name, address, f"{method} result", result.stamp, now,
                     self.cfg.hardware.max_staleness_s)
+        check_reading(name, address, f"{method} result", result)
         return result
 
     def pose(self) -> tuple[np.ndarray, float]:
@@ -349,7 +352,7 @@ class Runner:
         """Search, then retrieve; stops the arm on any error (RunAborted says what happened)."""
         s, picks = None, 0
         try:
-            state, _ = self.backend.call("arm", "safety_state")
+            state = self._fresh("arm", "safety_state")
             if not state.ok:
                 raise ProtectiveStop(*self.backend.address("arm"), f"safety mode {state.mode} "
                                      "before the start; clear it on the teach pendant")
@@ -365,8 +368,9 @@ class Runner:
             status = "dry run"
         except BaseException as e:
             note = self.safe_stop()
-            self.rec.write("error", type=type(e).__name__, message=str(e), stop=note)
-            raise RunAborted(f"{e}; {note}") from e
+            what = fault_text(e)
+            self.rec.write("error", type=type(e).__name__, message=what, stop=note)
+            raise RunAborted(f"{what}; {note}") from e
         vps = int(s.t) if s is not None else 0
         estimate = [float(x) for x in est] if s is not None else []
         self.rec.write("outcome", status=status, picks=picks, vantage_points=vps,
@@ -382,12 +386,26 @@ class Runner:
             self.backend.call("arm", "stop")
             note = "the arm was stopped"
         except Exception as e:  # the stop itself failed: the operator must act
-            note = f"stopping the arm FAILED too ({e}); use the emergency stop"
+            note = f"stopping the arm FAILED too ({one_line(e)}); use the emergency stop"
         try:
             self.backend.call("gripper", "stop")
         except Exception as e:
-            note += f"; stopping the gripper failed too ({e})"
+            note += f"; stopping the gripper failed too ({one_line(e)})"
         return note
+
+
+def fault_text(e: BaseException) -> str:
+    """What stopped a run, on one line: a device's error names the device and its address, a
+    Ctrl-C says so (and which call it interrupted), anything else (the pipeline, the planner)
+    gives its type and message."""
+    if isinstance(e, KeyboardInterrupt):
+        return " ".join(["interrupted (Ctrl-C)", *map(str, e.args)])
+    if isinstance(e, HardwareError):
+        return one_line(e, limit=500)
+    lines = [line.strip() for line in str(e).splitlines() if line.strip()] or [""]
+    # a compiled program's error carries a traceback: its first line and the error it ends in
+    return one_line(f"{type(e).__name__}: {' ... '.join(dict.fromkeys([lines[0], lines[-1]]))}",
+                    limit=500)
 
 
 def beside_wrist(cfg: Config, estimate: np.ndarray, turn: float) -> np.ndarray:

@@ -1,5 +1,5 @@
 """Safety first (DESIGN §3 Hardware): every command is checked before it is sent, every device
-call runs under a watchdog, and only fresh data is acted on.
+call runs under a watchdog, and only fresh data that can be true is acted on.
 
 The wrist may go anywhere in the reach box and, to grasp, down to where the fingertips stay
 `hardware.min_fingertip_z` above the table; speeds and accelerations are capped; the gripper
@@ -8,13 +8,23 @@ must look straight down. The runner stops the arm on any failure these raise.
 
 from __future__ import annotations
 
+import math
 import threading
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
-from hardware.interfaces import DeviceTimeout, SafetyLimit, StaleData, tilt
+from hardware.interfaces import (
+    BadReading,
+    DepthFrame,
+    DeviceTimeout,
+    Pose,
+    SafetyLimit,
+    StaleData,
+    TagReading,
+    tilt,
+)
 from rfusion_jax.config import Config
 
 MAX_TILT = 1e-3  # rad: a commanded rotation must be top-down to within this
@@ -62,6 +72,33 @@ def check_fresh(device: str, address: str, what: str, stamp: float, now: float,
     if not age <= limit:
         raise StaleData(device, address, f"{what} is {age:.2f} s old (limit "
                         f"hardware.max_staleness_s = {limit:g} s)")
+
+
+def reading_problem(reading: Any) -> str:
+    """'' when `reading` can be true, else what is wrong with it: a pose must be finite, a depth
+    image finite and nowhere negative (0 is no depth), a valid tag reading must have a finite
+    SNR and a finite, positive round trip (an invalid one carries no range)."""
+    if isinstance(reading, Pose):
+        if not (np.all(np.isfinite(reading.position)) and np.all(np.isfinite(reading.rotation))):
+            return f"the pose {np.asarray(reading.position).tolist()} is not finite"
+    elif isinstance(reading, DepthFrame):
+        depth = np.asarray(reading.depth)
+        bad = int(np.count_nonzero(~(np.isfinite(depth) & (depth >= 0.0))))
+        if bad:
+            return f"{bad} of {depth.size} depth pixels are NaN, infinite or negative"
+    elif isinstance(reading, TagReading) and reading.valid:
+        if not (math.isfinite(reading.round_trip) and reading.round_trip > 0.0
+                and math.isfinite(reading.snr_db)):
+            return (f"a valid reading with round trip {reading.round_trip:g} m and SNR "
+                    f"{reading.snr_db:g} dB")
+    return ""
+
+
+def check_reading(device: str, address: str, what: str, reading: Any) -> None:
+    """Raises BadReading naming the device unless `reading` can be true (`reading_problem`)."""
+    why = reading_problem(reading)
+    if why:
+        raise BadReading(device, address, f"{what}: {why}")
 
 
 def with_watchdog(device: str, address: str, what: str, timeout: float, fn: Callable[..., Any],

@@ -145,7 +145,11 @@ def run_robot(robot: str, config_path, overrides, policy_path, seed: int, out_di
 
 def replay_session(path, planner=None, log: Callable[[str], None] = print) -> dict:
     """`rfusion replay`: re-runs the recorded session offline through the same loop and
-    compares every decision (actions, estimates, grasp, outcome) with the recorded ones."""
+    compares every decision (actions, estimates, grasp, outcome) with the recorded ones.
+
+    A session that stopped on an error is replayed up to where it stopped (`stopped` says
+    why); where that was outside the devices (the pipeline, Ctrl-C) the replay makes the
+    decision the session could not, and sends nothing after it (`backends.RecordingEnds`)."""
     from rfusion_jax.config import config_from_dict
     header, events = read_session(path)
     cfg = config_from_dict(header["config"])
@@ -155,20 +159,24 @@ def replay_session(path, planner=None, log: Callable[[str], None] = print) -> di
                              "(sha256 differs)")
     if header["grasp"] and planner is None and any(e["kind"] == "grasp" for e in events):
         planner = load_planner(cfg)
-    recorder = MemoryRecorder()
-    runner = Runner(cfg, Replay(events), load_pipeline(cfg, policy), recorder, header["seed"],
+    recorder, backend = MemoryRecorder(), Replay(events)
+    runner = Runner(cfg, backend, load_pipeline(cfg, policy), recorder, header["seed"],
                     header["dry_run"], planner if header["grasp"] else None, log)
+    aborted = False
     try:
         runner.run()
     except RunAborted as e:
         if isinstance(e.__cause__, ReplayMismatch):
             raise e.__cause__ from None
+        aborted = True
     recorded = [e for e in events if e["kind"] in DECISION_KINDS]
     replayed = [e for e in recorder.events if e["kind"] in DECISION_KINDS]
+    compared = replayed[:len(recorded)] if backend.stopped is not None and aborted else replayed
     strip = lambda e: {k: v for k, v in e.items() if k != "wall"}
-    first = next((i for i, (a, b) in enumerate(zip(recorded, replayed)) if strip(a) != strip(b)),
+    first = next((i for i, (a, b) in enumerate(zip(recorded, compared)) if strip(a) != strip(b)),
                  None)
-    if first is None and len(recorded) != len(replayed):
-        first = min(len(recorded), len(replayed))
+    if first is None and len(recorded) != len(compared):
+        first = min(len(recorded), len(compared))
     return {"session": str(path), "decisions": len(recorded), "identical": first is None,
-            "first_difference": first, "recorded": recorded, "replayed": replayed}
+            "first_difference": first, "recorded": recorded, "replayed": replayed,
+            "stopped": backend.stopped}

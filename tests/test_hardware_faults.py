@@ -1,0 +1,415 @@
+"""Fault injection in robot sessions (issue 20, item 5).
+
+A short simulated session (search, then one grasp that lifts nothing) is run once clean; then
+each fault is injected at every step of it where the fault can happen, in turn: a dropped
+connection, a timeout, a protective stop, a stale, NaN or negative reading and a Ctrl-C at each
+device call, an exception inside a jitted computation and a Ctrl-C at each pipeline step, and a
+refused connection at each device's connect. After each, the arm was stopped first (then the
+gripper, then the error was recorded), one line names the device at fault and its address, the
+recording reads back, and `replay_session` (`rfusion replay`) reproduces the session up to the
+fault. The counts go to OUTCOMES (tests/reliability.py) and `RFUSION_RELIABILITY_COUNTS`.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import errno
+import math
+import os
+import signal
+import socket
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from reliability import OUTCOMES, dump_outcomes
+from test_hardware_runner import POLICY, TINY, _header
+
+from hardware.backends import Live
+from hardware.interfaces import ProtectiveStop, SafetyState
+from hardware.pipeline import load_pipeline
+from hardware.recording import Recorder, read_session
+from hardware.runner import RunAborted, Runner
+from hardware.session import make_devices, replay_session, robot_config, run_robot
+from hardware.sim import SimArm, SimCamera, SimGripper, SimRanger
+from rfusion_cli import error_line
+from rfusion_jax.config import load_config
+from rfusion_jax.types import GraspPose
+
+ROOT = Path(__file__).resolve().parents[1]
+SEED = 1
+# a short session: at most four vantage points, then one grasp that lifts nothing ends it
+SHORT = [*TINY, "env.max_vantage_points=4", "retrieval.max_empty_grasps=1"]
+# each stand-in answers at an address of its own, so that a line naming the wrong one fails
+ADDRESSES = {"arm": "192.0.2.10:30004", "gripper": "192.0.2.10:63352",
+             "camera": "USB serial 821312060042", "ranger": "192.0.2.20:5084"}
+TIMEOUT_S = 0.1  # hardware.call_timeout_s of the timeout runs
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _counts():
+    yield
+    dump_outcomes(os.environ.get("RFUSION_RELIABILITY_COUNTS"))
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    from agents.dqn import load_policy
+    policy_cfg, *_ = load_policy(POLICY)
+    return robot_config(policy_cfg, load_config(ROOT / "configs" / "default.yaml"), SHORT)
+
+
+@pytest.fixture(scope="module")
+def pipeline(cfg):
+    p = load_pipeline(cfg, POLICY)
+    p.warm_up()
+    return p
+
+
+@pytest.fixture(scope="module")
+def world(cfg):
+    """The sim world at its start; each session runs on a copy (its updates replace arrays,
+    never write into them)."""
+    return make_devices(cfg, "sim", seed=SEED)["arm"].world
+
+
+@pytest.fixture(scope="module")
+def files():
+    """A folder for the session files, in memory where the host has one (each event is
+    fsynced: on a disk that is most of a short session's time)."""
+    shm = Path("/dev/shm")
+    with tempfile.TemporaryDirectory(dir=shm if shm.is_dir() else None) as d:
+        yield Path(d)
+
+
+def empty_grasp(cfg) -> Callable[..., GraspPose]:
+    """A planner that grasps in a corner of the reach box where nothing lies."""
+    hi = cfg.workspace.reach_upper
+    g = GraspPose(centre=jnp.array([hi[0] - 0.05, hi[1] - 0.05, 0.02]), yaw=jnp.float32(0.0),
+                  width=jnp.float32(0.05), quality=jnp.float32(0.9), valid=jnp.asarray(True))
+    return lambda depth, cam_pos, cam_rot, estimate, avoid: g
+
+
+# --- the faults ---------------------------------------------------------------------------------
+
+STAMPED = {("arm", "tool_pose"), ("arm", "safety_state"), ("camera", "frame"), ("ranger", "read")}
+
+
+def _reset(*a):
+    raise ConnectionResetError(errno.ECONNRESET, "Connection reset by peer")
+
+
+def _hang(run: Session, call, args):
+    run.release.wait()  # the watchdog gives up first; the call never completes
+
+
+def _ctrl_c(run: Session, call, args):
+    """SIGINT to the main thread, which is waiting for this call (as a Ctrl-C would arrive)."""
+    signal.pthread_kill(threading.main_thread().ident, signal.SIGINT)
+    run.release.wait()
+
+
+def _protective(run: Session, call, args):
+    dev = run.devices["arm"]
+    if call.__name__ == "safety_state":
+        return SafetyState("PROTECTIVE_STOP", False, time.monotonic())
+    raise ProtectiveStop(dev.name, dev.address, "safety mode PROTECTIVE_STOP during the move")
+
+
+def _stale(run: Session, call, args):
+    r = call(*args)
+    return dataclasses.replace(r, stamp=r.stamp - 10.0)
+
+
+def _bad_value(value: float):
+    """A reading with `value` where a number must be: the pose's x, a block of depth pixels,
+    a valid reading's round trip."""
+    def inject(run: Session, call, args):
+        r = call(*args)
+        if call.__name__ == "tool_pose":
+            return dataclasses.replace(r, position=np.array([value, *r.position[1:]]))
+        if call.__name__ == "frame":
+            depth = r.depth.copy()
+            depth[:4, :4] = value
+            return dataclasses.replace(r, depth=depth)
+        return dataclasses.replace(r, round_trip=value, valid=True)
+    return inject
+
+
+@dataclasses.dataclass(frozen=True)
+class Fault:
+    name: str
+    where: Callable[[str, str], bool]   # (device, method) of the calls it can happen at
+    inject: Callable[..., Any]          # (session, call, args): runs instead of the call
+    timeout_s: float | None = None      # hardware.call_timeout_s for its runs
+
+
+DEVICE_FAULTS = [
+    Fault("dropped connection", lambda d, m: True, lambda run, call, args: _reset()),
+    Fault("timeout", lambda d, m: True, _hang, TIMEOUT_S),
+    Fault("protective stop", lambda d, m: (d, m) in {("arm", "safety_state"),
+                                                      ("arm", "move_linear")}, _protective),
+    Fault("stale reading", lambda d, m: (d, m) in STAMPED, _stale),
+    Fault("NaN reading", lambda d, m: (d, m) in STAMPED - {("arm", "safety_state")},
+          _bad_value(math.nan)),
+    Fault("negative reading", lambda d, m: (d, m) in {("camera", "frame"), ("ranger", "read")},
+          _bad_value(-0.4)),
+    Fault("Ctrl-C", lambda d, m: True, _ctrl_c),
+]
+
+
+class JitFault(Exception):
+    """Raised by the host callback inside the jitted tripwire."""
+
+
+def _tripwire(armed):
+    if armed:
+        raise JitFault("injected inside the jitted pipeline")
+    return np.zeros((), np.float32)
+
+
+@jax.jit
+def _jitted_tripwire(depth, armed):
+    """`depth` unchanged, through a compiled program that fails (a runtime error raised inside
+    XLA, as an out-of-memory would be) when `armed`."""
+    return depth + jax.pure_callback(_tripwire, jax.ShapeDtypeStruct((), jnp.float32), armed)
+
+
+class FaultyPipeline:
+    """The pipeline, its `decide` counted: the `step`-th call passes its depth through a jitted
+    tripwire that raises inside XLA ("exception"), or is interrupted by Ctrl-C, which Python
+    delivers when the compiled call returns ("Ctrl-C")."""
+
+    def __init__(self, pipeline, run: Session):
+        self.pipe, self.run = pipeline, run
+        self.env, self.blank, self.target = pipeline.env, pipeline.blank, pipeline.target
+
+    def decide(self, s, key, wrist, yaw, depth, reading, fit_plane):
+        run = self.run
+        k = run.decides
+        run.decides += 1
+        run.timeline.append(("pipeline", "decide"))
+        armed = run.fault == "exception" and k == run.step
+        if k == run.step:
+            run.fault_at = len(run.timeline) - 1
+        out = self.pipe.decide(s, key, wrist, yaw, _jitted_tripwire(depth, armed), reading,
+                               fit_plane=fit_plane)
+        if run.fault == "Ctrl-C" and k == run.step:
+            raise KeyboardInterrupt
+        return out
+
+
+class FaultyDevice:
+    """A sim device answering at its own address; every call is put on the session's
+    timeline, and the session's faulty step runs its fault instead of the call."""
+
+    def __init__(self, key: str, device, run: Session):
+        self.key, self.device, self.run = key, device, run
+        self.name, self.address = device.name, ADDRESSES[key]
+        self.dwell_s = getattr(device, "dwell_s", 0.0)
+
+    def __getattr__(self, method: str):
+        call, run = getattr(self.device, method), self.run
+
+        def guarded(*args):
+            k = len(run.device_steps)
+            run.device_steps.append((self.key, method))
+            run.timeline.append((self.key, method))
+            if run.fault_device is not None and k == run.step:
+                run.fault_at = len(run.timeline) - 1
+                return run.fault_device.inject(run, call, args)
+            return call(*args)
+        return guarded
+
+
+class TimelineRecorder(Recorder):
+    """A session file that puts its `error` event on the timeline too."""
+
+    def __init__(self, path, header, timeline):
+        self.timeline = timeline
+        super().__init__(path, header)
+
+    def write(self, kind: str, **fields: Any) -> None:
+        if kind == "error":
+            self.timeline.append(("recorder", "error"))
+        super().write(kind, **fields)
+
+
+@dataclasses.dataclass
+class Session:
+    """One simulated session with at most one fault, at device call or pipeline call `step`."""
+
+    fault: str | None = None
+    fault_device: Fault | None = None
+    step: int = -1
+    fault_at: int | None = None  # where on the timeline the fault came
+    timeline: list = dataclasses.field(default_factory=list)
+    device_steps: list = dataclasses.field(default_factory=list)
+    decides: int = 0
+    release: threading.Event = dataclasses.field(default_factory=threading.Event)
+    devices: dict = dataclasses.field(default_factory=dict)
+
+
+def run_session(cfg, pipeline, world, path: Path, run: Session):
+    """Runs the short session on a copy of `world` with `run`'s fault; returns (error or None,
+    the sim arm)."""
+    if run.fault_device is not None and run.fault_device.timeout_s is not None:
+        cfg = robot_config(cfg, cfg, [f"hardware.call_timeout_s={run.fault_device.timeout_s}",
+                                      "hardware.move_timeout_s=0.01"])
+    world = copy.copy(world)
+    sim = {"arm": SimArm(world), "gripper": SimGripper(world), "camera": SimCamera(world),
+           "ranger": SimRanger(world)}
+    run.devices = {k: FaultyDevice(k, d, run) for k, d in sim.items()}
+    rec = TimelineRecorder(path, _header(cfg, SEED), run.timeline)
+    runner = Runner(cfg, Live(cfg, run.devices, rec), FaultyPipeline(pipeline, run), rec, SEED,
+                    planner=empty_grasp(cfg), log=lambda m: None)
+    try:
+        runner.run(str(path))
+        return None, sim["arm"]
+    except RunAborted as e:
+        return e, sim["arm"]
+    finally:
+        rec.close()
+        run.release.set()
+
+
+@pytest.fixture(scope="module")
+def clean(cfg, pipeline, world, files):
+    """The session without faults: its device calls and pipeline calls, in order."""
+    run = Session()
+    error, _ = run_session(cfg, pipeline, world, files / "clean.jsonl", run)
+    assert error is None
+    return run
+
+
+def test_the_clean_session_makes_every_kind_of_device_call(clean):
+    assert set(clean.device_steps) == {
+        ("arm", "safety_state"), ("arm", "tool_pose"), ("arm", "move_linear"),
+        ("gripper", "activate"), ("gripper", "open"), ("gripper", "close"),
+        ("gripper", "object_detected"), ("camera", "frame"), ("ranger", "read")}
+    assert clean.decides >= 2
+
+
+def _check_stopped_named_recorded_replayed(cfg, path: Path, run: Session, error, arm, at: tuple,
+                                           named: str | None):
+    """The checks after one fault at `at` (device, method) of the timeline: the arm was
+    stopped, then the gripper, then the error recorded; `named` is in the one line; the
+    recording reads back; the replay reproduces it up to the fault."""
+    k = run.fault_at
+    assert k is not None and run.timeline[k] == at, f"the session never reached {at}"
+    assert error is not None, f"the session went on past the fault at {at}"
+    assert run.timeline[k + 1:] == [("arm", "stop"), ("gripper", "stop"), ("recorder", "error")]
+    assert arm.stops == 1
+    line = error_line("run", error)
+    assert "\n" not in line and line.endswith("; the arm was stopped")
+    if named is not None:
+        assert named in line, line
+    header, events = read_session(path)
+    assert events[-1]["kind"] == "error" and events[-1]["stop"] == "the arm was stopped"
+    r = replay_session(path, planner=empty_grasp(cfg), log=lambda m: None)
+    assert r["identical"], f"replay differs at decision {r['first_difference']}"
+    assert r["stopped"] == events[-1]["message"]
+
+
+@pytest.mark.parametrize("fault", DEVICE_FAULTS, ids=lambda f: f.name)
+def test_each_fault_at_every_device_call_stops_the_arm_first_and_replays(
+        cfg, pipeline, world, clean, files, fault):
+    steps = [k for k, (d, m) in enumerate(clean.device_steps) if fault.where(d, m)]
+    assert steps
+    for k in steps:
+        device, method = clean.device_steps[k]
+        run = Session(fault=fault.name, fault_device=fault, step=k)
+        path = files / f"{fault.name}-{k}.jsonl"
+        error, arm = run_session(cfg, pipeline, world, path, run)
+        name = f"{run.devices[device].name} at {ADDRESSES[device]}"
+        if fault.name == "protective stop" and method == "safety_state":
+            name = f"{run.devices['arm'].name} at {ADDRESSES['arm']}"
+        _check_stopped_named_recorded_replayed(cfg, path, run, error, arm, (device, method),
+                                               name)
+        OUTCOMES["robot session", fault.name, f"{device}.{method}: arm stopped, replayed"] += 1
+
+
+@pytest.mark.parametrize("fault", ["exception", "Ctrl-C"])
+def test_each_fault_at_every_pipeline_step_stops_the_arm_first_and_replays(
+        cfg, pipeline, world, clean, files, fault):
+    for k in range(clean.decides):
+        run = Session(fault=fault, step=k)
+        path = files / f"pipeline-{fault}-{k}.jsonl"
+        error, arm = run_session(cfg, pipeline, world, path, run)
+        named = "JitFault: injected inside the jitted pipeline" if fault == "exception" else \
+            "interrupted (Ctrl-C)"
+        _check_stopped_named_recorded_replayed(cfg, path, run, error, arm,
+                                               ("pipeline", "decide"), named)
+        OUTCOMES["robot session", f"pipeline {fault}", "decide: arm stopped, replayed"] += 1
+
+
+# --- a refused connection at each device's connect ----------------------------------------------
+
+DEVICE_NAMES = {"arm": "UR5e arm", "gripper": "Robotiq 2F-85", "camera": "RealSense D415",
+                "ranger": "LLRP reader"}
+
+
+@pytest.mark.parametrize("refused", ["arm", "gripper", "camera", "ranger"])
+def test_a_refused_connection_at_each_connect_names_the_device_and_replays(
+        cfg, files, monkeypatch, refused):
+    """`rfusion run --robot ur5e` against the drivers' fakes (tests/test_hardware_drivers.py):
+    the devices before `refused` connect, `refused` does not; the run stops in one line naming
+    it, the devices that connected are closed, and the recording replays (to its end)."""
+    from test_hardware_drivers import (
+        BASE_START,
+        TARGET_EPC,
+        FakeController,
+        FakeReader,
+        FakeRobotiq,
+        _closed_port,
+        _fake_pyrealsense2,
+        _fake_rtde,
+    )
+    order = ["arm", "gripper", "camera", "ranger"]
+    up = order[:order.index(refused)]
+    arm, gripper = FakeController(BASE_START), FakeRobotiq()
+    _fake_rtde(monkeypatch, arm.server.port)
+    _fake_pyrealsense2(monkeypatch)
+    if refused == "camera":  # librealsense with no camera on the bus
+        import pyrealsense2
+
+        def no_device(self, config):
+            raise RuntimeError("No device connected")
+        monkeypatch.setattr(pyrealsense2.pipeline, "start", no_device)
+    FakeReader(1.0).install(monkeypatch, TARGET_EPC)
+    with socket.socket() as reader:
+        reader.bind(("127.0.0.1", 0))
+        reader.listen(8)
+        ports = {"arm": arm.server.port, "gripper": gripper.server.port,
+                 "ranger": reader.getsockname()[1], "camera": None}
+        ports[refused] = _closed_port() if refused != "camera" else None
+        hw = [f"hardware.rtde_port={ports['arm']}", f"hardware.gripper_port={ports['gripper']}",
+              f"hardware.reader_port={ports['ranger']}", "hardware.host=127.0.0.1",
+              "hardware.reader_host=127.0.0.1", f"hardware.epc={TARGET_EPC.upper()}",
+              "hardware.connect_timeout_s=1.0", "hardware.llrp_dwell_s=0.05"]
+        out = files / f"refused-{refused}"
+        with pytest.raises(Exception) as e:
+            run_robot("ur5e", ROOT / "configs" / "default.yaml", [*SHORT, *hw], POLICY, SEED,
+                      out, log=lambda m: None)
+    arm.server.close()
+    gripper.server.close()
+    line = error_line("run", e.value)
+    address = f"127.0.0.1:{ports[refused]}" if refused != "camera" else "USB serial any"
+    why = "no depth stream" if refused == "camera" else "unreachable"
+    assert "\n" not in line and f"{DEVICE_NAMES[refused]} at {address}: {why}" in line, line
+    assert ("stopScript" in arm.commands) == ("arm" in up)  # what connected was closed again
+    assert bool(gripper.server.conns) == ("gripper" in up)
+    path = next(out.glob("session-*.jsonl"))
+    _, events = read_session(path)
+    assert [e["kind"] for e in events] == ["error"] and events[0]["stop"] == "nothing was moving"
+    r = replay_session(path, log=lambda m: None)
+    assert r["identical"] and r["decisions"] == 0 and r["stopped"] == events[0]["message"]
+    OUTCOMES["robot session", "refused connection", f"{refused} connect: named, replayed"] += 1
