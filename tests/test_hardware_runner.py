@@ -237,12 +237,13 @@ def test_runner_stops_the_arm_and_names_the_device_on_any_fault(cfg, pipeline, t
 
 @pytest.mark.parametrize("failure,message,stops", [
     ("protective_stop", "safety mode PROTECTIVE_STOP during the move .*", 2),
-    ("stalled_before", r"tool_pose result is 0\.\d\d s old \(limit hardware\.max_staleness_s "
-                       r"= 0\.5 s\)", 1)])
+    ("stalled_before", r"safety_state result is 0\.\d\d s old \(limit "
+                       r"hardware\.max_staleness_s = 0\.5 s\)", 1)])
 def test_runner_stops_a_ur5e_on_a_protective_stop_or_a_stream_whose_clock_stopped(
         cfg, pipeline, monkeypatch, failure, message, stops):
-    """Mid-move the driver halts the arm, then the runner stops it; a pose stamped by an RTDE
-    clock that stopped ages past the staleness limit and is refused (the runner stops the arm)."""
+    """Mid-move the driver halts the arm, then the runner stops it; a safety state stamped by an
+    RTDE clock that stopped ages past the staleness limit and is refused before the first move
+    (the runner stops the arm)."""
     from test_hardware_drivers import BASE_START, FakeController, _fake_rtde
 
     from hardware.ur5e import UR5eArm

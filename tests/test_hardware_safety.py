@@ -1,13 +1,22 @@
-"""Fault injection in robot sessions (issue 20, item 5).
+"""The robot loop's safety under faults (issue 20, items 4 and 5).
 
-A short simulated session (search, then one grasp that lifts nothing) is run once clean; then
-each fault is injected at every step of it where the fault can happen, in turn: a dropped
-connection, a timeout, a protective stop, a stale, NaN or negative reading and a Ctrl-C at each
-device call, an exception inside a jitted computation and a Ctrl-C at each pipeline step, and a
-refused connection at each device's connect. After each, the arm was stopped first (then the
-gripper, then the error was recorded), one line names the device at fault and its address, the
-recording reads back, and `replay_session` (`rfusion replay`) reproduces the session up to the
-fault. The counts go to OUTCOMES (tests/reliability.py) and `RFUSION_RELIABILITY_COUNTS`.
+The safety envelope as a property: over random policies (random action sequences, random
+Q-networks on the real observations), random scenes and start poses, random frames, speed and
+acceleration caps, random grasps and random sensor faults (hypothesis), no move that leaves the
+reach box (down to `hardware.min_fingertip_z` for the fingertips), exceeds the speed or
+acceleration caps or tilts the gripper reaches the arm. What is checked is what the UR5e
+driver sent to ur_rtde's `moveL` (tests/fake_ur_rtde.py records it), converted back to the
+world frame here with scipy, not the runner's own checks.
+
+Fault injection: a short simulated session (search, then one grasp that lifts nothing) is run
+once clean; then each fault is injected at every step of it where the fault can happen, in
+turn: a dropped connection, a timeout, a protective stop, a stale, NaN or negative reading and a
+Ctrl-C at each device call, an exception inside a jitted computation and a Ctrl-C at each
+pipeline step, and a refused connection at each device's connect. After each, the arm was
+stopped first (then the gripper, then the error was recorded), one line names the device at
+fault and its address, the recording reads back, and `replay_session` (`rfusion replay`)
+reproduces the session up to the fault. The counts go to OUTCOMES (tests/reliability.py) and
+`RFUSION_RELIABILITY_COUNTS`.
 """
 
 from __future__ import annotations
@@ -26,18 +35,23 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import fake_ur_rtde
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from reliability import OUTCOMES, dump_outcomes
+from scipy.spatial.transform import Rotation
 from test_hardware_runner import POLICY, TINY, _header
 
 from hardware.backends import Live
 from hardware.interfaces import ProtectiveStop, SafetyState
 from hardware.pipeline import load_pipeline
-from hardware.recording import Recorder, read_session
+from hardware.recording import MemoryRecorder, Recorder, read_session
 from hardware.runner import RunAborted, Runner
+from hardware.safety import MAX_TILT
 from hardware.session import make_devices, replay_session, robot_config, run_robot
 from hardware.sim import SimArm, SimCamera, SimGripper, SimRanger
 from rfusion_cli import error_line
@@ -413,3 +427,258 @@ def test_a_refused_connection_at_each_connect_names_the_device_and_replays(
     r = replay_session(path, log=lambda m: None)
     assert r["identical"] and r["decisions"] == 0 and r["stopped"] == events[0]["message"]
     OUTCOMES["robot session", "refused connection", f"{refused} connect: named, replayed"] += 1
+
+
+# --- the safety envelope as a property ------------------------------------------------------------
+
+FLANGE_FROM_WRIST = np.diag([1.0, -1.0, -1.0])  # the TCP's z points down the gripper
+CAMERA_FAULTS = ["NaN pixels", "negative pixels", "infinite pixels", "no depth", "far depth",
+                 "stale"]
+RANGER_FAULTS = ["no read", "NaN range", "negative range", "far range", "near range", "stale"]
+
+
+def world_pose(cfg, base_pose) -> tuple[np.ndarray, np.ndarray]:
+    """A moveL pose (base frame, TCP = flange, z down) as the wrist's world position and
+    rotation, from `hardware.world_in_base` and `world_yaw_deg` (scipy, not the driver)."""
+    hw = cfg.hardware
+    yaw = Rotation.from_euler("z", hw.world_yaw_deg, degrees=True).as_matrix()
+    base_pose = np.asarray(base_pose, np.float64)
+    position = yaw.T @ (base_pose[:3] - np.asarray(hw.world_in_base))
+    rotation = yaw.T @ Rotation.from_rotvec(base_pose[3:]).as_matrix() @ FLANGE_FROM_WRIST
+    return position, rotation
+
+
+def base_pose(cfg, position, yaw: float) -> list[float]:
+    """The inverse of `world_pose` for a top-down wrist at `yaw`."""
+    hw = cfg.hardware
+    r = Rotation.from_euler("z", hw.world_yaw_deg, degrees=True)
+    flange = r * Rotation.from_euler("z", yaw) * Rotation.from_matrix(FLANGE_FROM_WRIST)
+    return [*(r.apply(position) + np.asarray(hw.world_in_base)), *flange.as_rotvec()]
+
+
+def envelope_breaches(cfg, pose, speed, acceleration) -> list[str]:
+    """What a moveL(pose, speed, acceleration) breaks of the safety envelope (README, Safety):
+    the wrist inside the reach box, the fingertips at least `hardware.min_fingertip_z` above
+    the table, speed and acceleration within their caps, the gripper looking straight down."""
+    hw, ws = cfg.hardware, cfg.workspace
+    if not (np.all(np.isfinite(pose)) and math.isfinite(speed) and math.isfinite(acceleration)):
+        return [f"not finite: {pose}, {speed}, {acceleration}"]
+    position, rotation = world_pose(cfg, pose)
+    out = []
+    for axis in (0, 1):
+        if not ws.reach_lower[axis] - 1e-6 <= position[axis] <= ws.reach_upper[axis] + 1e-6:
+            out.append(f"wrist {'xy'[axis]} = {position[axis]:.4f} m outside the reach box")
+    if position[2] > ws.reach_upper[2] + 1e-6:
+        out.append(f"wrist z = {position[2]:.4f} m above the reach box")
+    fingertip = position + rotation @ np.asarray(cfg.retrieval.fingertip_offset)
+    if fingertip[2] < hw.min_fingertip_z - 1e-6:
+        out.append(f"fingertips at z = {fingertip[2]:.4f} m, below hardware.min_fingertip_z")
+    if not 0.0 < speed <= hw.max_speed:
+        out.append(f"speed {speed} m/s beyond hardware.max_speed")
+    if not 0.0 < acceleration <= hw.max_acceleration:
+        out.append(f"acceleration {acceleration} m/s² beyond hardware.max_acceleration")
+    tilt = math.acos(max(-1.0, min(1.0, rotation[2, 2])))
+    if tilt > MAX_TILT:
+        out.append(f"the gripper tilts {math.degrees(tilt):.3f}° from straight down")
+    return out
+
+
+class ScriptedGripper:
+    """The Gripper Protocol, holding or not as `holds` says in turn (no physics: what the arm
+    is sent does not depend on what the fingers hold, only on the loop's path)."""
+
+    name, address = "scripted gripper", "test"
+
+    def __init__(self, holds: list[bool]):
+        self.holds, self.closes = holds, 0
+
+    def activate(self) -> None: ...
+
+    def open(self, width=None) -> None: ...
+
+    def close(self) -> None:
+        self.closes += 1
+
+    def stop(self) -> None: ...
+
+    def width(self) -> float:
+        return 0.0
+
+    def object_detected(self) -> bool:
+        return self.holds[(self.closes - 1) % len(self.holds)]
+
+    def shutdown(self) -> None: ...
+
+
+class SensorFaults:
+    """A sim camera or ranger whose `k`-th reading goes wrong as `faults[k]` says."""
+
+    def __init__(self, device, faults: dict[int, str]):
+        self.device, self.faults, self.n = device, faults, 0
+        self.name, self.address = device.name, device.address
+        self.dwell_s = getattr(device, "dwell_s", 0.0)
+
+    def intrinsics(self):
+        return self.device.intrinsics()
+
+    def frame(self):
+        return self._faulty(self.device.frame())
+
+    def read(self, epc):
+        return self._faulty(self.device.read(epc))
+
+    def close(self) -> None: ...
+
+    def _faulty(self, r):
+        kind = self.faults.get(self.n)
+        self.n += 1
+        if kind is None:
+            return r
+        if kind == "stale":
+            return dataclasses.replace(r, stamp=r.stamp - 5.0)
+        if hasattr(r, "depth"):
+            depth = r.depth.copy()
+            value = {"NaN pixels": math.nan, "negative pixels": -0.3, "infinite pixels": math.inf,
+                     "no depth": 0.0, "far depth": 5.0}[kind]
+            depth[: depth.shape[0] // 2 if "pixels" in kind else None] = value
+            return dataclasses.replace(r, depth=depth)
+        if kind == "no read":
+            return dataclasses.replace(r, valid=False)
+        rt = {"NaN range": math.nan, "negative range": -0.5, "far range": 20.0,
+              "near range": 0.01}[kind]
+        return dataclasses.replace(r, round_trip=rt, valid=True)
+
+
+def q_network(seed: int, num_actions: int) -> Callable[[np.ndarray], int]:
+    """A random two-layer Q-network on the observation: its greedy action."""
+    rng = np.random.default_rng(seed)
+    w1, w2 = rng.normal(size=(16, 32)), rng.normal(size=(32, num_actions))
+    return lambda obs: int(np.argmax(np.tanh(np.asarray(obs, np.float64) @ w1) @ w2))
+
+
+class RandomPolicy:
+    """The pipeline with its policy replaced: the state, stopping rule and observation are the
+    real ones; the action is the next of `actions` or a random Q-network's."""
+
+    def __init__(self, pipeline, policy):
+        self.pipe, self.env, self.blank = pipeline, pipeline.env, pipeline.blank
+        self.target, self.t = pipeline.target, 0
+        kind, arg = policy
+        n = len(pipeline.env.actions)
+        self.choose = (lambda obs, t: arg[t % len(arg)] % n) if kind == "actions" else (
+            lambda obs, t, q=q_network(arg, n): q(obs))
+
+    def decide(self, s, key, wrist, yaw, depth, reading, fit_plane):
+        s, obs, _ = self.pipe.decide(s, key, wrist, yaw, depth, reading, fit_plane=fit_plane)
+        self.t += 1
+        return s, obs, jnp.int32(self.choose(np.asarray(obs), self.t - 1))
+
+
+def planner_of(grasps: list[GraspPose]) -> Callable[..., GraspPose]:
+    """A planner proposing `grasps` in turn, wherever they are."""
+    it = iter(range(10**6))
+    return lambda depth, cam_pos, cam_rot, estimate, avoid: grasps[next(it) % len(grasps)]
+
+
+_unit = st.floats(0.0, 1.0)
+_grasp = st.builds(
+    lambda cx, cy, cz, yaw, width, valid: (cx, cy, cz, yaw, width, valid),
+    st.floats(-0.2, 1.2), st.floats(-0.2, 1.2), st.floats(-0.1, 0.3),
+    st.floats(-math.pi, 2 * math.pi), st.floats(0.0, 0.12), st.booleans())
+CASES = st.fixed_dictionaries({
+    "scene": st.integers(0, 49), "seed": st.integers(0, 2**16),
+    "start": st.tuples(st.floats(-0.2, 1.2), st.floats(-0.2, 1.2), st.floats(-0.2, 1.2)),
+    "policy": st.one_of(
+        st.tuples(st.just("actions"), st.lists(st.integers(0, 10**6), min_size=1, max_size=6)),
+        st.tuples(st.just("network"), st.integers(0, 2**31 - 1))),
+    "world_yaw_deg": st.floats(-180.0, 180.0), "world_in_base": st.tuples(
+        st.floats(-0.6, 0.6), st.floats(-0.6, 0.6), st.floats(-0.1, 0.3)),
+    "max_speed": st.floats(0.02, 0.5), "speed": st.floats(0.05, 1.0),
+    "max_acceleration": st.floats(0.1, 2.0), "acceleration": st.floats(0.05, 1.0),
+    "camera_faults": st.dictionaries(st.integers(0, 10), st.sampled_from(CAMERA_FAULTS),
+                                     max_size=3),
+    "ranger_faults": st.dictionaries(st.integers(0, 14), st.sampled_from(RANGER_FAULTS),
+                                     max_size=3),
+    "protective_stop_at": st.none() | st.integers(0, 20),
+    "grasps": st.lists(_grasp, min_size=1, max_size=3),
+    "holds": st.lists(st.booleans(), min_size=1, max_size=3),
+})
+
+
+@pytest.fixture(scope="module")
+def rtde_port():
+    """A listening socket standing for the controller's RTDE port (the driver's probe)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen(64)
+        yield s.getsockname()[1]
+
+
+def run_case(cfg, pipeline, rtde_port, case):
+    """One random session on the UR5e driver and the fake controller; returns the controller
+    and the run's error (or None)."""
+    import sys
+
+    from hardware.ur5e import UR5eArm
+    hw = [f"hardware.{k}={case[k]}" for k in ("world_yaw_deg", "max_speed", "max_acceleration")]
+    hw += [f"hardware.world_in_base=[{', '.join(map(str, case['world_in_base']))}]",
+           f"hardware.speed={case['speed'] * case['max_speed']}",
+           f"hardware.acceleration={case['acceleration'] * case['max_acceleration']}",
+           "hardware.host=127.0.0.1", f"hardware.rtde_port={rtde_port}",
+           f"hardware.sim_scene={case['scene']}", "retrieval.max_picks=3",
+           "retrieval.max_localizations=2", "hardware.max_staleness_s=2.0"]
+    cfg = robot_config(cfg, cfg, hw)
+    sim = make_devices(cfg, "sim", seed=case["seed"])
+    world = sim["arm"].world
+    lo, hi = np.asarray(cfg.workspace.reach_lower), np.asarray(cfg.workspace.reach_upper)
+    world.position = lo + np.asarray(case["start"]) * (hi - lo)
+
+    def moved(pose):
+        position, rotation = world_pose(cfg, pose)
+        world.move_to(position, math.atan2(rotation[1, 0], rotation[0, 0]))
+
+    controller = fake_ur_rtde.Controller(base_pose(cfg, world.position, world.yaw), moved,
+                                         case["protective_stop_at"])
+    saved = {k: sys.modules.get(k) for k in ("rtde_control", "rtde_receive")}
+    sys.modules.update(fake_ur_rtde.modules(controller))
+    try:
+        arm = UR5eArm(cfg)
+    finally:
+        for k, v in saved.items():
+            sys.modules.pop(k) if v is None else sys.modules.__setitem__(k, v)
+    lo_box = lo.copy()
+    lo_box[2] = -0.1
+    grasps = [GraspPose(centre=jnp.asarray(lo_box + np.array(g[:3]) * (hi - lo_box),
+                                           jnp.float32),
+                        yaw=jnp.float32(g[3]), width=jnp.float32(g[4]),
+                        quality=jnp.float32(0.9), valid=jnp.asarray(g[5]))
+              for g in case["grasps"]]
+    devices = {"arm": arm, "gripper": ScriptedGripper(case["holds"]),
+               "camera": SensorFaults(sim["camera"], case["camera_faults"]),
+               "ranger": SensorFaults(sim["ranger"], case["ranger_faults"])}
+    rec = MemoryRecorder()
+    runner = Runner(cfg, Live(cfg, devices, rec), RandomPolicy(pipeline, case["policy"]), rec,
+                    case["seed"], planner=planner_of(grasps), log=lambda m: None)
+    error = None
+    try:
+        runner.run()
+    except RunAborted as e:
+        error = e
+    finally:
+        arm.close()
+    return cfg, controller, error
+
+
+@settings(max_examples=12, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow])
+@given(case=CASES)
+def test_no_move_outside_the_safety_envelope_reaches_the_arm(cfg, pipeline, rtde_port, case):
+    cfg, controller, error = run_case(cfg, pipeline, rtde_port, case)
+    moves = controller.moves_received()
+    assert not controller.unexpected(), controller.unexpected()
+    for k, (pose, speed, acceleration, _) in enumerate(moves):
+        breaches = envelope_breaches(cfg, pose, speed, acceleration)
+        assert not breaches, f"moveL {k + 1} of {len(moves)}: {breaches}"
+    outcome = "ran to the end" if error is None else "stopped on an error"
+    OUTCOMES["safety envelope", outcome, "sessions"] += 1
+    OUTCOMES["safety envelope", outcome, "moveL commands checked"] += len(moves)
