@@ -583,11 +583,14 @@ def planner_of(grasps: list[GraspPose]) -> Callable[..., GraspPose]:
 _unit = st.floats(0.0, 1.0)
 _grasp = st.builds(
     lambda cx, cy, cz, yaw, width, valid: (cx, cy, cz, yaw, width, valid),
-    st.floats(-0.2, 1.2), st.floats(-0.2, 1.2), st.floats(-0.1, 0.3),
+    st.floats(-0.1, 1.1), st.floats(-0.1, 1.1), st.floats(-0.1, 0.3),
     st.floats(-math.pi, 2 * math.pi), st.floats(0.0, 0.12), st.booleans())
 CASES = st.fixed_dictionaries({
     "scene": st.integers(0, 49), "seed": st.integers(0, 2**16),
-    "start": st.tuples(st.floats(-0.2, 1.2), st.floats(-0.2, 1.2), st.floats(-0.2, 1.2)),
+    # the start pose, as fractions of the reach box: inside it, or (one time in four) anywhere
+    # around it, where the runner must refuse to start
+    "start": st.one_of(*[st.tuples(_unit, _unit, _unit)] * 3,
+                       st.tuples(*[st.floats(-0.2, 1.2)] * 3)),
     "policy": st.one_of(
         st.tuples(st.just("actions"), st.lists(st.integers(0, 10**6), min_size=1, max_size=6)),
         st.tuples(st.just("network"), st.integers(0, 2**31 - 1))),
@@ -595,10 +598,11 @@ CASES = st.fixed_dictionaries({
         st.floats(-0.6, 0.6), st.floats(-0.6, 0.6), st.floats(-0.1, 0.3)),
     "max_speed": st.floats(0.02, 0.5), "speed": st.floats(0.05, 1.0),
     "max_acceleration": st.floats(0.1, 2.0), "acceleration": st.floats(0.05, 1.0),
-    "camera_faults": st.dictionaries(st.integers(0, 10), st.sampled_from(CAMERA_FAULTS),
-                                     max_size=3),
-    "ranger_faults": st.dictionaries(st.integers(0, 14), st.sampled_from(RANGER_FAULTS),
-                                     max_size=3),
+    # the k-th frame or reading goes wrong; most sessions take fewer than 24 of either
+    "camera_faults": st.dictionaries(st.integers(0, 24), st.sampled_from(CAMERA_FAULTS),
+                                     max_size=2),
+    "ranger_faults": st.dictionaries(st.integers(0, 24), st.sampled_from(RANGER_FAULTS),
+                                     max_size=2),
     "protective_stop_at": st.none() | st.integers(0, 20),
     "grasps": st.lists(_grasp, min_size=1, max_size=3),
     "holds": st.lists(st.booleans(), min_size=1, max_size=3),
@@ -626,7 +630,8 @@ def run_case(cfg, pipeline, rtde_port, case):
            f"hardware.acceleration={case['acceleration'] * case['max_acceleration']}",
            "hardware.host=127.0.0.1", f"hardware.rtde_port={rtde_port}",
            f"hardware.sim_scene={case['scene']}", "retrieval.max_picks=3",
-           "retrieval.max_localizations=2", "hardware.max_staleness_s=2.0"]
+           "retrieval.max_localizations=2", "retrieval.max_empty_grasps=2",
+           "hardware.max_staleness_s=2.0"]
     cfg = robot_config(cfg, cfg, hw)
     sim = make_devices(cfg, "sim", seed=case["seed"])
     world = sim["arm"].world
@@ -669,7 +674,7 @@ def run_case(cfg, pipeline, rtde_port, case):
     return cfg, controller, error
 
 
-@settings(max_examples=12, deadline=None, derandomize=True,
+@settings(max_examples=16, deadline=None, derandomize=True,
           suppress_health_check=[HealthCheck.too_slow])
 @given(case=CASES)
 def test_no_move_outside_the_safety_envelope_reaches_the_arm(cfg, pipeline, rtde_port, case):
@@ -679,6 +684,7 @@ def test_no_move_outside_the_safety_envelope_reaches_the_arm(cfg, pipeline, rtde
     for k, (pose, speed, acceleration, _) in enumerate(moves):
         breaches = envelope_breaches(cfg, pose, speed, acceleration)
         assert not breaches, f"moveL {k + 1} of {len(moves)}: {breaches}"
-    outcome = "ran to the end" if error is None else "stopped on an error"
+    outcome = "ran to the end" if error is None else \
+        f"stopped on {type(error.__cause__).__name__}"
     OUTCOMES["safety envelope", outcome, "sessions"] += 1
     OUTCOMES["safety envelope", outcome, "moveL commands checked"] += len(moves)
