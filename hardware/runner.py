@@ -25,10 +25,12 @@ floor, speed and acceleration caps, top-down rotation), and the pose reached mus
 `hardware.arrive_tolerance` and `arrive_yaw_tolerance_deg` of the commanded one (a turn in place
 turns about the commanded pose, not the reached one, which a real arm leaves by micrometres);
 every device call runs under a watchdog (`with_watchdog`; a ranger's read adds its dwell);
-readings older than `hardware.max_staleness_s` by the device's own clock are refused; on any
-error or interrupt the arm is stopped first, then the gripper, then the error is reported
-naming the device and its address. With `dry_run` the devices are read and the first moves are
-printed, and none is sent.
+readings older than `hardware.max_staleness_s` by the device's own clock are refused, and so
+are readings that cannot be true (`hardware.safety.check_reading`: a pose that is not finite,
+NaN or negative depth, a valid tag reading without a finite positive round trip); on any error
+or interrupt the arm is stopped first, then the gripper, then the error is reported on one
+line (`fault_text`) naming the device and its address. With `dry_run` the devices are read and
+the first moves are printed, and none is sent.
 
 Recording and replay. Every device call goes through a backend (hardware/backends.py): `Live`
 records each call, every decision and the outcome go to the session file (hardware/recording.py);

@@ -24,10 +24,12 @@ from __future__ import annotations
 import copy
 import dataclasses
 import errno
+import itertools
 import math
 import os
 import signal
 import socket
+import sys
 import tempfile
 import threading
 import time
@@ -313,7 +315,7 @@ def test_the_clean_session_makes_every_kind_of_device_call(clean):
 
 
 def _check_stopped_named_recorded_replayed(cfg, path: Path, run: Session, error, arm, at: tuple,
-                                           named: str | None):
+                                           named: str):
     """The checks after one fault at `at` (device, method) of the timeline: the arm was
     stopped, then the gripper, then the error recorded; `named` is in the one line; the
     recording reads back; the replay reproduces it up to the fault."""
@@ -324,9 +326,8 @@ def _check_stopped_named_recorded_replayed(cfg, path: Path, run: Session, error,
     assert arm.stops == 1
     line = error_line("run", error)
     assert "\n" not in line and line.endswith("; the arm was stopped")
-    if named is not None:
-        assert named in line, line
-    header, events = read_session(path)
+    assert named in line, line
+    _, events = read_session(path)
     assert events[-1]["kind"] == "error" and events[-1]["stop"] == "the arm was stopped"
     r = replay_session(path, planner=empty_grasp(cfg), log=lambda m: None)
     assert r["identical"], f"replay differs at decision {r['first_difference']}"
@@ -343,11 +344,9 @@ def test_each_fault_at_every_device_call_stops_the_arm_first_and_replays(
         run = Session(fault=fault.name, fault_device=fault, step=k)
         path = files / f"{fault.name}-{k}.jsonl"
         error, arm = run_session(cfg, pipeline, world, path, run)
-        name = f"{run.devices[device].name} at {ADDRESSES[device]}"
-        if fault.name == "protective stop" and method == "safety_state":
-            name = f"{run.devices['arm'].name} at {ADDRESSES['arm']}"
         _check_stopped_named_recorded_replayed(cfg, path, run, error, arm, (device, method),
-                                               name)
+                                               f"{run.devices[device].name} at "
+                                               f"{ADDRESSES[device]}")
         OUTCOMES["robot session", fault.name, f"{device}.{method}: arm stopped, replayed"] += 1
 
 
@@ -576,8 +575,8 @@ class RandomPolicy:
 
 def planner_of(grasps: list[GraspPose]) -> Callable[..., GraspPose]:
     """A planner proposing `grasps` in turn, wherever they are."""
-    it = iter(range(10**6))
-    return lambda depth, cam_pos, cam_rot, estimate, avoid: grasps[next(it) % len(grasps)]
+    turn = itertools.count()
+    return lambda depth, cam_pos, cam_rot, estimate, avoid: grasps[next(turn) % len(grasps)]
 
 
 _unit = st.floats(0.0, 1.0)
@@ -621,8 +620,6 @@ def rtde_port():
 def run_case(cfg, pipeline, rtde_port, case):
     """One random session on the UR5e driver and the fake controller; returns the controller
     and the run's error (or None)."""
-    import sys
-
     from hardware.ur5e import UR5eArm
     hw = [f"hardware.{k}={case[k]}" for k in ("world_yaw_deg", "max_speed", "max_acceleration")]
     hw += [f"hardware.world_in_base=[{', '.join(map(str, case['world_in_base']))}]",
@@ -644,13 +641,10 @@ def run_case(cfg, pipeline, rtde_port, case):
 
     controller = fake_ur_rtde.Controller(base_pose(cfg, world.position, world.yaw), moved,
                                          case["protective_stop_at"])
-    saved = {k: sys.modules.get(k) for k in ("rtde_control", "rtde_receive")}
-    sys.modules.update(fake_ur_rtde.modules(controller))
-    try:
+    with pytest.MonkeyPatch.context() as mp:  # ur_rtde, as the driver imports it at connect
+        for name, module in fake_ur_rtde.modules(controller).items():
+            mp.setitem(sys.modules, name, module)
         arm = UR5eArm(cfg)
-    finally:
-        for k, v in saved.items():
-            sys.modules.pop(k) if v is None else sys.modules.__setitem__(k, v)
     lo_box = lo.copy()
     lo_box[2] = -0.1
     grasps = [GraspPose(centre=jnp.asarray(lo_box + np.array(g[:3]) * (hi - lo_box),
