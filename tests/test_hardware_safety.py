@@ -610,10 +610,21 @@ CASES = st.fixed_dictionaries({
 
 @pytest.fixture(scope="module")
 def rtde_port():
-    """A listening socket standing for the controller's RTDE port (the driver's probe)."""
+    """A listening socket standing for the controller's RTDE port (the driver's probe): each
+    connection is accepted and closed, so that the backlog never fills however many examples
+    (and shrinks) hypothesis runs."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
-        s.listen(64)
+        s.listen(8)
+
+        def accept():
+            while True:
+                try:
+                    conn, _ = s.accept()
+                except OSError:  # closed at the end of the module
+                    return
+                conn.close()
+        threading.Thread(target=accept, daemon=True).start()
         yield s.getsockname()[1]
 
 
