@@ -1,12 +1,12 @@
 """The robot loop's safety under faults (issue 20, items 4 and 5).
 
-The safety envelope as a property: over random policies (random action sequences, random
-Q-networks on the real observations), random scenes and start poses, random frames, speed and
-acceleration caps, random grasps and random sensor faults (hypothesis), no move that leaves the
-reach box (down to `hardware.min_fingertip_z` for the fingertips), exceeds the speed or
-acceleration caps or tilts the gripper reaches the arm. What is checked is what the UR5e
-driver sent to ur_rtde's `moveL` (tests/fake_ur_rtde.py records it), converted back to the
-world frame here with scipy, not the runner's own checks.
+The safety envelope as a property: over random policies (random action sequences, and the
+policy's Q-network with random weights on the real observations), random scenes and start
+poses, random frames, speed and acceleration caps, random grasps and random sensor faults
+(hypothesis), no move that leaves the reach box (down to `hardware.min_fingertip_z` for the
+fingertips), exceeds the speed or acceleration caps or tilts the gripper reaches the arm. What
+is checked is what the UR5e driver sent to ur_rtde's `moveL` (tests/fake_ur_rtde.py records
+it), converted back to the world frame here with scipy, not the runner's own checks.
 
 Fault injection: a short simulated session (search, then one grasp that lifts nothing) is run
 once clean; then each fault is injected at every step of it where the fault can happen, in
@@ -24,6 +24,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import errno
+import functools
 import itertools
 import math
 import os
@@ -548,24 +549,31 @@ class SensorFaults:
         return dataclasses.replace(r, round_trip=rt, valid=True)
 
 
-def q_network(seed: int, num_actions: int) -> Callable[[np.ndarray], int]:
-    """A random two-layer Q-network on the observation: its greedy action."""
-    rng = np.random.default_rng(seed)
-    w1, w2 = rng.normal(size=(16, 32)), rng.normal(size=(32, num_actions))
-    return lambda obs: int(np.argmax(np.tanh(np.asarray(obs, np.float64) @ w1) @ w2))
+@pytest.fixture(scope="module")
+def q_networks():
+    """seed -> the greedy action of the shipped policy's Q-network (agents.dqn.QNetwork) with
+    random weights drawn from `seed`: `greedy(seed)(obs)`, compiled once for all weights."""
+    from agents.dqn import OBS_SIZE, load_policy
+    _, network, _, _ = load_policy(POLICY)
+    act = jax.jit(lambda params, obs: jnp.argmax(network.apply(params, obs[None])[0]))
+    init = jax.jit(lambda key: network.init(key, jnp.zeros((1, OBS_SIZE))))
+    return lambda seed: functools.partial(act, init(jax.random.PRNGKey(seed)))
 
 
 class RandomPolicy:
     """The pipeline with its policy replaced: the state, stopping rule and observation are the
-    real ones; the action is the next of `actions` or a random Q-network's."""
+    real ones; the action is the next of `actions`, or a random Q-network's (`q_networks`)."""
 
-    def __init__(self, pipeline, policy):
+    def __init__(self, pipeline, policy, q_networks):
         self.pipe, self.env, self.blank = pipeline, pipeline.env, pipeline.blank
         self.target, self.t = pipeline.target, 0
         kind, arg = policy
         n = len(pipeline.env.actions)
-        self.choose = (lambda obs, t: arg[t % len(arg)] % n) if kind == "actions" else (
-            lambda obs, t, q=q_network(arg, n): q(obs))
+        if kind == "actions":
+            self.choose = lambda obs, t: arg[t % len(arg)] % n
+        else:
+            greedy = q_networks(arg)
+            self.choose = lambda obs, t: int(greedy(obs))
 
     def decide(self, s, key, wrist, yaw, depth, reading, fit_plane):
         s, obs, _ = self.pipe.decide(s, key, wrist, yaw, depth, reading, fit_plane=fit_plane)
@@ -628,7 +636,7 @@ def rtde_port():
         yield s.getsockname()[1]
 
 
-def run_case(cfg, pipeline, rtde_port, case):
+def run_case(cfg, pipeline, q_networks, rtde_port, case):
     """One random session on the UR5e driver and the fake controller; returns the controller
     and the run's error (or None)."""
     from hardware.ur5e import UR5eArm
@@ -667,7 +675,8 @@ def run_case(cfg, pipeline, rtde_port, case):
                "camera": SensorFaults(sim["camera"], case["camera_faults"]),
                "ranger": SensorFaults(sim["ranger"], case["ranger_faults"])}
     rec = MemoryRecorder()
-    runner = Runner(cfg, Live(cfg, devices, rec), RandomPolicy(pipeline, case["policy"]), rec,
+    policy = RandomPolicy(pipeline, case["policy"], q_networks)
+    runner = Runner(cfg, Live(cfg, devices, rec), policy, rec,
                     case["seed"], planner=planner_of(grasps), log=lambda m: None)
     error = None
     try:
@@ -682,8 +691,9 @@ def run_case(cfg, pipeline, rtde_port, case):
 @settings(max_examples=16, deadline=None, derandomize=True,
           suppress_health_check=[HealthCheck.too_slow])
 @given(case=CASES)
-def test_no_move_outside_the_safety_envelope_reaches_the_arm(cfg, pipeline, rtde_port, case):
-    cfg, controller, error = run_case(cfg, pipeline, rtde_port, case)
+def test_no_move_outside_the_safety_envelope_reaches_the_arm(cfg, pipeline, q_networks,
+                                                            rtde_port, case):
+    cfg, controller, error = run_case(cfg, pipeline, q_networks, rtde_port, case)
     moves = controller.moves_received()
     assert not controller.unexpected(), controller.unexpected()
     for k, (pose, speed, acceleration, _) in enumerate(moves):
