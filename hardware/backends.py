@@ -95,7 +95,7 @@ class Replay:
         self.calls = [e for e in events if e["kind"] == "call"]
         self.index = 0
         self.names = {e["device"]: (e["name"], e["address"]) for e in self.calls if "name" in e}
-        errors = [e["message"] for e in events if e["kind"] == "error"]
+        errors = [str(e.get("message")) for e in events if e["kind"] == "error"]
         self.stopped = errors[-1] if errors else None  # what stopped the recorded session
         self.stop_at = next((i for i, e in enumerate(self.calls) if e["method"] == "stop"),
                             len(self.calls))  # where its stop calls begin
