@@ -78,10 +78,15 @@ def _counts():
 
 
 @pytest.fixture(scope="module")
-def cfg():
+def policy():
+    """(cfg, network, params, header) of the shipped policy (agents.dqn.load_policy)."""
     from agents.dqn import load_policy
-    policy_cfg, *_ = load_policy(POLICY)
-    return robot_config(policy_cfg, load_config(ROOT / "configs" / "default.yaml"), SHORT)
+    return load_policy(POLICY)
+
+
+@pytest.fixture(scope="module")
+def cfg(policy):
+    return robot_config(policy[0], load_config(ROOT / "configs" / "default.yaml"), SHORT)
 
 
 @pytest.fixture(scope="module")
@@ -550,11 +555,11 @@ class SensorFaults:
 
 
 @pytest.fixture(scope="module")
-def q_networks():
+def q_networks(policy):
     """seed -> the greedy action of the shipped policy's Q-network (agents.dqn.QNetwork) with
     random weights drawn from `seed`: `greedy(seed)(obs)`, compiled once for all weights."""
-    from agents.dqn import OBS_SIZE, load_policy
-    _, network, _, _ = load_policy(POLICY)
+    from agents.dqn import OBS_SIZE
+    network = policy[1]
     act = jax.jit(lambda params, obs: jnp.argmax(network.apply(params, obs[None])[0]))
     init = jax.jit(lambda key: network.init(key, jnp.zeros((1, OBS_SIZE))))
     return lambda seed: functools.partial(act, init(jax.random.PRNGKey(seed)))
