@@ -224,7 +224,7 @@ class SearchEnv:
                fit_plane: bool = False) -> SearchState:
         """Carve, fuse and trilaterate with a depth image (H, W) and a reading taken at `wrist`,
         `yaw`: the sensing-independent part of a step, which the robot runs on its own sensors
-        (hardware/runner.py). Returns the state with this vantage point added.
+        (hardware/pipeline.py). Returns the state with this vantage point added.
 
         With `fit_plane` (static; the first view) the table plane is fitted on this view's
         cloud before carving (§3: the largest plane in the field of view) and kept.

@@ -1,13 +1,13 @@
 """Hand-eye calibration of the wrist camera (`rfusion calibrate`) around OpenCV's
 `calibrateHandEye` (Tsai-Lenz by default).
 
-Input: N ≥ 3 pairs of poses recorded while a calibration board stays fixed on the table: the
-flange in the robot base (from the arm) and the board in the camera (from a board detector).
-Output: the camera's optical centre in the wrist frame (`wrist.camera_offset`, DESIGN §2) and
-how far its axes are from the flange's, split into the tilt of the optical axis (training
-assumes it looks straight down) and the roll about it (an image turned in its own plane);
-the `wrist` section (with the antenna offsets of `--config`) is written as a YAML fragment to
-merge into the robot's config.
+Input: N ≥ 3 pairs of poses recorded while a calibration board stays fixed on the table: the flange
+in the robot base (from the arm) and the board in the camera (from a board detector). Output: the
+camera's optical centre in the wrist frame (`wrist.camera_offset`, docs/architecture.md §2) and how
+far its axes are from the flange's, split into the tilt of the optical axis (training assumes it
+looks straight down) and the roll about it (an image turned in its own plane); the `wrist` section
+(with the antenna offsets of `--config`) is written as a YAML fragment to merge into the robot's
+config.
 
 Checks. A X = X B is solvable only when the flange turned about at least two distinct axes
 between poses: a set that only yaws (turns about one axis) leaves the offset along that axis

@@ -11,8 +11,9 @@ XLA_CACHE = Path("~/.cache/rfusion-jax/xla")  # compiled programs kept between r
 
 
 def use_compilation_cache() -> None:
-    """Keeps compiled programs between runs in `XLA_CACHE` (DESIGN §5: a second compile of
-    the same program takes seconds, not tens), unless a cache directory is set already."""
+    """Keeps compiled programs between runs in `XLA_CACHE` (docs/architecture.md §5: a second
+    compile of the same program takes seconds, not tens), unless a cache directory is set
+    already."""
     import jax
     if not jax.config.jax_compilation_cache_dir:
         jax.config.update("jax_compilation_cache_dir", str(XLA_CACHE.expanduser()))
@@ -83,7 +84,7 @@ def _robot_config_args(p, root: Path, what: str = "the robot's config") -> None:
 
 
 def cmd_run(args) -> int:
-    from hardware.runner import run_robot
+    from hardware.session import run_robot
     use_compilation_cache()
     print(f"rfusion run --robot {args.robot}{' (dry run)' if args.dry_run else ''}: "
           f"policy {args.policy}, seed {args.seed}", flush=True)
@@ -98,12 +99,13 @@ def cmd_run(args) -> int:
 
 
 def cmd_replay(args) -> int:
-    from hardware.runner import replay_session
+    from hardware.session import replay_session
     use_compilation_cache()
     r = replay_session(args.session, log=lambda m: None)
     if r["identical"]:
+        upto = f" up to where the session stopped ({r['stopped']})" if r["stopped"] else ""
         print(f"replay of {r['session']}: all {r['decisions']} decisions and commands "
-              "reproduced exactly")
+              f"reproduced exactly{upto}")
         return 0
     i = r["first_difference"]
     rec = r["recorded"][i] if i < len(r["recorded"]) else None

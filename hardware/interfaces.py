@@ -1,11 +1,12 @@
-"""What the runner needs of each device (§6.1; DESIGN §3 Hardware): Protocols, readings, errors.
+"""What the runner needs of each device (§6.1; docs/architecture.md §7): Protocols, readings,
+errors.
 
-Every pose here is in the world frame of DESIGN §2 (table top z = 0) and describes the wrist:
-the flange centre, with the wrist frame of the hand-eye calibration (x forward, z up, so a
-top-down gripper has rotation `yaw_matrix(yaw)`). Drivers convert to their own frames (the UR
-base, the flange's z-down axes). Every reading carries `stamp`, the host's `time.monotonic()`
-when the device measured it (drivers map the device's own clock onto `time.monotonic()`), so
-that the runner can refuse stale data.
+Every pose here is in the world frame of docs/architecture.md §2 (table top z = 0) and describes the
+wrist: the flange centre, with the wrist frame of the hand-eye calibration (x forward, z up, so a
+top-down gripper has rotation `yaw_matrix(yaw)`). Drivers convert to their own frames (the UR base,
+the flange's z-down axes). Every reading carries `stamp`, the host's `time.monotonic()` when the
+device measured it (drivers map the device's own clock onto `time.monotonic()`), so that the runner
+can refuse stale data.
 
 Drivers import their hardware libraries lazily: this module and the runner import none.
 """
@@ -53,6 +54,11 @@ class ProtectiveStop(HardwareError):
 
 class SafetyLimit(HardwareError):
     """A command was refused before it was sent (reach box, speed, acceleration, pose)."""
+
+
+class BadReading(HardwareError):
+    """A device returned a reading that cannot be true (not finite, or a negative depth or
+    round trip)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -178,8 +184,8 @@ class Ranger(Protocol):
 class HandEye:
     """Where the sensors sit relative to the flange: the `wrist` section of the config.
 
-    Offsets are in the wrist frame (x forward, z up; DESIGN §2); the flange frame is the wrist
-    frame turned half a turn about x (`FLANGE_FROM_WRIST`). The camera's optical frame is
+    Offsets are in the wrist frame (x forward, z up; docs/architecture.md §2); the flange frame is
+    the wrist frame turned half a turn about x (`FLANGE_FROM_WRIST`). The camera's optical frame is
     assumed aligned with the flange (it looks straight down), as in training.
     """
 
@@ -198,12 +204,6 @@ class HandEye:
             return [round(float(x), 5) for x in v]
         return {"tx_offset": fmt(self.tx), "rx_offset": fmt(self.rx),
                 "camera_offset": fmt(self.camera), "antenna_axis": fmt(self.antenna_axis)}
-
-
-def wrist_rotation(yaw: float) -> np.ndarray:
-    """World-from-wrist rotation of the top-down gripper at `yaw` (as envs.search.yaw_matrix)."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def wrist_yaw(rotation: np.ndarray) -> float:

@@ -49,10 +49,10 @@ import numpy as np
 from hardware.interfaces import DeviceClock, HardwareError, TagReading, probe
 from hardware.ranging import C, phase_slope_round_trip, plausible
 from rfusion_jax.config import Config, HardwareConfig
+from rfusion_jax.files import REPO_ROOT
 
 PHASE_UNITS = 4096  # ImpinjRFPhaseAngle: 4096 steps per turn
 HOP_TABLE_ID = 1    # the hop table inventoried (LLRP RFTransmitter.HopTableId)
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def reader_config(epc: str) -> dict:
@@ -120,7 +120,7 @@ def load_offsets(path: str) -> dict[float, float] | None:
     """The calibration table of `hardware.llrp_phase_calibration` (None when it is empty)."""
     if not path:
         return None
-    file = ROOT / path
+    file = REPO_ROOT / path
     try:
         data = json.loads(file.read_text())
         return {float(k): float(v) for k, v in data["offsets_rad"].items()}

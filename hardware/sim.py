@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import functools
 import time
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -29,14 +28,14 @@ import numpy as np
 
 from envs.retrieval import NO_ITEM, carry_tag, held_object, resettle
 from envs.scenes import load_bank
-from envs.search import antennas, camera_pose
-from hardware.interfaces import DepthFrame, Pose, SafetyState, TagReading, wrist_rotation, wrist_yaw
+from envs.search import antennas, camera_pose, fingertips, yaw_matrix
+from hardware.interfaces import DepthFrame, Pose, SafetyState, TagReading, wrist_yaw
 from rfusion_jax.camera import render_depth
 from rfusion_jax.config import CameraConfig, Config, RetrievalConfig, RFConfig
+from rfusion_jax.files import REPO_ROOT
 from rfusion_jax.rf import sample_range
 from rfusion_jax.types import GraspPose, Intrinsics, Scene
 
-ROOT = Path(__file__).resolve().parents[1]
 ADDRESS = "sim"
 SIM_OVERSAMPLE = 4  # the sim camera's pixels per policy-image pixel, each way
 
@@ -58,7 +57,7 @@ class SimWorld:
 
     def __init__(self, cfg: Config, key: jax.Array):
         hw = cfg.hardware
-        bank = load_bank(ROOT / hw.sim_bank)
+        bank = load_bank(REPO_ROOT / hw.sim_bank)
         if not 0 <= hw.sim_scene < bank.num_scenes:
             raise ValueError(f"hardware.sim_scene = {hw.sim_scene}: {hw.sim_bank} has "
                              f"{bank.num_scenes} scenes")
@@ -98,8 +97,7 @@ class SimWorld:
         return jax.random.fold_in(self._key, self._draws)
 
     def fingertip(self) -> np.ndarray:
-        return self.position + wrist_rotation(self.yaw) @ np.asarray(
-            self.cfg.retrieval.fingertip_offset)
+        return np.asarray(fingertips(self.cfg, jnp.asarray(self.position), self.yaw), float)
 
     def visible_scene(self) -> Scene:
         """The scene without what the gripper holds (it is out of the pile)."""
@@ -166,7 +164,8 @@ class SimArm:
 
     def tool_pose(self) -> Pose:
         w = self.world
-        return Pose(w.position.copy(), wrist_rotation(w.yaw), time.monotonic())
+        return Pose(w.position.copy(), np.asarray(yaw_matrix(w.yaw), np.float64),
+                    time.monotonic())
 
     def move_linear(self, position, rotation, speed, acceleration) -> None:
         self.world.move_to(np.asarray(position), wrist_yaw(np.asarray(rotation)))

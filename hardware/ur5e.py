@@ -1,8 +1,8 @@
 """UR5e through ur-rtde (RTDE control and receive interfaces; `pip install -e '.[ur]'`).
 
-World poses (DESIGN §2) are turned into base-frame flange poses with `hardware.world_in_base`
-and `hardware.world_yaw_deg`; the TCP is the flange (the wrist frame of the hand-eye offsets,
-turned half a turn about x). `setTcp` and `setWatchdog` must succeed at connect.
+World poses (docs/architecture.md §2) are turned into base-frame flange poses with
+`hardware.world_in_base` and `hardware.world_yaw_deg`; the TCP is the flange (the wrist frame of the
+hand-eye offsets, turned half a turn about x). `setTcp` and `setWatchdog` must succeed at connect.
 
 Time. Every pose and safety state is stamped with the controller's own RTDE `timestamp` (time
 since the controller started), mapped to this host's `time.monotonic()` (`DeviceClock`): a
