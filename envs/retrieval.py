@@ -148,7 +148,19 @@ def resettle(scene: Scene, items: np.ndarray, cfg: Config, steps: int) -> Scene:
 
 def carry_tag(tag: np.ndarray, tag_axis: np.ndarray, pos0, rot0, pos1, rot1):
     """The tag's position and dipole axis after its body moved from (pos0, rot0) to
-    (pos1, rot1): rigid motion p1 + R1 R0ᵀ (tag − p0)."""
+    (pos1, rot1): rigid motion p1 + R1 R0ᵀ (tag − p0).
+
+    Args:
+      tag: (3,) tag position before the move (m, world).
+      tag_axis: (3,) the tag's dipole axis before the move.
+      pos0: (3,) the body's position before (m).
+      rot0: (3, 3) the body's world-from-geom rotation before.
+      pos1: (3,) the body's position after (m).
+      rot1: (3, 3) the body's world-from-geom rotation after.
+
+    Returns:
+      (tag, tag_axis): (3,) float64 position (m) and (3,) axis after the move.
+    """
     rel = np.asarray(rot1, float) @ np.asarray(rot0, float).T
     return (np.asarray(pos1, float) + rel @ (np.asarray(tag, float) - np.asarray(pos0, float)),
             rel @ np.asarray(tag_axis, float))
@@ -269,7 +281,19 @@ class RetrievalEnv:
 
     def reset(self, task: Task, items: np.ndarray, target: int, estimate, yaw: float = 0.0
               ) -> RetrievalState:
-        """The episode after the first localization round, with the gripper empty."""
+        """The episode after the first localization round, with the gripper empty.
+
+        Args:
+          task: the search `Task` (scene and tag); copied to host numpy arrays.
+          items: (M,) int LIBRARY index of each slot, -1 unused.
+          target: the target's slot.
+          estimate: (3,) the first localization round's estimate of the tag (m, world).
+          yaw: gripper yaw at the pre-grasp pose (rad).
+
+        Returns:
+          A `RetrievalState` with no picks or attempts, one localization round, an empty `avoid`
+          buffer of retrieval.max_empty_grasps slots and nothing set aside.
+        """
         m = int(np.asarray(task.scene.active).shape[0])
         k = self.cfg.retrieval.max_empty_grasps
         host = jax.tree.map(np.asarray, task)
@@ -379,7 +403,20 @@ Plan = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
 def grasp_once(env: RetrievalEnv, key: jax.Array, state: RetrievalState, view: View,
                plan: Plan, aim: np.ndarray) -> tuple[RetrievalState, int, GraspPose, dict]:
     """Move above `aim` in x-y, capture depth, plan a grasp there away from the grasps that
-    just failed (`state.avoid`) and execute it."""
+    just failed (`state.avoid`) and execute it.
+
+    Args:
+      env: the retrieval environment.
+      key: PRNG key of the depth image's noise (`RetrievalEnv.capture`).
+      state: the episode before the grasp.
+      view: aim -> (cam_pos (3,), cam_rot (3, 3)), the grasping view's camera pose.
+      plan: (depth, cam_pos, cam_rot, aim, avoid) -> `GraspPose`.
+      aim: (3,) the point to grasp at (m, world): the estimate, or the baseline's item top.
+
+    Returns:
+      (state, held, grasp, seen): the state after `RetrievalEnv.execute`, the held slot or
+      NO_ITEM, the planned `GraspPose` (numpy) and {"depth": (H, W) m, "cam_pos", "cam_rot"}.
+    """
     cam_pos, cam_rot = (np.asarray(a) for a in view(aim))
     depth = env.capture(key, state, cam_pos, cam_rot)
     grasp = jax.tree.map(np.asarray, plan(depth, cam_pos, cam_rot, aim, state.avoid))
@@ -399,6 +436,18 @@ def run_retrieval(env: RetrievalEnv, key: jax.Array, state: RetrievalState,
     `retrieval.max_localizations` rounds in all), which also clears the failed grasps the
     planner avoids. Returns the final state and one event dict per step (for printing and
     drawing).
+
+    Args:
+      env: the retrieval environment.
+      key: PRNG key, split every round for the view, verification, re-ranging and localization.
+      state: the localized episode (`RetrievalEnv.reset`).
+      localize: (key, task) -> (3,) estimate (m), a new localization round; None: never.
+      view: estimate -> (cam_pos (3,), cam_rot (3, 3)), the grasping view's camera pose.
+      plan: (depth, cam_pos, cam_rot, estimate, avoid) -> `GraspPose`.
+
+    Returns:
+      (state, events): the finished `RetrievalState` and a list of dicts whose "kind" is
+      "grasp", "rerange" or "localize".
     """
     cfg = env.cfg.retrieval
     events = []
@@ -486,7 +535,19 @@ def run_mechanical_search(env: RetrievalEnv, key: jax.Array, state: RetrievalSta
     """The vision-only baseline (§9.3, [5]): no RF. While the target is hidden, grasp the top
     item of the largest pile (aiming at its top) and set it aside; once it is visible, grasp
     the target itself. Success is lifting the target (seen, not ranged); the abort rule and
-    the pick cap are the loop's (§9.5)."""
+    the pick cap are the loop's (§9.5).
+
+    Args:
+      env: the retrieval environment.
+      key: PRNG key, split every round for the view.
+      state: the episode (`RetrievalEnv.reset`; its estimate is not used).
+      view: aim -> (cam_pos (3,), cam_rot (3, 3)), the grasping view's camera pose.
+      plan: (depth, cam_pos, cam_rot, aim, avoid) -> `GraspPose`.
+
+    Returns:
+      (state, events): the finished `RetrievalState` and one "grasp" event dict per grasp
+      (with "visible": whether the target was visible before it).
+    """
     cfg = env.cfg.retrieval
     events = []
     while not state.done:

@@ -24,6 +24,10 @@ Only the newest view and reading are fused at each step: carving and Eq. 2 are b
 carved mask and a per-voxel count of violated readings, and a step costs O(V) rather than
 O(V · readings). k-means runs on `fusion.cluster_sample` candidates drawn by stratified
 sampling rather than on every voxel.
+
+Besides `SearchEnv` (with `Task` and `SearchState`): the wrist geometry `yaw_matrix`, `antennas`,
+`fingertips` and `camera_pose`, `action_grid`, `range_with_rotation`, `stratified_sample`, and
+`auto_reset` (with `resets_per_step`) for training.
 """
 
 from __future__ import annotations
@@ -133,6 +137,18 @@ def range_with_rotation(key: jax.Array, cfg: Config, tag: jax.Array, tag_axis: j
     """A reading at `wrist`, rotating by `rotation_step_deg` while it is invalid (§4.3).
 
     Returns the first valid reading (the last try if none is) and the yaw it was taken at.
+
+    Args:
+      key: PRNG key, split over the env.max_rotations + 1 tries.
+      cfg: the whole config (env.max_rotations, env.rotation_step_deg, wrist offsets, rf).
+      tag: (3,) tag position (m, world; `Task.tag`).
+      tag_axis: (3,) the tag's dipole axis (`Task.tag_axis`).
+      wrist: (3,) wrist position (m, world).
+      yaw: () gripper yaw of the first try (rad).
+
+    Returns:
+      (reading, yaw): the chosen `RangeReading` of () fields and the () yaw (rad) it was
+      taken at.
     """
     tries = cfg.env.max_rotations + 1
     yaws = yaw + jnp.deg2rad(cfg.env.rotation_step_deg) * jnp.arange(tries)
@@ -228,6 +244,21 @@ class SearchEnv:
 
         With `fit_plane` (static; the first view) the table plane is fitted on this view's
         cloud before carving (§3: the largest plane in the field of view) and kept.
+
+        Args:
+          s: the state before this vantage point.
+          wrist: (3,) wrist position of the view and the reading (m, world).
+          yaw: () gripper yaw of the reading (rad); the camera pose and antennas follow from it.
+          depth: (H, W) z-depth image from the wrist camera (m), 0 where invalid (H, W:
+            camera.height, camera.width); ignored without env.use_vision.
+          reading: the `RangeReading` taken there (() fields).
+          k_plane: PRNG key of the table-plane RANSAC (used only with `fit_plane`).
+          k_fuse: PRNG key of the candidates' stratified sample and the k-means seeding.
+          fit_plane: static; fit the table plane on this view first.
+
+        Returns:
+          The new `SearchState`: t advanced; the carved mask, violation counts and clusters
+          updated; the estimate replaced where the fix is ok; the fix appended to the history.
         """
         cfg = self.cfg
         tx, rx, _ = antennas(cfg, wrist, yaw)

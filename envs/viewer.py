@@ -4,6 +4,9 @@ episode. matplotlib is imported inside the functions (Agg backend), so importing
 cheap.
 
     save_search_figure("fusion.png", env, [("RFusion", state), ("array scan", other)])
+
+`save_episode_gif` animates a retrieval episode from frames built with `overview_depth`;
+`fusion_figure` and `state_panels` are the parts of `save_search_figure`.
 """
 
 from __future__ import annotations

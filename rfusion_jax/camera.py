@@ -11,6 +11,10 @@ whole image is one fused loop over the pixels with the running minimum carried b
 When the scene's slot layout is static (`Scene.slot_types`, which scene banks carry), each slot
 runs only its own primitive, grouped by type as `mjx.ray` groups geoms; otherwise every routine
 runs for every slot and the slot's own is selected (`ray_geom`).
+
+Also offers `deproject` (a depth image to world points), `ray_scene` and the per-primitive
+`ray_*` routines, `pixel_rays`, `add_depth_noise`, `intrinsics_from_config`, and the camera
+rotations `look_at` and `top_down_rotation`.
 """
 
 from __future__ import annotations

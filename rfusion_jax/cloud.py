@@ -10,6 +10,10 @@ into the image onto a pixel with a valid depth z_obs and its depth satisfies
 z_c < z_obs - margin, with margin = half the voxel diagonal √3·h/2 by default: the whole cell
 is then in front of the depth z_obs (on its pixel's ray), so a surface point inside the cell can
 not have produced that return, and depth noise up to the margin does not carve occupied cells.
+
+Offers the grid (`voxel_grid_from_config`, `voxel_centres`, `empty_grid`, `masked_box`), the
+table plane (`fit_table_plane`, RANSAC; `plane_distance`, `TABLE_PRIOR`) and carving (`carve`,
+from `view_keep` and `above_plane`, with `carve_margin`).
 """
 
 from __future__ import annotations
@@ -151,6 +155,17 @@ def view_keep(grid: VoxelGrid, depth: jax.Array, intrinsics: Intrinsics, cam_pos
     pixel (u, v) inside the image (nearest pixel centre) whose depth z_obs is valid (> 0), and
     its z-depth is less than z_obs - margin. Everything else (outside the view, behind the
     surface, on pixels without a return) stays True.
+
+    Args:
+      grid: the static voxel grid (V voxels; bounds from workspace, edge fusion.voxel_size).
+      depth: (H, W) z-depth image of this view (m), 0 where invalid.
+      intrinsics: the camera's pinhole intrinsics (H = height, W = width).
+      cam_pos: (3,) camera position (m, world).
+      cam_rot: (3, 3) world-from-optical rotation.
+      margin: depth margin (m); None: half a voxel diagonal (`carve_margin`).
+
+    Returns:
+      (V,) bool, False for the voxels this view sees through.
     """
     chex.assert_shape([depth], (intrinsics.height, intrinsics.width))
     margin = carve_margin(grid) if margin is None else margin

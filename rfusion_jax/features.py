@@ -1,6 +1,8 @@
 """RF-visual encoding (§4.1): RF-DOP (Eq. 3-5), visual extent (Fig. 5), displacement (Eq. 6).
 
 Each function is written for one example with fixed-size slots and a validity mask; callers vmap.
+
+Offers `dop_rows` and `rf_dop` (Eq. 3-5), `visual_extent` (Fig. 5) and `displacement` (Eq. 6).
 """
 
 from __future__ import annotations

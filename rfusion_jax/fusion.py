@@ -9,6 +9,11 @@ f(x) = ‖x − tx‖ + ‖x − rx‖ has ‖∇f‖ <= 2, and every point of a
 of its centre, so |f(x) − f(c)| <= √3·h over the cell. Testing the centre against δ + √3·h
 (`voxel_size=h`) keeps every voxel whose cell meets the δ-shell: a tag anywhere in a voxel
 stays a candidate while its readings are within δ. Pass voxel_size=0 to test points exactly.
+
+Offers `add_reading` (Eq. 2 one reading at a time, as the search environment runs it),
+`candidate_mask` (every reading at once), `violates`, `shell_violations` and
+`reading_tolerance`; and `masked_kmeans` with `kmeans_plus_plus`, `kmeans_inertia` and
+`cluster_labels` (fn. 2).
 """
 
 from __future__ import annotations
@@ -30,14 +35,37 @@ def reading_tolerance(delta: float, voxel_size: float) -> float:
 
 def violates(points: jax.Array, tx: jax.Array, rx: jax.Array, round_trip: jax.Array,
              tolerance: float) -> jax.Array:
-    """(P,) bool: the points outside one reading's shell, |f(x) − d| >= tolerance (Eq. 2)."""
+    """(P,) bool: the points outside one reading's shell, |f(x) − d| >= tolerance (Eq. 2).
+
+    Args:
+      points: (P, 3) points tested, e.g. voxel centres (m, world).
+      tx: (3,) transmit antenna position of the reading (m).
+      rx: (3,) receive antenna position of the reading (m).
+      round_trip: () the reading's round trip d (m).
+      tolerance: δ widened for the voxel size (m, `reading_tolerance(rf.delta,
+        fusion.voxel_size)`).
+
+    Returns:
+      (P,) bool, True where the point is inconsistent with the reading.
+    """
     rt = jax.vmap(round_trip_distance, (0, None, None))(points, tx, rx)
     return jnp.abs(rt - round_trip) >= tolerance
 
 
 def shell_violations(points: jax.Array, tx: jax.Array, rx: jax.Array, readings: RangeReading,
                      tolerance: float) -> jax.Array:
-    """(P,) int32: how many valid readings each point violates (`violates`, Eq. 2)."""
+    """(P,) int32: how many valid readings each point violates (`violates`, Eq. 2).
+
+    Args:
+      points: (P, 3) points tested, e.g. voxel centres (m, world).
+      tx: (N, 3) transmit antenna positions, one per reading (m).
+      rx: (N, 3) receive antenna positions, one per reading (m).
+      readings: `RangeReading` with (N,) round_trip (m) and valid; invalid ones count nothing.
+      tolerance: δ widened for the voxel size (m, `reading_tolerance`).
+
+    Returns:
+      (P,) int32 count of violated valid readings.
+    """
     bad = jax.vmap(violates, (None, 0, 0, 0, None))(points, tx, rx, readings.round_trip,
                                                     tolerance)     # (N, P)
     return jnp.sum(bad & readings.valid[:, None], axis=0)
@@ -47,7 +75,21 @@ def add_reading(violations: jax.Array, points: jax.Array, tx: jax.Array, rx: jax
                 reading: RangeReading, tolerance: float) -> jax.Array:
     """Eq. 2 incrementally: the (P,) uint8 count of violated valid readings after one more
     (saturating at 250), so that a search step costs O(P) whatever the number of readings;
-    `candidate_mask` is the same test over every reading at once."""
+    `candidate_mask` is the same test over every reading at once.
+
+    Args:
+      violations: (P,) uint8 count so far (`SearchState.violations`, zeros at reset).
+      points: (P, 3) points tested, the voxel centres (m, world).
+      tx: (3,) transmit antenna position of the new reading (m).
+      rx: (3,) receive antenna position of the new reading (m).
+      reading: the new `RangeReading` (() round_trip in m, valid); an invalid one adds nothing.
+      tolerance: δ widened for the voxel size (m, `reading_tolerance(rf.delta,
+        fusion.voxel_size)`).
+
+    Returns:
+      (P,) uint8 updated count; a voxel is a candidate while it is possible and its count is at
+      most fusion.max_outlier_readings.
+    """
     bad = violates(points, tx, rx, reading.round_trip, tolerance) & reading.valid
     return jnp.minimum(violations + bad.astype(jnp.uint8), 250).astype(jnp.uint8)
 

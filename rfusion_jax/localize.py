@@ -12,6 +12,9 @@ scipy's robust-loss model (`least_squares(loss=...)`, same ρ and scale), kept i
 2. a refit under `loss` on the rest, then, while the largest residual is beyond the threshold,
    that reading is dropped and the fit redone;
 3. dropped readings that agree with the final fit are re-admitted for one last refit.
+
+Also offers `best_estimate` (the best fix of several starts), the stopping rule `should_stop`
+(§8.2), and the helpers `robust_loss` and `solve_3x3`.
 """
 
 from __future__ import annotations

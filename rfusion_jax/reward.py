@@ -1,4 +1,8 @@
-"""The episode reward R = ζ - β d_total - η N_actions (§4.2, fn. 5 and 8)."""
+"""The episode reward R = ζ - β d_total - η N_actions (§4.2, fn. 5 and 8).
+
+`episode_reward` computes it for a finished episode: R when the grasp would close on the
+target, else 0.
+"""
 
 from __future__ import annotations
 

@@ -2,6 +2,9 @@
 
 The transmit and receive antennas are separate (fn. 11), so a round-trip distance places the tag
 on a spheroid with foci tx and rx; with tx = rx it is Eq. 1's sphere of radius d / 2.
+
+Offers `round_trip_distance`, `polarization_coupling`, `snr_db` and `sample_range` (one noisy
+`RangeReading`), and the norms `squared_norm` and `safe_norm` that the other modules use.
 """
 
 from __future__ import annotations
@@ -58,6 +61,18 @@ def snr_db(p: jax.Array, tx: jax.Array, rx: jax.Array, tag_axis: jax.Array,
     """Backscatter SNR: power ∝ c_tx c_rx / (d_tx² d_rx²), referenced to `params.snr_ref_db`.
 
     The same linear polarization `antenna_axis` is used by both wrist antennas.
+
+    Args:
+      p: (3,) tag position (m, world).
+      tx: (3,) transmit antenna position (m, world; `envs.search.antennas`).
+      rx: (3,) receive antenna position (m, world).
+      tag_axis: (3,) the tag's dipole axis (any length).
+      antenna_axis: (3,) the antennas' linear polarization axis (any length).
+      params: the `rf` config section (snr_ref_db, ref_distance, coupling_floor).
+
+    Returns:
+      () SNR in dB: snr_ref_db − 20 log10(d_tx d_rx / ref_distance²) + 10 log10(coupling), the
+      coupling floored at `params.coupling_floor`.
     """
     d_tx = jnp.maximum(safe_norm(p - tx), _EPS)
     d_rx = jnp.maximum(safe_norm(p - rx), _EPS)
@@ -77,6 +92,20 @@ def sample_range(key: jax.Array, p: jax.Array, tx: jax.Array, rx: jax.Array,
     `params.outlier_rate` a multipath outlier that lengthens the path by U(0, outlier_max).
     `valid = snr_db >= params.snr_threshold_db` (§4.3, §6.1); a non-finite input gives an
     invalid, all-zero reading.
+
+    Args:
+      key: PRNG key for the noise and the outlier draw.
+      p: (3,) tag position (m, world).
+      tx: (3,) transmit antenna position (m, world; `envs.search.antennas`).
+      rx: (3,) receive antenna position (m, world).
+      tag_axis: (3,) the tag's dipole axis.
+      antenna_axis: (3,) the antennas' linear polarization axis.
+      params: the `rf` config section (σ = delta / 1.645 as `sigma`, outlier_rate, outlier_max,
+        snr_threshold_db and the `snr_db` terms).
+
+    Returns:
+      `RangeReading` of () arrays: round_trip (m, 0 when invalid), snr_db (dB, 0 when not
+      finite) and valid (bool).
     """
     chex.assert_shape([p, tx, rx, tag_axis, antenna_axis], (3,))
     k_noise, k_outlier, k_extra = jax.random.split(key, 3)

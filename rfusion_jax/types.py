@@ -1,4 +1,9 @@
-"""Pytrees that several modules share: frozen dataclasses registered with JAX."""
+"""Pytrees that several modules share: frozen dataclasses registered with JAX.
+
+`pytree_dataclass` and `static_field` declare them; the shared ones are `RangeReading`,
+`Estimate`, `Scene` (with `static_slot_types` and `with_slot_types`), `Intrinsics`, `VoxelGrid`
+and `GraspPose`.
+"""
 
 from __future__ import annotations
 

@@ -11,6 +11,9 @@ that answers from the fingertips is held, one that answers from anywhere else is
 
 All take arrays (jittable, vmappable, numpy-friendly): one reading, or the readings of a few
 poses along a leading axis.
+
+Offers `hold_verified` and `any_hold_verified` (a lifted reading), `hold_decided` (an unreadable
+hold, from beside the pile) and `target_moved` (before a retry).
 """
 
 from __future__ import annotations
@@ -29,6 +32,16 @@ def hold_verified(reading: RangeReading, fingertip: jax.Array, tx: jax.Array, rx
     True when the reading is valid and its round trip lies within `tolerance` of
     ‖fingertip − tx‖ + ‖fingertip − rx‖, the round trip of a tag held at the fingertip centre.
     An invalid reading verifies nothing.
+
+    Args:
+      reading: `RangeReading` taken from the lifted wrist (() round_trip in m, valid).
+      fingertip: (3,) fingertip centre at that pose (m, world; `envs.search.fingertips`).
+      tx: (3,) transmit antenna position at that pose (m).
+      rx: (3,) receive antenna position at that pose (m).
+      tolerance: largest allowed round-trip difference (m, config retrieval.verify_tolerance).
+
+    Returns:
+      () bool, True when the hold is verified ((P,) for P poses along a leading axis).
     """
     expected = round_trip_distance(jnp.asarray(fingertip), jnp.asarray(tx), jnp.asarray(rx))
     return reading.valid & (jnp.abs(reading.round_trip - expected) <= tolerance)
@@ -41,6 +54,17 @@ def target_moved(reading: RangeReading, estimate: jax.Array, tx: jax.Array, rx: 
     True when the reading is valid and its round trip differs from the estimate's,
     ‖estimate − tx‖ + ‖estimate − rx‖, by more than `tolerance`. An invalid reading gives no
     evidence of a move.
+
+    Args:
+      reading: `RangeReading` taken before a retry (() round_trip in m, valid).
+      estimate: (3,) the localized tag position (m, world).
+      tx: (3,) transmit antenna position of the reading (m).
+      rx: (3,) receive antenna position of the reading (m).
+      tolerance: largest round-trip difference still counted as unmoved (m, config
+        retrieval.relocalize_tolerance).
+
+    Returns:
+      () bool, True when the target has moved ((P,) for P poses along a leading axis).
     """
     predicted = round_trip_distance(jnp.asarray(estimate), jnp.asarray(tx), jnp.asarray(rx))
     return reading.valid & (jnp.abs(reading.round_trip - predicted) > tolerance)
@@ -51,7 +75,19 @@ def any_hold_verified(readings: RangeReading, fingertip: jax.Array, tx: jax.Arra
     """Several readings (leading axis) from one pose: (index, verified). Multipath only
     lengthens a path, so the hold is verified when any valid reading matches the fingertip
     round trip (`hold_verified`); index is the first that does, else the first valid one, else
-    0 (the reading to report)."""
+    0 (the reading to report).
+
+    Args:
+      readings: `RangeReading` with (R,) fields, all from the lifted wrist (R: config
+        retrieval.verify_readings).
+      fingertip: (3,) fingertip centre at that pose (m, world).
+      tx: (3,) transmit antenna position (m).
+      rx: (3,) receive antenna position (m).
+      tolerance: largest allowed round-trip difference (m, config retrieval.verify_tolerance).
+
+    Returns:
+      index: () int, the reading to report; verified: () bool.
+    """
     ok = jax.vmap(lambda r: hold_verified(r, fingertip, tx, rx, tolerance))(readings)
     index = jnp.where(jnp.any(ok), jnp.argmax(ok), jnp.argmax(readings.valid))
     return index, jnp.any(ok)
@@ -63,7 +99,18 @@ def hold_decided(readings: RangeReading, fingertips: jax.Array, tx: jax.Array, r
     when the lifted reading was invalid: (index, held). The first valid reading decides: held
     when it matches its pose's fingertip round trip (`hold_verified`), not held when the tag
     answers from elsewhere (the pile). With no valid reading the target answers nowhere: held,
-    by elimination (its dipole lies across the antennas and turns with the gripper)."""
+    by elimination (its dipole lies across the antennas and turns with the gripper).
+
+    Args:
+      readings: `RangeReading` with (P,) fields, one per pose beside the pile.
+      fingertips: (P, 3) fingertip centre at each pose (m, world).
+      tx: (P, 3) transmit antenna position at each pose (m).
+      rx: (P, 3) receive antenna position at each pose (m).
+      tolerance: largest allowed round-trip difference (m, config retrieval.verify_tolerance).
+
+    Returns:
+      index: () int, the deciding reading (0 when none is valid); held: () bool.
+    """
     valid = readings.valid
     index = jnp.argmax(valid)
     first = jax.tree.map(lambda x: x[index], readings)

@@ -132,6 +132,23 @@ def run_eval(policy_path, bank_paths, methods, seed: int, out_dir,
     bank, tags flat at each orientation and the gripper starting at yaw 0. Writes
     `summary.json`, `episodes.npz`, the figures' JSON and PNG, `report.json` and `report.md`
     under `out_dir`; returns `summary.json`'s content.
+
+    Args:
+      policy_path: the search policy file (`agents.search.dqn.load_policy`); required.
+      bank_paths: evaluation scene banks (`.npz`, `envs.scenes.load_bank`).
+      methods: names from `METHODS` (§9.2) to run.
+      seed: seed of the episode keys (`bank_episode_keys`) and of `sample_episodes`.
+      out_dir: directory the files are written to (created).
+      overrides: dotted KEY=VALUE overrides applied to the policies' configs.
+      no_vision_policy: the policy file of 'rl_no_vision' (§9.2b), needed with that method.
+      orientation_scenes: scenes per bank for Table 1 (0: none).
+      episodes: episodes drawn per bank; None: every scene.
+      progress: called with one-line progress messages, or None.
+
+    Returns:
+      summary.json's dict: "methods" (per-method `summary`: errors and travel in m, success
+      rate), "bank", "commit", "config_hash", "seed", "policy", "policy_iteration",
+      "no_vision_policy", "episodes_per_bank", "overrides".
     """
     from pathlib import Path
 

@@ -1,4 +1,7 @@
-"""Figures of the retrieval evaluation: Fig. 10, Fig. 14 and Table 2 from their JSON dicts."""
+"""Figures of the retrieval evaluation: Fig. 10, Fig. 14 and Table 2 from their JSON dicts.
+
+`save_fig10`, `save_fig14` and `save_table2` each draw one PNG and return its path.
+"""
 
 from __future__ import annotations
 

@@ -1,5 +1,8 @@
 """The paper's settings and reported numbers (RFusion, SenSys 2021), in one place: the
 evaluation runs its settings, and every report and JSON puts its numbers beside ours.
+
+Settings: `STOPPING_CRITERIA` (§8.2), `TAG_ORIENTATIONS_DEG` (Table 1), `FIG10_ERRORS` (§8.3).
+Numbers: `SEARCH` (§9.1, §9.2, §9.4) and `RETRIEVAL` (§8.3, §9.3, §9.5).
 """
 
 STOPPING_CRITERIA = ((0.01, 3), (0.04, 3), (0.06, 3), (0.01, 2), (0.04, 2), (0.06, 2))  # §8.2

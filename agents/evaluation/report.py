@@ -4,6 +4,11 @@ as JSON (the numbers) and PNG (the plot), and `report.md` beside the paper's num
 Everything here is computed from the arrays `agents.evaluation.evaluate.run_eval` collects;
 `report.md` is rendered from the JSON files alone (`render_report`), so it can be recomputed and
 checked.
+
+`write_report` writes everything for `run_eval` (the figures' numbers from `fig8`, `fig9`,
+`fig11`, `fig12`, `fig13`, `table1` and `report_rows`; the PNGs from `plot_all`);
+`add_retrieval` adds the retrieval evaluation; `read_json`, `read_episodes` and
+`read_retrieval_episodes` read the files back, refusing a bad one with `ReportError`.
 """
 
 from __future__ import annotations
@@ -453,7 +458,20 @@ def plot_all(out_dir) -> list[Path]:
 def write_report(out_dir, infos: dict, steps: dict | None, stopped: dict | None,
                  oriented: dict | None) -> dict:
     """Every figure's JSON and PNG, `report.json` and `report.md` under `out_dir`; returns
-    the figures' JSON by name."""
+    the figures' JSON by name.
+
+    Args:
+      out_dir: directory the files are written to.
+      infos: {method: per-episode `env.info` arrays (N, ...)} from `run_eval`.
+      steps: RFusion's stopping-free rollouts, per-episode arrays (N, T, ...) (Fig. 8), or None.
+      stopped: {(tol m, consecutive): per-episode record where that §8.2 rule stops} (Fig. 9),
+        or None.
+      oriented: {method: {degrees: per-episode info}} of Table 1, or None.
+
+    Returns:
+      {figure name: its JSON dict} ("fig8", "fig9", "fig11", "fig12", "fig13", "table1" where
+      their inputs are given).
+    """
     out = Path(out_dir)
     figures = {}
     if steps is not None:

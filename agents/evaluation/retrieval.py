@@ -108,7 +108,21 @@ def retrieval_episodes(renv: RetrievalEnv, bank: Bank, estimates: np.ndarray, ke
     """One retrieval per scene of an evaluation bank from the given first estimates (N, 3);
     per-episode numpy arrays (`envs.retrieval.episode_metrics` plus the first estimate's
     error). With `vision_only`, the mechanical-search baseline instead (estimates unused,
-    error NaN)."""
+    error NaN).
+
+    Args:
+      renv: the retrieval environment.
+      bank: an evaluation `Bank` of N scenes.
+      estimates: (N, 3) first localization estimates (m, world).
+      keys: N PRNG keys, one per episode (`bank_episode_keys`).
+      view: aim -> (cam_pos, cam_rot), the grasping view (`grasp_planner`).
+      plan: the grasp planner callable (`grasp_planner`).
+      localize: (key, task) -> (3,) estimate for re-localization rounds; None: never.
+      vision_only: run `envs.retrieval.run_mechanical_search` instead.
+
+    Returns:
+      {name: (N,) array}: the `episode_metrics` keys, "scene" and "localization_error" (m).
+    """
     rows = []
     for i in range(bank.num_scenes):
         task = bank.task(i)
@@ -178,6 +192,21 @@ def run_retrieval_eval(cfg: Config | None, policy_path, ggcnn_path, bank_paths, 
     The search runs in the policy's own config; `cfg` (default: that config) supplies the
     `grasp` and `retrieval` sections. Fig. 10 uses the LOS banks among `bank_paths`.
     `planner` (view, plan) replaces GG-CNN from `ggcnn_path` (a planner ablation, tests).
+
+    Args:
+      cfg: config whose grasp and retrieval sections replace the policy's; None: the policy's.
+      policy_path: the search policy file (`agents.search.dqn.load_policy`).
+      ggcnn_path: GG-CNN weights (`agents.grasping.ggcnn.load_ggcnn`), unused with `planner`.
+      bank_paths: evaluation scene banks; bank b's episode i has key fold_in(fold_in(key(seed),
+        b), i).
+      seed: seed of the episode keys and of the injected errors (§8.3).
+      out_dir: directory the files are written to (created).
+      progress: called with one-line progress messages, or None.
+      planner: (view, plan) to use instead of GG-CNN, or None.
+
+    Returns:
+      {"fig10", "fig14", "table2" (their JSON dicts), "files", "seed", "banks", "policy",
+      "grasp_planner"}.
     """
     from agents.evaluation.figures import save_fig10, save_fig14, save_table2
     from agents.grasping.ggcnn import load_ggcnn
@@ -251,7 +280,22 @@ def demo_retrieval(cfg: Config, qnet, qparams, ggcnn_path, bank: Bank, index: in
     """`rfusion demo`'s retrieval: localize (printing each vantage point: wrist, reading,
     candidates left, estimate), then grasp, verify, set aside, re-range and re-localize until
     the target is out (printing each step), on scene `index` of `bank`; writes an animated
-    GIF of the episode to `gif_path`. Returns the episode's metrics and the GIF's path."""
+    GIF of the episode to `gif_path`. Returns the episode's metrics and the GIF's path.
+
+    Args:
+      cfg: the whole config (the search, grasp and retrieval sections).
+      qnet: the search Q-network (`agents.search.dqn.load_policy`).
+      qparams: its parameters.
+      ggcnn_path: GG-CNN weights (`agents.grasping.ggcnn.load_ggcnn`).
+      bank: an evaluation `Bank`.
+      index: the scene of `bank` to run.
+      key: PRNG key, split between the localization and the retrieval.
+      gif_path: where the GIF is written.
+      say: called with each printed line.
+
+    Returns:
+      `envs.retrieval.episode_metrics` of the episode plus "gif": the GIF's path.
+    """
     from agents.grasping.ggcnn import load_ggcnn
     from agents.grasping.planner import grasp_intrinsics
     from agents.search.dqn import greedy_policy

@@ -10,6 +10,10 @@ then the peak of the quality map.
 Conventions (ours): θ is the closing direction in the image, (du, dv) = (cos θ, sin θ) with u to
 the right and v down; W is the opening in pixels divided by `grasp.max_width_px`. The input is
 raw z-depth in metres; `normalize_depth` (inside the network) centres it on its valid mean.
+
+Offers the flax module `GGCNN`, `init_ggcnn`, `save_ggcnn` and `load_ggcnn` (weights with a
+checksummed JSON header), and the post-processing `post_process` (`gaussian_blur`) and
+`select_peak`.
 """
 
 from __future__ import annotations

@@ -18,6 +18,10 @@ no loss weight.
 
 Augmentation is done by the camera, exactly: rotation is the camera's yaw, zoom its height
 (scaled about `grasp.view_height`), and the crop centre is the tag plus an estimate error.
+
+Offers `render_crop` and `render_crops` (a `CropSet`), `grasp_labels` (with `render_with_slots`
+and `object_grasps`), and the metric `grasp_correct` (`grasp_rectangle`, `polygon_iou`,
+`angle_difference`).
 """
 
 from __future__ import annotations
@@ -115,7 +119,18 @@ def render_with_slots(scene: Scene, cam_pos: jax.Array, cam_rot: jax.Array,
                       intrinsics: Intrinsics, max_range: float) -> tuple[jax.Array, jax.Array]:
     """`render_depth` of the scene, and the slot each pixel sees ((H*W,) int32, -1 for the table
     or nothing): every slot and the table are rendered alone, and the nearest return wins (the
-    same minimum `render_depth` takes over slots)."""
+    same minimum `render_depth` takes over slots).
+
+    Args:
+      scene: the `Scene` (M slots) to render.
+      cam_pos: (3,) camera position (m, world).
+      cam_rot: (3, 3) world-from-optical rotation.
+      intrinsics: the camera's intrinsics (H = height, W = width; `grasp_intrinsics` for crops).
+      max_range: farthest depth returned (m, config camera.max_range).
+
+    Returns:
+      (depth, slot): (H, W) noise-free z-depth (m, 0 where nothing is hit) and (H*W,) int32.
+    """
     def alone(slot):
         return render_depth(Scene(*(x[None] for x in slot), table_active=jnp.asarray(False),
                                   table_half=scene.table_half),
@@ -145,6 +160,19 @@ def grasp_labels(scene: Scene, depth: jax.Array, slot: jax.Array, intrinsics: In
     angle works). Ground truth per slot: "present" (graspable with a labelled pixel), "seg"
     (2, 2) pixel ends (u, v) of the grasp centres' segment at the surface seen, "angle",
     "opening_px", "any_angle".
+
+    Args:
+      scene: the `Scene` (M slots) the image was rendered from.
+      depth: (H, W) noise-free z-depth (m), 0 where invalid.
+      slot: (H*W,) int32 slot each pixel sees, -1 for the table or nothing.
+      intrinsics: the crop camera's intrinsics.
+      cam_pos: (3,) camera position (m, world).
+      cam_rot: (3, 3) world-from-optical rotation.
+      cfg: the whole config (grasp_train.max_tilt_deg, grasp.max_width_px, `grasp_reach`).
+
+    Returns:
+      (maps, truth): dicts of (H, W) float32 maps and of (M, ...) per-slot ground truth
+      ("seg" (M, 2, 2) px, "angle" (M,) rad in the image, "opening_px" (M,) px).
     """
     g = object_grasps(scene, cfg.grasp_train.max_tilt_deg, grasp_reach(cfg))
     points, valid = deproject(depth, intrinsics, cam_pos, cam_rot)
@@ -210,7 +238,19 @@ def render_crop(key: jax.Array, scene: Scene, tag: jax.Array, cfg: Config, augme
     without, exactly the grasping view `grasp_camera_pose(cfg, tag)`. Depth noise either way.
     The scene is reduced to its `crop_slots` objects nearest the crop centre first; image and
     labels both come from the reduced scene. Returns (depth, maps, truth, estimate, cam_pos,
-    cam_rot)."""
+    cam_rot).
+
+    Args:
+      key: PRNG key of the augmentation and the depth noise.
+      scene: the `Scene` the crop sees.
+      tag: (3,) the tag's position (m, world), the crop centre before the estimate error.
+      cfg: the whole config (grasp_train augmentation and noise, grasp view, camera.max_range).
+      augment: static; apply the augmentations (training crops) or not (validation crops).
+
+    Returns:
+      depth (S, S) noisy z-depth (m, S = grasp.crop_size), maps and truth (`grasp_labels`),
+      estimate (3,) the crop centre (m), cam_pos (3,) and cam_rot (3, 3).
+    """
     t = cfg.grasp_train
     k_err, k_yaw, k_zoom, k_noise = jax.random.split(key, 4)
     if augment:
@@ -232,7 +272,19 @@ def render_crop(key: jax.Array, scene: Scene, tag: jax.Array, cfg: Config, augme
 def render_crops(key: jax.Array, tasks, cfg: Config, augment: bool, chunk: int = 128,
                  progress=None) -> CropSet:
     """`render_crop` for every task of a batched `envs.search.Task` (its scene and tag), in
-    jitted chunks of `chunk` (one compilation); key i is fold_in(key, i)."""
+    jitted chunks of `chunk` (one compilation); key i is fold_in(key, i).
+
+    Args:
+      key: PRNG key; crop i uses fold_in(key, i).
+      tasks: a batched `envs.search.Task` with leading axis N.
+      cfg: the whole config (`render_crop`).
+      augment: apply the training augmentations (`render_crop`).
+      chunk: crops per jitted call (the last chunk is padded).
+      progress: called as progress(done, N) after every chunk, or None.
+
+    Returns:
+      A `CropSet` of N crops (numpy).
+    """
     n = int(tasks.tag.shape[0])
     run = jax.jit(lambda keys, t: jax.lax.map(
         lambda a: render_crop(a[0], a[1].scene, a[1].tag, cfg, augment), (keys, t)))
@@ -305,7 +357,20 @@ def grasp_correct(u: float, v: float, angle: float, opening_px: float, truth: di
     object's angle and its rectangle has IoU > `min_iou` with the object's nearest grasp.
     Rectangles are as long as the opening and half as wide (GG-CNN's convention); the nearest
     grasp of a family is centred at the prediction's projection onto the family's segment, and
-    an any-angle object takes the prediction's angle."""
+    an any-angle object takes the prediction's angle.
+
+    Args:
+      u: predicted grasp centre, image column (px).
+      v: predicted grasp centre, image row (px).
+      angle: predicted closing direction in the image (rad).
+      opening_px: predicted opening (px).
+      truth: one crop's ground truth (`grasp_labels`), numpy arrays.
+      min_iou: IoU the rectangles must exceed.
+      max_angle_deg: largest angle difference (deg).
+
+    Returns:
+      True when the grasp is correct.
+    """
     pred = grasp_rectangle((u, v), angle, opening_px, opening_px / 2)
     for m in np.flatnonzero(truth["present"]):
         a, b = truth["seg"][m]

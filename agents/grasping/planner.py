@@ -8,6 +8,10 @@ GG-CNN; a circular binary mask of radius 5 cm about the estimate (§6.3), or one
 target's size (§5 fn. 10), selects which pixels may be grasped; the highest-quality pixel inside
 it becomes a `GraspPose` for a Robotiq 2F-85 (85 mm stroke). Everything is written for one image
 and is pure: callers jit and vmap.
+
+`plan_grasp` is the whole step; its parts are `attention_mask` (`attention_radius`),
+`grasp_at_pixel`, `refine_grasp` (`closing_chord`, `across_angle`, `near_shortest`) and
+`near_avoided`, with the view `grasp_camera_pose` and `grasp_intrinsics`.
 """
 
 from __future__ import annotations
@@ -63,7 +67,20 @@ def attention_mask(intrinsics: Intrinsics, cam_pos: jax.Array, cam_rot: jax.Arra
     """(H, W) bool: pixels with a depth return whose surface point lies within `radius` of the
     RF estimate in x-y (§5: a circular binary mask centred at the item's location) and at least
     `min_height` above the table (z = 0: the table itself is never grasped). The circle is
-    horizontal, so a target under a pile selects what lies on top of it (decluttering)."""
+    horizontal, so a target under a pile selects what lies on top of it (decluttering).
+
+    Args:
+      intrinsics: the crop camera's intrinsics (`grasp_intrinsics`).
+      cam_pos: (3,) camera position (m, world).
+      cam_rot: (3, 3) world-from-optical rotation.
+      depth: (H, W) z-depth (m), 0 where there is no return.
+      estimate: (3,) the RF location estimate (m, world).
+      radius: the mask's radius in x-y (m, `attention_radius`).
+      min_height: lowest selectable surface height (m, config grasp.min_surface_height).
+
+    Returns:
+      (H, W) bool.
+    """
     chex.assert_shape([estimate], (3,))
     points, valid = deproject(depth, intrinsics, cam_pos, cam_rot)
     near = jnp.sum((points[:, :2] - estimate[:2]) ** 2, axis=-1) <= radius ** 2
@@ -93,6 +110,20 @@ def grasp_at_pixel(cfg: Config, intrinsics: Intrinsics, maps: dict[str, jax.Arra
     opening in pixels (width x max_width_px) at the pixel's depth, plus `width_margin`, capped
     at the stroke. Invalid (nothing found, or no depth there): centre `fallback`, yaw 0, the
     full stroke, quality 0, valid False; never NaN.
+
+    Args:
+      cfg: the whole config (grasp.grasp_depth, max_width_px, width_margin, stroke).
+      intrinsics: the crop camera's intrinsics.
+      maps: `ggcnn.post_process` output, (H, W) "quality", "angle" (rad) and "width".
+      index: () int flat pixel index into H*W (`select_peak`).
+      found: () bool, whether a pixel was selected.
+      depth: (H, W) z-depth (m), 0 where there is no return.
+      cam_pos: (3,) camera position (m, world).
+      cam_rot: (3, 3) world-from-optical rotation.
+      fallback: (3,) centre of an invalid grasp (m), usually the estimate.
+
+    Returns:
+      A `GraspPose` (centre (3,) m, yaw rad, width m, quality, valid).
     """
     g = cfg.grasp
     points, has_depth = deproject(depth, intrinsics, cam_pos, cam_rot)
@@ -172,6 +203,23 @@ def closing_chord(points: jax.Array, has_depth: jax.Array, index: jax.Array,
     item wider than the view: a cover close under the camera), the *hedge* opens the full
     `reach` with the fingertip `clearance` beyond the seen end: it holds the item whenever
     its chord is within reach - clearance, and the run seen must be.
+
+    Args:
+      points: (H*W, 3) the crop's deprojected surface points (m, world; `deproject`).
+      has_depth: (H*W,) bool, pixels with a return.
+      index: (S,) int32 flat pixel of each sample (`project_to_pixels`).
+      seen: (S,) bool, the sample projects into the crop.
+      offsets: (S,) sample positions along the line (m), S odd, 0 in the middle.
+      direction: (3,) unit closing direction (horizontal).
+      surface: (3,) the grasp pixel's surface point (m, world).
+      close_z: () closing height (m, world z), the grasp centre's.
+      width_for: chord length (m) -> opening (m) of the grasp centred on it.
+      compliance: extra fingertip spacing (m, config retrieval.grip_compliance).
+      reach: full opening of a hedge (m, `grasp_reach`).
+      clearance: fingertip clearance beyond the seen end of a hedge (m).
+
+    Returns:
+      A `Chord` of () fields (positions in m along the line from `surface`).
     """
     count = offsets.shape[0]
     k = jnp.arange(count)
@@ -268,6 +316,20 @@ def refine_grasp(cfg: Config, intrinsics: Intrinsics, grasp: GraspPose, index: j
     d(φ) = h / cos(φ - φ0)); along it, the chord if both ends show and it is ok, else the full
     stroke with the near fingertip `grasp.width_margin` / 2 beyond the edge (`Chord.hedge`).
     Otherwise, or when the grasp is invalid, it is returned unchanged.
+
+    Args:
+      cfg: the whole config (static; grasp.refine_*, width_margin, stroke,
+        retrieval.grip_compliance).
+      intrinsics: the crop camera's intrinsics.
+      grasp: GG-CNN's `GraspPose` at the pixel (`grasp_at_pixel`).
+      index: () int flat index of that pixel into H*W.
+      depth: (H, W) z-depth (m), 0 where there is no return.
+      cam_pos: (3,) camera position (m, world).
+      cam_rot: (3, 3) world-from-optical rotation.
+
+    Returns:
+      The `GraspPose` with centre, yaw and width refined where a chord was taken (else
+      `grasp` itself); quality and valid as given.
     """
     g = cfg.grasp
     chex.assert_shape([depth], (intrinsics.height, intrinsics.width))
@@ -322,7 +384,20 @@ def near_avoided(intrinsics: Intrinsics, cam_pos: jax.Array, cam_rot: jax.Array,
                  depth: jax.Array, centres: jax.Array, valid: jax.Array, radius) -> jax.Array:
     """(H, W) bool: pixels with a depth return whose surface point lies less than `radius`
     from one of the `valid` (K,) grasp `centres` (K, 3) in x-y (a vertical cylinder about
-    each, as `attention_mask` draws its circle)."""
+    each, as `attention_mask` draws its circle).
+
+    Args:
+      intrinsics: the crop camera's intrinsics.
+      cam_pos: (3,) camera position (m, world).
+      cam_rot: (3, 3) world-from-optical rotation.
+      depth: (H, W) z-depth (m), 0 where there is no return.
+      centres: (K, 3) centres of grasps that lifted nothing (m, world).
+      valid: (K,) bool, the slots of `centres` that hold one.
+      radius: exclusion radius in x-y (m, config grasp.retry_exclusion_radius).
+
+    Returns:
+      (H, W) bool, True for the pixels to avoid.
+    """
     chex.assert_rank(centres, 2)
     chex.assert_shape([centres], (valid.shape[0], 3))
     points, has_depth = deproject(depth, intrinsics, cam_pos, cam_rot)

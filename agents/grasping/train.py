@@ -8,6 +8,9 @@ Every `checkpoint_interval` steps: validation (loss, and the rectangle criterion
 and angle within 30°, for the best grasp of the whole crop and for the best grasp inside the RF
 attention mask), a line of `metrics.jsonl`, `checkpoint.msgpack` (parameters, optimizer state,
 step: `resume` continues exactly) and `ggcnn.msgpack` (the weights, `save_ggcnn`).
+
+`run_grasp_training` runs it; its parts are `training_crops`, `validation_crops`, `ggcnn_loss`,
+`make_step`, `predict`, `score` and `validate`.
 """
 
 from __future__ import annotations
@@ -114,7 +117,20 @@ def _predictor(network: GGCNN, cfg: Config):
 
 
 def predict(network: GGCNN, params, cfg: Config, crops: CropSet, chunk: int = 64) -> dict:
-    """`_predictor` over all crops in chunks: {"loss", "best", "in_mask"} (numpy)."""
+    """`_predictor` over all crops in chunks: {"loss", "best", "in_mask"} (numpy).
+
+    Args:
+      network: the GG-CNN module (`init_ggcnn`).
+      params: its parameters.
+      cfg: the whole config (grasp crop, smoothing, attention mask).
+      crops: the N crops to predict on (`render_crops`).
+      chunk: crops per jitted call.
+
+    Returns:
+      {"loss": (N,) GG-CNN loss per crop, "best": (N, 5) and "in_mask": (N, 5) rows of
+      (u px, v px, angle rad, opening px, found) for the peak of the whole crop and the peak
+      inside the RF attention mask}.
+    """
     run = _predictor(network, cfg)
     parts = []
     for s in range(0, len(crops), chunk):
@@ -145,7 +161,19 @@ def validate(network: GGCNN, params, cfg: Config, crops: CropSet) -> dict:
 def run_grasp_training(cfg: Config, out_dir: Path, resume: bool = False,
                        on_progress: Callable[[dict], None] | None = None,
                        on_status: Callable[[str], None] | None = None) -> dict:
-    """Trains (or resumes) GG-CNN into `out_dir`; returns the last validation record."""
+    """Trains (or resumes) GG-CNN into `out_dir`; returns the last validation record.
+
+    Args:
+      cfg: the whole config (grasp_train, grasp; its hash goes in the checkpoint header).
+      out_dir: run directory: config.json, metrics.jsonl, checkpoint.msgpack, ggcnn.msgpack.
+      resume: continue the checkpoint in `out_dir`; without it an existing run is refused.
+      on_progress: called with every log and validation record (dict), or None.
+      on_status: called with one-line status messages (rendering, training), or None.
+
+    Returns:
+      The last record: step, loss, steps_per_second and the validation numbers (val_loss,
+      val_crops, val_best_correct, val_in_mask_correct), wall_s (s).
+    """
     t = cfg.grasp_train
     out_dir = Path(out_dir)
     ckpt = out_dir / CHECKPOINT

@@ -1,6 +1,9 @@
 """Scripted search baselines, run through the same environment as the trained agent (§9.2).
 
 Each is a jittable function of one environment; callers vmap.
+
+Offers `array_scan` (the 9-point antenna array, §9.2a) and `square_scan` (RFusion (No RL,
+Vision), §9.2b), both through `visit`.
 """
 
 from __future__ import annotations

@@ -26,6 +26,18 @@ def rollout(env: SearchEnv, policy: Callable[[jax.Array, jax.Array], jax.Array],
     `env.info` plus the newest estimate and whether it was fresh (the stopping rule's
     history). With `stopping_rule=False` (static) it takes every slot, so the same run answers
     "what if it had stopped after n readings" (Fig. 8) or at another rule (Fig. 9).
+
+    Args:
+      env: the search environment.
+      policy: (key, obs) -> () int action index into the action grid (§4.2).
+      key: PRNG key of the episode (reset, then one per step).
+      task: the `Task` (scene and tag) to search.
+      stopping_rule: static; stop at the §8.2 rule (True) or take every slot.
+
+    Returns:
+      (state, steps): the final `SearchState` and a dict of arrays with leading axis
+      T = 1 + max_vantage_points - start_points (config env.*): "estimate" (T, 3) m, "fresh"
+      (T,) bool and `env.info`'s fields.
     """
     k_reset, k_run = jax.random.split(key)
     state, obs = env.reset(k_reset, task)

@@ -204,7 +204,22 @@ def _posed_scene(model, qpos, drop: Drop, cfg, waves: int = 1) -> Scene:
 def settle_drops(category: str, drops: Sequence[Drop], models, steps: int, backend: str, cfg,
                  seed: int, indices: Sequence[int], attempts: Sequence[int]):
     """Settles drops wave by wave: all first waves in one batch, then the scenes with a second
-    wave (NLOS covers, `cover_target`) in another; final (qpos, qvel) per scene."""
+    wave (NLOS covers, `cover_target`) in another; final (qpos, qvel) per scene.
+
+    Args:
+      category: the bank's scene category (`TRAIN` or one of `CATEGORIES`).
+      drops: B `Drop`s, the initial conditions (`sample_drop`).
+      models: B MuJoCo models, `build_model` of each drop's items.
+      steps: physics steps per wave (config scenes.settle_steps).
+      backend: 'rollout', 'mjx' or 'auto' (`settle`).
+      cfg: the whole config (workspace, scenes).
+      seed: the bank's seed, for the covers' random poses (`drop_rng` stream 3).
+      indices: B scene indices within the bank.
+      attempts: B drop attempt numbers.
+
+    Returns:
+      (qpos, qvel): (B, nq) and (B, nv) float64 final states.
+    """
     q, v = settle(models, np.stack([d.qpos.reshape(-1) for d in drops]), steps, backend)
     second = [k for k, d in enumerate(drops) if np.any(d.wave > 0)]
     if second:
@@ -248,6 +263,19 @@ def generate_bank(category: str, count: int, seed: int, cfg, backend: str = "aut
     attempt a = 0, 1, ... (`sample_drop`) until one settles (`check_settled`) and fits the
     category (`_accept`), so any scene can be regenerated on its own. Raises RuntimeError when a
     scene needs more than `scenes.max_attempts` drops.
+
+    Args:
+      category: `TRAIN` (§6.2) or one of the five `CATEGORIES` (§7, Fig. 7).
+      count: scenes to generate, >= 1.
+      seed: the bank's seed.
+      cfg: the whole config (workspace, camera, scenes; their hash goes in the header).
+      backend: 'rollout', 'mjx' or 'auto' (`default_backend()`).
+      settle_steps: physics steps per settling wave; None: config scenes.settle_steps.
+      start: index of the first scene.
+      progress: called with a one-line progress message after every settling batch.
+
+    Returns:
+      A `Bank` of `count` scenes (arrays (count, M, ...), M = `num_slots(category, cfg)`).
     """
     category_code(category)
     if count < 1:

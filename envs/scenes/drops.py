@@ -52,6 +52,18 @@ def category_code(category: str) -> int:
 
 def drop_rng(category: str, seed: int, index: int, attempt: int,
              stream: int) -> np.random.Generator:
+    """The random generator of one drop's draws, seeded by (seed, index, attempt, category).
+
+    Args:
+      category: the scene category (`category_code`).
+      seed: the bank's seed.
+      index: the scene's index within the bank.
+      attempt: the drop attempt number.
+      stream: which draws: 0 the drop itself, 1 the acceptance test, 2 the tags, 3 the covers.
+
+    Returns:
+      A numpy `Generator`, the same for the same arguments.
+    """
     return np.random.default_rng([int(seed), int(index), int(attempt), category_code(category),
                                   stream])
 
@@ -155,6 +167,17 @@ def sample_drop(category: str, seed: int, index: int, attempt: int, cfg) -> Drop
     5-15 distractors plus a target; LOS categories drop the target last (scattered, or on top of
     the pile), NLOS ones lay a small target (<= NLOS_TARGET_MAX long) flat at a pile's centre and
     drop two larger items straight onto it before the rest of the pile.
+
+    Args:
+      category: `TRAIN` or one of `CATEGORIES`.
+      seed: the bank's seed.
+      index: the scene's index within the bank.
+      attempt: the drop attempt number (a failed drop is retried with the next).
+      cfg: the whole config (workspace bounds, scenes section).
+
+    Returns:
+      A `Drop` of M = `num_slots(category, cfg)` slots: items, used, qpos (M, 7) (m and unit
+      quaternions), target, pile centres (P, 2) m and waves.
     """
     sc = cfg.scenes
     rng = drop_rng(category, seed, index, attempt, 0)

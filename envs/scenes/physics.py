@@ -163,6 +163,17 @@ def check_settled(model: mujoco.MjModel, qpos: np.ndarray, qvel: np.ndarray, slo
     `slots` (M,) bool marks the slots checked (the used ones that ended in the workspace).
     Contacts are recomputed by `mj_forward` at the final state; a contact's `dist` < 0 is
     penetration.
+
+    Args:
+      model: the scene's MuJoCo model (`build_model`; geom 0 the table, geom j+1 slot j).
+      qpos: (nq,) = (7M,) final free-joint positions (m) and quaternions.
+      qvel: (nv,) = (6M,) final velocities (m/s, rad/s).
+      slots: (M,) bool, the slots checked.
+      cfg: the whole config (scenes.max_speed, max_spin, max_penetration).
+
+    Returns:
+      A `SettleCheck`: ok, the largest speed (m/s), spin (rad/s) and penetration (m), and the
+      reason it failed ('' when ok).
     """
     sc = cfg.scenes
     data = mujoco.MjData(model)

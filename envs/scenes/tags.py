@@ -21,6 +21,16 @@ def surface_tag(rng, geom_type: int, size: np.ndarray, pos: np.ndarray, rot: np.
     The point is uniform over the surface area, moved 1 mm inwards along the normal so that it
     lies inside the object; the dipole axis is a uniformly random direction in the tangent plane
     (a flat tag stuck on the surface).
+
+    Args:
+      rng: numpy `Generator` of the draws.
+      geom_type: MuJoCo geom type: sphere, capsule, otherwise treated as a box.
+      size: (3,) MuJoCo geom_size (m).
+      pos: (3,) geom centre (m, world).
+      rot: (3, 3) world-from-geom rotation.
+
+    Returns:
+      (position, axis): (3,) float64 tag position (m, world) and (3,) unit dipole axis.
     """
     size = np.asarray(size, float)
     if geom_type == GEOM_SPHERE:

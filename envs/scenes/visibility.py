@@ -1,5 +1,8 @@
 """Visibility: whether the target can be seen from the camera poses above (NLOS / LOS, §7), by ray
-casting with `rfusion_jax.camera.ray_scene`."""
+casting with `rfusion_jax.camera.ray_scene`.
+
+Offers `target_visibility`, the `camera_positions` grid it is tested from, and `view_cone_cos`.
+"""
 
 from __future__ import annotations
 
@@ -75,7 +78,18 @@ def _visibility_fn():
 
 def target_visibility(scene: Scene, target: int, cams: np.ndarray, rng, cfg) -> np.ndarray:
     """(C, P) bool: from camera c, the ray to interior point p of the target meets the target
-    before anything else, within a top-down camera's field of view (at the best yaw)."""
+    before anything else, within a top-down camera's field of view (at the best yaw).
+
+    Args:
+      scene: the settled `Scene`.
+      target: the target's slot.
+      cams: (C, 3) camera positions (m, world), e.g. `camera_positions(cfg)`.
+      rng: numpy `Generator` drawing the P = scenes.visibility_points interior points.
+      cfg: the whole config (scenes.visibility_points, camera field of view).
+
+    Returns:
+      (C, P) bool numpy array.
+    """
     import jax
     import jax.numpy as jnp
     local = _interior_points(rng, int(scene.geom_type[target]), np.asarray(scene.size[target]),

@@ -1,6 +1,10 @@
 """Loading a `Config`: YAML files merged in order, dotted `--set KEY=VALUE` overrides, type
 coercion against the schema's hints, and the error that names the file or override a bad key
-came from; `to_dict`, `config_hash` and `describe` for headers and documentation."""
+came from; `to_dict`, `config_hash` and `describe` for headers and documentation.
+
+Entry points: `load_config` (files and overrides), `config_from_dict`, `read_config_file` and
+`with_sections`.
+"""
 
 from __future__ import annotations
 

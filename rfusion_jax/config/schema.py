@@ -1,7 +1,11 @@
 """The configuration's schema: every section as a frozen dataclass whose fields carry a
 default, a one-line doc and, where it matters, a valid range, checked on construction
 (`ConfigError` names the dotted key and the bad value). Loading and overrides are in
-`rfusion_jax.config.loading`."""
+`rfusion_jax.config.loading`.
+
+Offers `Config`, its sections (`WorkspaceConfig`, `WristConfig`, `RFConfig`, ... `HardwareConfig`)
+and `ConfigError`.
+"""
 
 from __future__ import annotations
 
