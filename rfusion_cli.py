@@ -4,6 +4,8 @@
                    [--scene N] [--seed S] [--out DIR]
     rfusion config [--config PATH] [--set KEY=VALUE ...]
     rfusion train  [--config PATH] [--set KEY=VALUE ...] (--out RUN_DIR | --resume RUN_DIR)
+    rfusion sweep  [--config PATH] [--set KEY=VALUE ...] [--grid KEY=V1,V2,... ...] [--seeds N]
+                   [--eval-episodes N] --out SWEEP_DIR [--resume]
     rfusion train-grasp [--config PATH] [--set KEY=VALUE ...] (--out RUN_DIR | --resume RUN_DIR)
     rfusion eval   [--policy PATH] [--no-vision-policy PATH] [--bank PATH ...]
                    [--methods rfusion,array,no_rl_vision,rl_no_vision,no_rotation,random]
@@ -191,6 +193,38 @@ def cmd_train(args) -> int:
     return 0
 
 
+def cmd_sweep(args) -> int:
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from agents.search.sweep import run_sweep
+    cfg = _load(args)
+    columns = [TextColumn("[bold]{task.description}"), BarColumn(),
+               TextColumn("{task.completed:.0f}/{task.total:.0f} {task.fields[unit]}"),
+               TextColumn("{task.fields[note]}"), TimeElapsedColumn()]
+    with Progress(*columns) as bar:
+        runs = bar.add_task("sweep", total=0, unit="runs", note="")
+        its = bar.add_task("group", total=0, unit="it", note="")
+
+        def progress(e):
+            bar.update(runs, total=e["runs_total"], completed=e["runs_done"],
+                       note=f"group {e['group']}/{e['groups']}: {e['label']}")
+            rate = f"{e['env_steps_per_s']:,.0f} env-steps/s" if "env_steps_per_s" in e else ""
+            bar.update(its, total=e["iterations"], completed=e["iteration"],
+                       description=f"{e['runs']} runs", note=rate or e["phase"])
+        doc = run_sweep(cfg, args.grid, args.seeds, args.out, resume=args.resume,
+                        eval_episodes=args.eval_episodes, progress=progress)
+    top = doc["best"]
+    print(f"{sum(len(g['runs']) for g in doc['groups'].values())} runs in "
+          f"{len(doc['groups'])} compiled groups; best: {top['label']} "
+          f"({top['seeds_meeting_bar']}/{top['seeds']} seeds meet the issue-5 bar, median "
+          f"error {100 * top['median_error_m']['median']:.2f} cm, median travel "
+          f"{top['median_travel_m']['median']:.2f} m, success "
+          f"{100 * top['success_rate']['median']:.0f}%)")
+    print(f"results: {Path(args.out) / 'sweep.json'}, {Path(args.out) / 'sweep.csv'}, "
+          f"{Path(args.out) / 'curves.png'}; best config: {Path(args.out) / 'best.yaml'}")
+    return 0
+
+
 def cmd_train_grasp(args) -> int:
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
@@ -311,6 +345,22 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--init-policy", type=Path, metavar="POLICY",
                        help="start from this policy's network (a second training stage)")
     train.set_defaults(func=cmd_train)
+
+    sweep = sub.add_parser("sweep", help="train seeds x a grid of settings (traced ones in one "
+                           "compile) and check each run against the issue-5 bar")
+    _add_config_args(sweep)
+    sweep.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2,...",
+                       help="values of one config key to sweep (repeatable; every combination "
+                            "runs), e.g. --grid train.learning_rate=1e-4,3e-4,1e-3")
+    sweep.add_argument("--seeds", type=int, default=1,
+                       help="seeds per combination: train.seed + 0 .. N-1 (default: %(default)s)")
+    sweep.add_argument("--eval-episodes", type=int, default=None, metavar="N",
+                       help="evaluate each run on the first N episodes of each evaluation bank "
+                            "(default: all)")
+    sweep.add_argument("--out", type=Path, required=True, help="sweep directory")
+    sweep.add_argument("--resume", action="store_true",
+                       help="continue the sweep in --out, skipping the groups it finished")
+    sweep.set_defaults(func=cmd_sweep)
 
     grasp = sub.add_parser("train-grasp", help="train GG-CNN on simulated grasp crops "
                            "(checkpoints, logs, weights)")

@@ -27,23 +27,15 @@ import time
 from pathlib import Path
 
 import jax
-import numpy as np
 
-from agents.search.baselines import array_scan
+from agents.search.bar import BAR_KEY_SEED, array_medians, bar_point, bar_tasks
 from agents.search.dqn import greedy_policy, load_policy, make_train, save_policy
-from agents.search.rollout import concatenate, evaluate, greedy_episode
 from envs.scenes import load_bank
 from envs.search import SearchEnv
 from rfusion_jax.config import config_hash, load_config
 from rfusion_jax.files import repo_relative
 
 ROOT = Path(__file__).resolve().parents[1]
-TRAVEL_RATIO_BAR, ERROR_GAP_BAR = 1.9, 0.005  # issue 5, point 4
-
-
-def _eval_tasks():
-    banks = [load_bank(p) for p in sorted((ROOT / "data").glob("eval_*.npz"))]
-    return concatenate([b.tasks(*b.episodes()) for b in banks])
 
 
 def main(argv=None) -> dict:
@@ -97,29 +89,11 @@ def _emit(result: dict, out: Path | None) -> dict:
     return result
 
 
-def _medians(info: dict) -> tuple[float, float]:
-    return float(np.median(info["error"])), float(np.median(info["travelled"]))
-
-
-def _array(env, tasks, key) -> tuple[float, float]:
-    """The 9-point array scan's median error and travel on the bar's episodes."""
-    return _medians(evaluate(env, lambda k, t: array_scan(env, k, t), tasks, key))
-
-
-def bar_point(env, policy, tasks, key, array: tuple[float, float]) -> dict:
-    """The greedy `policy`'s medians on the bar's episodes, and whether it meets the bar
-    against the array scan's `array` (median error, median travel)."""
-    error, travel = _medians(evaluate(env, greedy_episode(env, policy), tasks, key))
-    ratio = array[1] / travel
-    return {"median_error_m": error, "median_travel_m": travel, "travel_ratio": ratio,
-            "bar_met": bool(ratio >= TRAVEL_RATIO_BAR and error - array[0] <= ERROR_GAP_BAR)}
-
-
 def check_policy(path: Path) -> dict:
     """A saved policy against the bar, in the environment of its own config."""
     cfg, network, params, header = load_policy(path)
-    env, tasks, k_eval = SearchEnv(cfg), _eval_tasks(), jax.random.PRNGKey(1)
-    array = _array(env, tasks, k_eval)
+    env, tasks, k_eval = SearchEnv(cfg), bar_tasks(), jax.random.PRNGKey(BAR_KEY_SEED)
+    array = array_medians(env, tasks, k_eval)
     return {"device": jax.devices()[0].device_kind, "backend": jax.default_backend(),
             "policy": repo_relative(path), "policy_iteration": header.get("iteration"),
             "config_hash": config_hash(cfg), "array_median_error_m": array[0],
@@ -130,9 +104,9 @@ def check_policy(path: Path) -> dict:
 def to_bar(cfg, train, key, start: float, save_to: Path | None = None) -> dict:
     """Train from scratch in chunks; evaluate against the array scan after each; the first
     policy that meets the bar is written to `save_to` (if given)."""
-    tasks, k_eval = _eval_tasks(), jax.random.PRNGKey(1)
+    tasks, k_eval = bar_tasks(), jax.random.PRNGKey(BAR_KEY_SEED)
     env = SearchEnv(cfg)  # the deployed stopping rule, `localize.stop_*`
-    array = _array(env, tasks, k_eval)
+    array = array_medians(env, tasks, k_eval)
     chunk = cfg.train.checkpoint_interval
     run = jax.jit(train.run, static_argnums=1)
     carry, curve, met = jax.jit(train.init)(key), [], None

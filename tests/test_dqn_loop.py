@@ -1,16 +1,15 @@
-"""The jitted DQN loop end to end on smoke-sized environments: progress, replay, learning,
-the training stopping rule and a sweep in one compile (a file of its own so that the suite's
-workers share the heavy training tests evenly)."""
+"""The jitted DQN loop end to end on smoke-sized environments: progress, replay, learning and
+the training stopping rule (a file of its own so that the suite's workers share the heavy
+training tests evenly; the sweep in one compile is tests/test_sweep.py)."""
 
 import dataclasses
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from agents.search.dqn import HParams, make_train, td_loss, training_config
+from agents.search.dqn import make_train, td_loss, training_config
 from envs.scenes import load_bank
 from rfusion_jax.config import load_config
 
@@ -58,15 +57,3 @@ def test_training_episodes_stop_under_the_training_rule(tasks):
     assert dataclasses.replace(trained, localize=cfg.localize) == cfg  # nothing else differs
     assert training_config(cfg).localize != cfg.localize
     assert training_config(CFG) == CFG  # same rule in smoke.yaml: the same environment
-
-
-def test_sweep_over_seeds_and_learning_rates_in_one_compile(tasks):
-    train = make_train(CFG, tasks)
-    hp = HParams.from_config(CFG)
-    hps = jax.tree.map(lambda x: jnp.stack([x, x]), hp).replace(
-        learning_rate=jnp.array([1e-3, 1e-2]))
-    keys = jax.random.split(jax.random.PRNGKey(0), 2)
-    carry, summary = jax.jit(jax.vmap(train))(keys, hps)
-    w = [np.asarray(jax.tree.leaves(carry.params)[0][i]) for i in range(2)]
-    assert not np.allclose(w[0], w[1])
-    assert summary["loss"].shape == (2,)

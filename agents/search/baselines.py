@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 
 from envs.search import SearchEnv, SearchState, Task
+from rfusion_jax.config import Config
 
 ARRAY_APERTURE = (0.55, 0.40)  # §9.2: 55 cm in x, 40 cm in y, 9 points
 
@@ -40,13 +41,19 @@ def visit(env: SearchEnv, key: jax.Array, state: SearchState, points: jax.Array)
     return state
 
 
+def require_array_scan(cfg: Config) -> None:
+    """Raises `ValueError` naming env.max_vantage_points when the array scan cannot run in
+    `cfg`'s environment (it needs the start and 9 points)."""
+    if cfg.env.max_vantage_points < 10:
+        raise ValueError("the array scan needs env.max_vantage_points >= 10 "
+                         f"(the start and 9 points), got {cfg.env.max_vantage_points}")
+
+
 def array_scan(env: SearchEnv, key: jax.Array, task: Task) -> SearchState:
     """The 9-point array scan (§9.2): visit every point, trilaterate from all the readings,
     then (in `env.info`) move to the estimate. The stopping rule is off: the scan always takes
     its nine readings, after the one at the random start pose."""
-    if env.cfg.env.max_vantage_points < 10:
-        raise ValueError("the array scan needs env.max_vantage_points >= 10 "
-                         f"(the start and 9 points), got {env.cfg.env.max_vantage_points}")
+    require_array_scan(env.cfg)
     k_reset, k_run = jax.random.split(key)
     state, _ = env.reset(k_reset, task)
     return visit(env, k_run, state, array_scan_points(env))

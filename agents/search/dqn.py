@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import optax
 
 from envs.search import OBS_SIZE, SearchEnv, SearchState, Task, auto_reset, resets_per_step
-from rfusion_jax.config import Config
+from rfusion_jax.config import Config, config_value
 from rfusion_jax.reward import episode_reward
 from rfusion_jax.types import pytree_dataclass
 
@@ -59,9 +59,14 @@ class HParams:
 
     @classmethod
     def from_config(cls, cfg: Config) -> HParams:
-        t, r = cfg.train, cfg.reward
-        return cls(*(jnp.float32(x) for x in (t.learning_rate, r.zeta, r.beta, r.eta,
-                                               t.eps_end)))
+        """The config's values of the `HPARAM_KEYS`, as float32 scalars."""
+        return cls(**{name: jnp.float32(config_value(cfg, key))
+                      for name, key in HPARAM_KEYS.items()})
+
+
+# Each HParams field and the config key it is read from (`rfusion sweep` traces these keys).
+HPARAM_KEYS = {"learning_rate": "train.learning_rate", "zeta": "reward.zeta",
+               "beta": "reward.beta", "eta": "reward.eta", "eps_end": "train.eps_end"}
 
 
 @pytree_dataclass
@@ -175,7 +180,7 @@ def training_config(cfg: Config) -> Config:
 
 
 def make_train(cfg: Config, tasks: Task, env: SearchEnv | None = None,
-               report: Callable[[dict], None] | None = None):
+               report: Callable[[dict], None] | None = None, shard_envs: bool = True):
     """Builds `train(key, hparams=None) -> (carry, metrics)` plus `init` and `run` for chunks.
 
     Args:
@@ -185,13 +190,15 @@ def make_train(cfg: Config, tasks: Task, env: SearchEnv | None = None,
       env: the environment (default `SearchEnv(training_config(cfg))`: the training
         episodes stop under `train.stop_*`).
       report: host callback given the metrics dict every `log_interval` iterations.
+      shard_envs: split the environments across the devices (`env_sharding`); off when the
+        caller shards another axis, e.g. `rfusion sweep` the runs of a vmapped sweep.
 
     The returned `train` has attributes `init(key, hparams)` and `run(carry, n)`.
     """
     env = env or SearchEnv(training_config(cfg))
     t = cfg.train
     network = QNetwork(env.num_actions, tuple(t.hidden))
-    shard = env_sharding(t.num_envs)
+    shard = env_sharding(t.num_envs) if shard_envs else (lambda tree: tree)
     n_tasks = jax.tree.leaves(tasks)[0].shape[0]
     num_resets = resets_per_step(t.reset_fraction, t.num_envs)
     env_step = auto_reset(env)

@@ -14,6 +14,7 @@ key, the bad value and the file or override that set it.
 from rfusion_jax.config.loading import (
     config_from_dict,
     config_hash,
+    config_value,
     describe,
     load_config,
     read_config_file,
@@ -44,6 +45,6 @@ __all__ = [
     "CameraConfig", "Config", "ConfigError", "EnvConfig", "FeaturesConfig", "FusionConfig",
     "GraspConfig", "GraspTrainConfig", "HardwareConfig", "LocalizeConfig", "RFConfig",
     "RetrievalConfig", "RewardConfig", "ScenesConfig", "TrainConfig",
-    "WorkspaceConfig", "WristConfig", "config_from_dict", "config_hash", "describe",
+    "WorkspaceConfig", "WristConfig", "config_from_dict", "config_hash", "config_value", "describe",
     "load_config", "read_config_file", "to_dict", "with_sections",
 ]

@@ -1,6 +1,7 @@
 """Loading a `Config`: YAML files merged in order, dotted `--set KEY=VALUE` overrides, type
 coercion against the schema's hints, and the error that names the file or override a bad key
-came from; `to_dict`, `config_hash` and `describe` for headers and documentation.
+came from; `to_dict`, `config_value`, `config_hash` and `describe` for headers and
+documentation.
 
 Entry points: `load_config` (files and overrides), `config_from_dict`, `read_config_file` and
 `with_sections`.
@@ -211,6 +212,14 @@ def with_sections(cfg: Config, source: Config, sections: Sequence[str],
 def to_dict(cfg: Any) -> dict:
     """The config as plain nested dicts and lists (YAML/JSON-ready)."""
     return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def config_value(cfg: Config, key: str) -> Any:
+    """The value of the dotted `key` (e.g. 'train.learning_rate') in `cfg`."""
+    node = cfg
+    for part in key.split("."):
+        node = getattr(node, part)
+    return node
 
 
 def config_hash(cfg: Config) -> str:
