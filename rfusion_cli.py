@@ -352,12 +352,13 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2,...",
                        help="values of one config key to sweep (repeatable; every combination "
                             "runs), e.g. --grid train.learning_rate=1e-4,3e-4,1e-3")
-    sweep.add_argument("--seeds", type=int, default=1,
+    sweep.add_argument("--seeds", type=int, default=1, metavar="N",
                        help="seeds per combination: train.seed + 0 .. N-1 (default: %(default)s)")
     sweep.add_argument("--eval-episodes", type=int, default=None, metavar="N",
                        help="evaluate each run on the first N episodes of each evaluation bank "
                             "(default: all)")
-    sweep.add_argument("--out", type=Path, required=True, help="sweep directory")
+    sweep.add_argument("--out", type=Path, required=True, metavar="SWEEP_DIR",
+                       help="sweep directory")
     sweep.add_argument("--resume", action="store_true",
                        help="continue the sweep in --out, skipping the groups it finished")
     sweep.set_defaults(func=cmd_sweep)

@@ -185,7 +185,8 @@ def _finite(x: float) -> float | None:
 def run_group(cfg: Config, traced: list[dict], seeds: int, tasks, eval_tasks,
               progress: Callable[[dict], None]) -> dict:
     """Trains every (traced settings, seed) run of the group whose static config is `cfg` under
-    one vmap and evaluates each against the bar; returns its runs and timings."""
+    one vmap and evaluates each against the bar; returns its runs and timings (`compile_s`:
+    `init` compiled and run, and the chunk compiled)."""
     t = cfg.train
     runs = [(s, seed) for s in traced for seed in range(seeds)]
     sharding = run_sharding(len(runs))
@@ -193,13 +194,13 @@ def run_group(cfg: Config, traced: list[dict], seeds: int, tasks, eval_tasks,
     hps = jax.tree.map(lambda *x: jnp.stack(x), *(
         HParams.from_config(with_settings(cfg, s)) for s, _ in runs))
     keys = jnp.stack([jax.random.PRNGKey(t.seed + seed) for _, seed in runs])
-    if sharding is not None:
-        keys, hps = jax.device_put((keys, hps), sharding)
+    # every input and output leaf has the runs' axis first: one sharding for all of them
+    placed = {} if sharding is None else {"in_shardings": sharding, "out_shardings": sharding}
     chunk = chunk_size(t.iterations, t.log_interval)
     progress({"phase": "compiling", "iteration": 0})
     start = time.perf_counter()
-    carry = jax.jit(jax.vmap(train.init))(keys, hps)
-    run = jax.jit(jax.vmap(lambda c: train.run(c, chunk))).lower(carry).compile()
+    carry = jax.jit(jax.vmap(train.init), **placed)(keys, hps)
+    run = jax.jit(jax.vmap(lambda c: train.run(c, chunk)), **placed).lower(carry).compile()
     compile_s = time.perf_counter() - start
     curves = [[] for _ in runs]
     for it in range(chunk, t.iterations + 1, chunk):
