@@ -47,6 +47,7 @@ def swept(tmp_path_factory):
     return out, doc, traces
 
 
+@pytest.mark.slow  # the module's sweep: compiles training and evaluation
 def test_seeds_and_learning_rates_train_in_one_compile(swept):
     _, doc, traces = swept
     assert traces == {"init": 1, "run": 1}  # 4 chunks of 5 iterations, one compiled program
@@ -65,6 +66,7 @@ def test_seeds_and_learning_rates_train_in_one_compile(swept):
             group["array"]["median_travel_m"] / m["median_travel_m"])
 
 
+@pytest.mark.slow  # the module's sweep: compiles training and evaluation
 def test_sweep_files_are_written_and_load(swept):
     out, doc, _ = swept
     assert json.loads((out / "sweep.json").read_text()) == doc
@@ -82,6 +84,7 @@ def test_sweep_files_are_written_and_load(swept):
     assert loaded.train.learning_rate == best["settings"]["train.learning_rate"]
 
 
+@pytest.mark.slow  # the module's sweep: compiles training and evaluation
 def test_resume_skips_finished_groups_and_refuses_another_sweep(swept):
     out, doc, _ = swept
     traces: dict = {}

@@ -137,15 +137,14 @@ def plan(base: Config, grid: list[tuple[str, list]]) -> list[tuple[dict, list[di
     """The compiled groups, each (static settings, the traced settings of its combinations),
     every combination's config built once here so that a bad one (or an environment the array
     scan of the bar cannot run in) is refused before any compile, naming it."""
-    groups = []
+    groups, traced = [], combinations(grid, traced=True)
     for static in combinations(grid, traced=False):
-        traced = combinations(grid, traced=True)
-        require_array_scan(with_settings(base, static))
         for settings in traced:
             try:
                 with_settings(base, {**static, **settings})
             except ConfigError as e:
                 raise e.at(f"--grid combination {label({**static, **settings})}") from None
+        require_array_scan(with_settings(base, static))
         groups.append((static, traced))
     return groups
 
