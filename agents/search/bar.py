@@ -50,7 +50,16 @@ def bar_verdict(error: float, travel: float, array: tuple[float, float]) -> dict
 
 def bar_point(env: SearchEnv, policy, tasks: Task, key: jax.Array,
               array: tuple[float, float]) -> dict:
-    """The greedy `policy`'s medians on the bar's episodes and its `bar_verdict`."""
+    """A greedy policy against the bar.
+
+    Args:
+      env: the environment (the deployed stopping rule).
+      policy: obs -> action (`greedy_policy`).
+      tasks, key: the bar's episodes (`bar_tasks`) and their keys' key (`BAR_KEY_SEED`).
+      array: the array scan's (median error, median travel) on them (`array_medians`).
+    Returns:
+      the policy's median error and travel (m) and its `bar_verdict`.
+    """
     error, travel = medians(evaluate(env, greedy_episode(env, policy), tasks, key))
     return {"median_error_m": error, "median_travel_m": travel,
             **bar_verdict(error, travel, array)}

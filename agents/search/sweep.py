@@ -1,24 +1,15 @@
-"""`rfusion sweep`: seeds x a grid of settings, trained side by side and checked against the
-issue-5 bar.
-
-    rfusion sweep --config configs/train.yaml --seeds 8 --grid train.learning_rate=1e-4,3e-4 \\
-                  --grid reward.beta=0.5,1,2 --out SWEEP_DIR [--resume]
+"""`rfusion sweep`: seeds x a grid of settings, trained side by side, checked against the bar.
 
 A grid key that an `HParams` field is read from (`HPARAM_KEYS`: learning rate, ζ, β, η, ε_end)
 is traced: every combination of those values, times every seed, is one run of one `vmap` in one
-compiled program. Any other key changes shapes or static settings, so each combination of
-those values is a group compiled on its own, one after another. A group runs `train.init` and
-then `train.run` in chunks of `chunk_size` iterations (one program compiled ahead of time; a
-chunk's metrics are a point of the learning curves); the runs' axis is split across the local
-devices when it divides evenly, otherwise the environments are, as in `rfusion train`. Every
-run's greedy policy is then evaluated under the deployed stopping rule on the bar's episodes
-(`agents.search.bar`), against the array scan on the same keys.
-
-After each group `SWEEP_DIR` gets, written atomically: `sweep.json` (the spec, every run's
-settings, seed, curve and metrics, each combination's spread across seeds, the best
-combination), `sweep.csv` (one row per run), `curves.png` and `best.yaml` (the best
-combination's whole config, for `rfusion train --config`). `--resume` skips the groups that
-`sweep.json` already holds.
+compiled program. Any other key changes shapes or static settings: each combination of those is
+a group compiled on its own, one after another. A group runs `train.init`, then `train.run` in
+chunks of `chunk_size` iterations (compiled once, ahead of time; each chunk is a point of the
+learning curves), the runs' axis split across the local devices where it divides evenly (else
+the environments are, as in `rfusion train`); then every run's greedy policy meets the issue-5
+bar (`agents.search.bar`) under the deployed stopping rule. After each group, `SWEEP_DIR` gets
+`sweep.json`, `sweep.csv`, `curves.png` and `best.yaml` (`write_outputs`), written atomically;
+`--resume` skips the groups that `sweep.json` holds. Entry point: `run_sweep`.
 """
 
 from __future__ import annotations
@@ -166,9 +157,15 @@ def run_sharding(n_runs: int) -> jax.sharding.NamedSharding | None:
 
 
 def evaluate_runs(env: SearchEnv, network, params, tasks, key: jax.Array) -> dict:
-    """Per-episode `env.info` of every run's greedy policy (`params` stacked over runs) on
-    `tasks` with `episode_keys(key, n)`, one run at a time in one compiled program: numpy
-    arrays of shape (runs, episodes, ...)."""
+    """Every run's greedy policy on `tasks`, one run at a time in one compiled program.
+
+    Args:
+      env, network: the environment and the Q-network of the runs.
+      params: the network's parameters stacked over runs (leading axis).
+      tasks, key: the episodes (leading axis) and the key of their `episode_keys(key, n)`.
+    Returns:
+      per-episode `env.info` as numpy arrays of shape (runs, episodes, ...).
+    """
     keys = episode_keys(key, jax.tree.leaves(tasks)[0].shape[0])
 
     def one(p):
@@ -183,9 +180,17 @@ def _finite(x: float) -> float | None:
 
 def run_group(cfg: Config, traced: list[dict], seeds: int, tasks, eval_tasks,
               progress: Callable[[dict], None]) -> dict:
-    """Trains every (traced settings, seed) run of the group whose static config is `cfg` under
-    one vmap and evaluates each against the bar; returns its runs and timings (`compile_s`:
-    `init` compiled and run, and the chunk compiled)."""
+    """Trains the runs of one compiled group under one vmap and checks each against the bar.
+
+    Args:
+      cfg: the group's config (base config plus its static settings).
+      traced: the traced settings of each combination; each runs with `seeds` seeds.
+      tasks, eval_tasks: the training episodes and the bar's episodes (`bar_tasks`).
+      progress: called with {'phase', 'iteration'[, 'env_steps_per_s']} as it goes.
+    Returns:
+      its runs (settings, seed, curve, `METRICS`), the array scan's medians and timings
+      (`compile_s`: `init` compiled and run, and the chunk compiled).
+    """
     t = cfg.train
     runs = [(s, seed) for s in traced for seed in range(seeds)]
     sharding = run_sharding(len(runs))
@@ -310,7 +315,9 @@ def best_yaml(base: Config, top: dict, out: Path) -> Path:
 
 
 def write_outputs(out: Path, doc: dict) -> None:
-    """sweep.json, sweep.csv, curves.png and best.yaml from the finished groups."""
+    """From the finished groups: sweep.json (the spec, every run's settings, seed, curve and
+    metrics, each combination's `spread`, the `best`), sweep.csv (`csv_text`), curves.png
+    (`curves_png`) and best.yaml (`best_yaml`, for `rfusion train --config`)."""
     rows = spread(doc)
     top = best(rows)
     doc = {**doc, "combinations": rows, "best": top}
@@ -345,11 +352,19 @@ def start(out: Path, spec: dict, resume: bool) -> dict:
 def run_sweep(base: Config, grid_specs: Sequence[str], seeds: int, out: Path,
               resume: bool = False, eval_episodes: int | None = None,
               progress: Callable[[dict], None] = lambda _: None) -> dict:
-    """Runs (or resumes) the sweep into `out`; returns the sweep document (`sweep.json`).
+    """Runs (or resumes) a sweep into `out`.
 
-    `eval_episodes` evaluates only the first that many episodes of each evaluation bank.
-    `progress` gets a dict per event: group, groups, its label, runs, runs_done, runs_total,
-    phase ('compiling', 'training', 'evaluating'), iteration, iterations, env_steps_per_s.
+    Args:
+      base: the config every setting of the grid overrides.
+      grid_specs: the `--grid KEY=V1,V2,...` strings (`parse_grid`).
+      seeds: runs per combination, seeds `train.seed` + 0 .. seeds - 1.
+      out: the sweep directory; with `resume`, one this same sweep wrote.
+      eval_episodes: evaluate on the first that many episodes of each bank (None: all).
+      progress: called per event with group, groups, label, runs, runs_done, runs_total,
+        phase ('compiling', 'training', 'evaluating', 'done'), iteration, iterations and,
+        while training, env_steps_per_s.
+    Returns:
+      the sweep document, as written to `out/sweep.json`.
     """
     if seeds < 1:
         raise ValueError(f"--seeds {seeds}: must be at least 1")
