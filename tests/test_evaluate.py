@@ -88,11 +88,14 @@ def test_post_hoc_stopping_reproduces_the_environments_own_rule(evaluation):
 
 
 def _rendered_from_the_json_alone(out: Path, tmp: Path) -> str:
-    """`render_report` in a directory that holds only the run's JSON files (no episodes)."""
+    """`render_report` in a copy of the run's directory without its per-episode arrays (the
+    JSON files and the figures it links)."""
     alone = tmp / "json_only"
     alone.mkdir()
-    for f in out.glob("*.json"):
-        (alone / f.name).write_bytes(f.read_bytes())
+    for f in out.iterdir():
+        if f.is_file() and f.suffix != ".npz":
+            (alone / f.name).write_bytes(f.read_bytes())
+    assert not list(alone.glob("*.npz"))
     return render_report(alone)
 
 
