@@ -1,6 +1,6 @@
 """Simulated stand-ins for the four devices, backed by `envs` (same scenes, same noise models).
 
-A `SimWorld` holds one task of a shipped scene bank (envs/scenes.py), the wrist pose and what
+A `SimWorld` holds one task of a shipped scene bank (envs/scenes/), the wrist pose and what
 the gripper holds; `SimArm`, `SimGripper`, `SimCamera` and `SimRanger` share it. The camera
 renders with `rfusion_jax.camera.render_depth` at the configured intrinsics and noise, the
 ranger samples `rfusion_jax.rf.sample_range` from the antennas of `envs.search.antennas`, the
