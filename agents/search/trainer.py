@@ -25,7 +25,7 @@ from jax.experimental import multihost_utils
 
 from agents.checkpoint import CheckpointError, load, save
 from agents.search.dqn import greedy_policy, load_policy, make_train, save_policy
-from agents.search.rollout import evaluate, greedy_episode, summary
+from agents.search.rollout import episode_keys, greedy_episode, summary
 from envs.scenes import load_bank
 from envs.search import SearchEnv
 from rfusion_jax.config import Config, config_hash, to_dict
@@ -89,7 +89,10 @@ def run_training(cfg: Config, out_dir: Path, resume: bool = False,
         (out_dir / "config.json").write_text(json.dumps(to_dict(cfg), indent=2) + "\n")
     run = jax.jit(train.run, static_argnums=1)
     evaluation = eval_tasks(cfg)
-    k_eval = jax.random.PRNGKey(t.seed + 1)
+    eval_keys = episode_keys(jax.random.PRNGKey(t.seed + 1), len(evaluation.tag))
+    # the parameters are an argument, not a constant: one compile serves every chunk
+    greedy_eval = jax.jit(lambda params, keys, tasks: jax.vmap(lambda k, task: env.info(
+        greedy_episode(env, greedy_policy(train.network, params))(k, task)))(keys, tasks))
     writer = _tensorboard(out_dir) if writes else None
     done = int(carry.iteration)
     last_eval = None
@@ -100,8 +103,8 @@ def run_training(cfg: Config, out_dir: Path, resume: bool = False,
         m = {k: float(v) for k, v in jax.device_get(m).items()}
         m["env_steps_per_second"] = n * t.num_envs / (time.perf_counter() - t0)
         done = int(carry.iteration)
-        policy = greedy_policy(train.network, carry.params)
-        last_eval = summary(evaluate(env, greedy_episode(env, policy), evaluation, k_eval))
+        last_eval = summary(jax.tree.map(np.asarray,
+                                         greedy_eval(carry.params, eval_keys, evaluation)))
         record = {**m, **{f"eval_{k}": v for k, v in last_eval.items()}}
         state = _on_host(carry)  # a collective across hosts: every process gathers
         if writes:
