@@ -418,6 +418,11 @@ def test_a_refused_connection_at_each_connect_names_the_device_and_replays(
         with pytest.raises(Exception) as e:
             run_robot("ur5e", ROOT / "configs" / "default.yaml", [*SHORT, *hw], POLICY, SEED,
                       out, log=lambda m: None)
+    # the fake accepts on a thread of its own: let it take the connection the gripper's
+    # driver opened (it only connects before the run stops) before the port closes
+    deadline = time.monotonic() + 5.0
+    while "gripper" in up and not gripper.server.conns and time.monotonic() < deadline:
+        time.sleep(0.01)
     arm.server.close()
     gripper.server.close()
     line = error_line("run", e.value)
