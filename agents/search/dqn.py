@@ -340,9 +340,14 @@ def policy_config(path) -> Config:
     its `POLICY_SECTIONS`, other sections at their defaults, in either format. Raises
     `CheckpointError` naming the field for another kind of file, an unknown format or a config
     that does not parse."""
-    from agents.checkpoint import CheckpointError, read_header
+    from agents.checkpoint import read_header
+    return _header_config(read_header(path)[0], path)
+
+
+def _header_config(header: dict, path) -> Config:
+    """`policy_config` of an already read header."""
+    from agents.checkpoint import CheckpointError
     from rfusion_jax.config import ConfigError, config_from_dict
-    header, _ = read_header(path)
     if header.get("kind") != POLICY_KIND:
         raise CheckpointError(f"{path}: header field 'kind' is {header.get('kind')!r}, "
                               f"expected {POLICY_KIND!r}")
@@ -362,8 +367,8 @@ def load_policy(path, obs_size: int = OBS_SIZE):
     """(cfg, network, params, header) of a saved policy (`policy_config`); refuses one trained
     for another observation size or action set, naming the field."""
     from agents.checkpoint import load, read_header
-    cfg = policy_config(path)
     header, _ = read_header(path)
+    cfg = _header_config(header, path)
     env_actions = int(jnp.prod(jnp.array(cfg.env.grid_shape)))
     network = QNetwork(env_actions, tuple(header.get("hidden", ())))
     template = {"params": network.init(jax.random.PRNGKey(0), jnp.zeros((1, obs_size)))}

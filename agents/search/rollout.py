@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from agents.search.dqn import greedy_policy
 from envs.search import SearchEnv, SearchState, Task
 
 
@@ -87,6 +88,14 @@ def evaluate(env: SearchEnv, episode: Callable[[jax.Array, Task], SearchState], 
     returns numpy per-episode `env.info`."""
     keys = episode_keys(key, jax.tree.leaves(tasks)[0].shape[0])
     return paired(lambda k, t: env.info(episode(k, t)), tasks, keys)
+
+
+def greedy_infos(env: SearchEnv, network, params, keys: jax.Array, tasks: Task) -> dict:
+    """Per-episode `env.info` of the greedy policy of `network` with `params` over every
+    (key, task) pair (leading axis); traceable, so that `params` can be an argument of one
+    compiled program rather than constants of a new one."""
+    episode = greedy_episode(env, greedy_policy(network, params))
+    return jax.vmap(lambda k, t: env.info(episode(k, t)))(keys, tasks)
 
 
 def greedy_episode(env: SearchEnv, policy: Callable[[jax.Array], jax.Array]):

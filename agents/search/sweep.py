@@ -30,8 +30,8 @@ import yaml
 
 from agents.search.bar import BAR_KEY_SEED, array_medians, bar_tasks, bar_verdict
 from agents.search.baselines import require_array_scan
-from agents.search.dqn import HPARAM_KEYS, HParams, greedy_policy, make_train
-from agents.search.rollout import episode_keys, greedy_episode, summary
+from agents.search.dqn import HPARAM_KEYS, HParams, make_train
+from agents.search.rollout import episode_keys, greedy_infos, summary
 from envs.scenes import load_bank
 from envs.search import SearchEnv
 from rfusion_jax.config import (
@@ -167,11 +167,8 @@ def evaluate_runs(env: SearchEnv, network, params, tasks, key: jax.Array) -> dic
       per-episode `env.info` as numpy arrays of shape (runs, episodes, ...).
     """
     keys = episode_keys(key, jax.tree.leaves(tasks)[0].shape[0])
-
-    def one(p):
-        episode = greedy_episode(env, greedy_policy(network, p))
-        return jax.vmap(lambda k, t: env.info(episode(k, t)))(keys, tasks)
-    return jax.tree.map(np.asarray, jax.jit(lambda ps: jax.lax.map(one, ps))(params))
+    return jax.tree.map(np.asarray, jax.jit(lambda ps: jax.lax.map(
+        lambda p: greedy_infos(env, network, p, keys, tasks), ps))(params))
 
 
 def _finite(x: float) -> float | None:

@@ -24,8 +24,8 @@ import numpy as np
 from jax.experimental import multihost_utils
 
 from agents.checkpoint import CheckpointError, load, save
-from agents.search.dqn import greedy_policy, load_policy, make_train, save_policy
-from agents.search.rollout import episode_keys, greedy_episode, summary
+from agents.search.dqn import load_policy, make_train, save_policy
+from agents.search.rollout import episode_keys, greedy_infos, summary
 from envs.scenes import load_bank
 from envs.search import SearchEnv
 from rfusion_jax.config import Config, config_hash, to_dict
@@ -91,8 +91,8 @@ def run_training(cfg: Config, out_dir: Path, resume: bool = False,
     evaluation = eval_tasks(cfg)
     eval_keys = episode_keys(jax.random.PRNGKey(t.seed + 1), len(evaluation.tag))
     # the parameters are an argument, not a constant: one compile serves every chunk
-    greedy_eval = jax.jit(lambda params, keys, tasks: jax.vmap(lambda k, task: env.info(
-        greedy_episode(env, greedy_policy(train.network, params))(k, task)))(keys, tasks))
+    greedy_eval = jax.jit(lambda params, keys, tasks: greedy_infos(env, train.network, params,
+                                                                   keys, tasks))
     writer = _tensorboard(out_dir) if writes else None
     done = int(carry.iteration)
     last_eval = None
