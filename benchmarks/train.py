@@ -1,7 +1,7 @@
 """Training throughput and time to the quality bar of issue 5.
 
     python benchmarks/train.py [--config configs/train.yaml] [--set KEY=VALUE ...]
-                               [--iterations 200] [--to-bar] [--out FILE]
+                               [--iterations 200] [--to-bar [--stop-at-bar]] [--out FILE]
     python benchmarks/train.py --policy checkpoints/policy.msgpack [--out FILE]
 
 Throughput: compile time of `init` and of one chunk of `--iterations` training iterations
@@ -49,6 +49,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", type=Path)
     ap.add_argument("--save-policy", type=Path,
                     help="with --to-bar: write the first policy that meets the bar here")
+    ap.add_argument("--stop-at-bar", action="store_true",
+                    help="with --to-bar: stop at the first chunk that meets the bar")
     args = ap.parse_args(argv)
     if args.policy:
         return _emit(check_policy(args.policy), args.out)
@@ -77,7 +79,7 @@ def main(argv=None) -> dict:
               "env_steps_per_s": round(n * cfg.train.num_envs / seconds, 1),
               "iterations_per_s": round(n / seconds, 2)}
     if args.to_bar:
-        result.update(to_bar(cfg, train, key, start, args.save_policy))
+        result.update(to_bar(cfg, train, key, start, args.save_policy, args.stop_at_bar))
     return _emit(result, args.out)
 
 
@@ -101,9 +103,11 @@ def check_policy(path: Path) -> dict:
             **bar_point(env, greedy_policy(network, params), tasks, k_eval, array)}
 
 
-def to_bar(cfg, train, key, start: float, save_to: Path | None = None) -> dict:
+def to_bar(cfg, train, key, start: float, save_to: Path | None = None,
+           stop_at_bar: bool = False) -> dict:
     """Train from scratch in chunks; evaluate against the array scan after each; the first
-    policy that meets the bar is written to `save_to` (if given)."""
+    policy that meets the bar is written to `save_to` (if given), and training ends there if
+    `stop_at_bar`."""
     tasks, k_eval = bar_tasks(), jax.random.PRNGKey(BAR_KEY_SEED)
     env = SearchEnv(cfg)  # the deployed stopping rule, `localize.stop_*`
     array = array_medians(env, tasks, k_eval)
@@ -120,6 +124,8 @@ def to_bar(cfg, train, key, start: float, save_to: Path | None = None) -> dict:
             if save_to:
                 save_policy(save_to, train.network, carry.params, cfg, it,
                             {"trained_by": "benchmarks/train.py --to-bar", "bar": met})
+            if stop_at_bar:
+                break
     return {"array_median_error_m": array[0], "array_median_travel_m": array[1],
             "curve": curve, "bar_met_at": met}
 
