@@ -17,7 +17,9 @@ it:
   for both backends); a failed scene is re-dropped with the next attempt number.
 * Categories: `train` (§6.2: 0-3 piles of 35 objects, any object may be the target) and the five
   of Fig. 7 (§7: 5-15 distractors; in NLOS the target is hidden from every camera pose above,
-  checked by ray casting with `rfusion_jax.camera.ray_scene`).
+  checked by ray casting with `rfusion_jax.camera.ray_scene`), whose NLOS targets lie under two
+  flat covers; `BURIED_CATEGORIES` (`nlos_one_pile_buried`, ...; generator version 2) bury them
+  by the drop itself: the covers fall onto the target, the rest of the pile onto both.
 * Banks: `generate_bank`, `save_bank`, `load_bank` (versioned `.npz`, JSON header, no pickle),
   and `Bank.task` / `Bank.tasks` give `envs.search.Task`s.
 
@@ -29,15 +31,32 @@ outside the workspace and are inactive in the Scene. So all models of a bank sha
 models and states alike, which is what lets the two backends run the very same scenes.
 """
 
-from envs.scenes.banks import BANK_ARRAYS, Bank, BankError, generate_bank, load_bank, save_bank
+from envs.scenes.banks import (
+    BANK_ARRAYS,
+    Bank,
+    BankError,
+    generate_bank,
+    generator_version,
+    load_bank,
+    save_bank,
+)
 from envs.scenes.convert import scene_from_mujoco
-from envs.scenes.drops import CATEGORIES, TRAIN, sample_drop, top_height
+from envs.scenes.drops import (
+    BURIED_CATEGORIES,
+    CATEGORIES,
+    EVAL_CATEGORIES,
+    TRAIN,
+    sample_drop,
+    scenario,
+    top_height,
+)
 from envs.scenes.library import LIBRARY, slot_layout
 from envs.scenes.physics import build_model, check_settled, in_workspace, settle
 from envs.scenes.visibility import target_visibility
 
 __all__ = [
-    "BANK_ARRAYS", "Bank", "BankError", "CATEGORIES", "LIBRARY", "TRAIN", "build_model",
-    "check_settled", "generate_bank", "in_workspace", "load_bank", "sample_drop", "save_bank",
-    "scene_from_mujoco", "settle", "slot_layout", "target_visibility", "top_height",
+    "BANK_ARRAYS", "BURIED_CATEGORIES", "Bank", "BankError", "CATEGORIES", "EVAL_CATEGORIES",
+    "LIBRARY", "TRAIN", "build_model", "check_settled", "generate_bank", "generator_version",
+    "in_workspace", "load_bank", "sample_drop", "save_bank", "scenario", "scene_from_mujoco",
+    "settle", "slot_layout", "target_visibility", "top_height",
 ]

@@ -15,11 +15,13 @@ import numpy as np
 
 from envs.scenes.convert import scene_from_mujoco
 from envs.scenes.drops import (
-    CATEGORIES,
+    BURIED_CATEGORIES,
+    EVAL_CATEGORIES,
     TRAIN,
     Drop,
     category_code,
     cover_target,
+    drop_onto,
     drop_rng,
     num_slots,
     sample_drop,
@@ -41,10 +43,18 @@ from rfusion_jax.types import (
     with_slot_types,
 )
 
-GENERATOR_VERSION = 1   # bump whenever the library, sampling or settling changes a bank's bytes
+GENERATOR_VERSION = 2   # bump whenever the library, sampling or settling changes a bank's bytes
 BANK_FORMAT = "rfusion-scene-bank"
 BANK_FORMAT_VERSION = 2  # 2: the header carries `sha256` over the header and every array
 BANK_LEGACY_VERSIONS = (1,)  # read without a checksum: banks written before checksums existed
+
+
+def generator_version(category: str) -> int:
+    """The generator version a category's banks record: 2 for the buried NLOS categories (new
+    in version 2), 1 for `TRAIN` and the five Fig. 7 categories, whose drops version 2 leaves
+    bit for bit as they were (so the shipped banks regenerate)."""
+    category_code(category)
+    return GENERATOR_VERSION if category in BURIED_CATEGORIES else 1
 
 
 class BankError(ValueError):
@@ -204,16 +214,17 @@ def _posed_scene(model, qpos, drop: Drop, cfg, waves: int = 1) -> Scene:
 def settle_drops(category: str, drops: Sequence[Drop], models, steps: int, backend: str, cfg,
                  seed: int, indices: Sequence[int], attempts: Sequence[int]):
     """Settles drops wave by wave: all first waves in one batch, then the scenes with a second
-    wave (NLOS covers, `cover_target`) in another; final (qpos, qvel) per scene.
+    wave (NLOS covers, `cover_target`; the rest of a buried target's pile, `drop_onto`) in
+    another; final (qpos, qvel) per scene.
 
     Args:
-      category: the bank's scene category (`TRAIN` or one of `CATEGORIES`).
+      category: the bank's scene category (`TRAIN` or one of `EVAL_CATEGORIES`).
       drops: B `Drop`s, the initial conditions (`sample_drop`).
       models: B MuJoCo models, `build_model` of each drop's items.
       steps: physics steps per wave (config scenes.settle_steps).
       backend: 'rollout', 'mjx' or 'auto' (`settle`).
       cfg: the whole config (workspace, scenes).
-      seed: the bank's seed, for the covers' random poses (`drop_rng` stream 3).
+      seed: the bank's seed, for the second wave's random poses (`drop_rng` stream 3).
       indices: B scene indices within the bank.
       attempts: B drop attempt numbers.
 
@@ -223,9 +234,13 @@ def settle_drops(category: str, drops: Sequence[Drop], models, steps: int, backe
     q, v = settle(models, np.stack([d.qpos.reshape(-1) for d in drops]), steps, backend)
     second = [k for k, d in enumerate(drops) if np.any(d.wave > 0)]
     if second:
-        starts = [cover_target(drops[k], _posed_scene(models[k], q[k], drops[k], cfg), q[k],
-                         drop_rng(category, seed, indices[k], attempts[k], 3)).reshape(-1)
-                  for k in second]
+        def wave(k):
+            scene = _posed_scene(models[k], q[k], drops[k], cfg)
+            rng = drop_rng(category, seed, indices[k], attempts[k], 3)
+            if category in BURIED_CATEGORIES:
+                return drop_onto(drops[k], scene, q[k], rng, cfg).reshape(-1)
+            return cover_target(drops[k], scene, q[k], rng).reshape(-1)
+        starts = [wave(k) for k in second]
         q2, v2 = settle([models[k] for k in second], np.stack(starts), steps, backend)
         q[second], v[second] = q2, v2
     return q, v
@@ -265,7 +280,8 @@ def generate_bank(category: str, count: int, seed: int, cfg, backend: str = "aut
     scene needs more than `scenes.max_attempts` drops.
 
     Args:
-      category: `TRAIN` (§6.2) or one of the five `CATEGORIES` (§7, Fig. 7).
+      category: `TRAIN` (§6.2), one of the five `CATEGORIES` (§7, Fig. 7; NLOS targets under
+        flat covers) or one of the `BURIED_CATEGORIES` (NLOS targets buried by the drop).
       count: scenes to generate, >= 1.
       seed: the bank's seed.
       cfg: the whole config (workspace, camera, scenes; their hash goes in the header).
@@ -311,7 +327,8 @@ def generate_bank(category: str, count: int, seed: int, cfg, backend: str = "aut
                      f"({', '.join(f'{k} {n}' for k, n in sorted(reasons.items())) or 'none'})")
         pending = retry
     header = {"format": BANK_FORMAT, "format_version": BANK_FORMAT_VERSION,
-              "generator_version": GENERATOR_VERSION, "category": category, "seed": int(seed),
+              "generator_version": generator_version(category), "category": category,
+              "seed": int(seed),
               "start": int(start), "count": int(count), "max_objects": num_slots(category, cfg),
               "settle_steps": steps, "backend": backend, "config_hash": bank_config_hash(cfg),
               "library": [it.name for it in LIBRARY]}
@@ -335,8 +352,9 @@ def load_bank(path: str | Path, expect_category: str | None = None, cfg=None) ->
     """Loads a bank written by `save_bank`, without pickle, checking every field.
 
     Raises BankError naming the field for: an unreadable, truncated or corrupt file, a missing
-    or malformed header or array, a wrong dtype or shape, another format or generator version, a
-    category other than `expect_category`, (when `cfg` is given) another config hash, or
+    or malformed header or array, a wrong dtype or shape, another format version, a generator
+    version other than its category's (`generator_version`), a category other than
+    `expect_category`, (when `cfg` is given) another config hash, or
     content that does not match the header's `sha256` (format version 2; version 1 banks,
     written before checksums, are read without one). The returned header has no `sha256`.
     """
@@ -370,15 +388,16 @@ def load_bank(path: str | Path, expect_category: str | None = None, cfg=None) ->
     if header["format_version"] not in (BANK_FORMAT_VERSION, *BANK_LEGACY_VERSIONS):
         raise BankError(path, "header.format_version", f"expected {BANK_FORMAT_VERSION}, got "
                         f"{header['format_version']} (regenerate the bank: see data/README.md)")
-    if header["generator_version"] != GENERATOR_VERSION:
-        raise BankError(path, "header.generator_version", f"expected {GENERATOR_VERSION}, got "
-                        f"{header['generator_version']} (regenerate the bank: see "
-                        f"data/README.md)")
     if header["library"] != [it.name for it in LIBRARY]:
         raise BankError(path, "header.library", "the object library differs from this code's")
     category = header["category"]
-    if category != TRAIN and category not in CATEGORIES:
+    if category != TRAIN and category not in EVAL_CATEGORIES:
         raise BankError(path, "header.category", f"unknown category {category!r}")
+    if header["generator_version"] != generator_version(category):
+        raise BankError(path, "header.generator_version", f"expected "
+                        f"{generator_version(category)} for {category!r}, got "
+                        f"{header['generator_version']} (regenerate the bank: see "
+                        f"data/README.md)")
     if expect_category is not None and category != expect_category:
         raise BankError(path, "header.category", f"expected {expect_category!r}, "
                                                  f"got {category!r}")

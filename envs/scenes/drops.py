@@ -1,5 +1,7 @@
 """Drops: the initial conditions of one scene (`sample_drop`), deterministic from (category, seed,
-scene index, attempt), and the boxes laid over an NLOS target (`cover_target`)."""
+scene index, attempt), and the second wave's poses once the first has settled: the boxes laid
+over a covered NLOS target (`cover_target`) or the rest of a buried target's pile dropped onto it
+(`drop_onto`)."""
 
 from __future__ import annotations
 
@@ -18,10 +20,14 @@ from rfusion_jax.types import (
 
 TRAIN = "train"
 CATEGORIES = ("los_scattered", "los_one_pile", "nlos_one_pile", "nlos_two_piles",
-              "nlos_big_small_pile")
+              "nlos_big_small_pile")   # Fig. 7; the NLOS targets lie under flat covers
+BURIED = "_buried"       # suffix: the NLOS category with its target buried by the drop itself
+BURIED_CATEGORIES = tuple(c + BURIED for c in CATEGORIES if c.startswith("nlos"))
+EVAL_CATEGORIES = (*CATEGORIES, *BURIED_CATEGORIES)
 NLOS_TARGET_MAX = 0.10   # NLOS targets: items at most this long (m), not balls (they roll out)
 NLOS_COVERS = 2          # NLOS: flat boxes laid over the target (§7: hidden by a larger item),
 NLOS_COVER_WIDTH = 0.10  # each at least this wide (m) in its narrower direction
+NLOS_OVER_SPREAD = 0.01  # buried: σ of the covers' drop points about the target (m)
 NLOS_MIN_DISTRACTORS = 10  # NLOS piles hold 10-15 items (§9.5: "similar number of items")
 _GAP = 0.003             # vertical clearance between bounding spheres at the drop (m)
 _CANDIDATES = 6          # x-y draws per object; the lowest resting drop height wins (compact piles)
@@ -45,9 +51,17 @@ class Drop:
 def category_code(category: str) -> int:
     if category == TRAIN:
         return 0
-    if category not in CATEGORIES:
-        raise ValueError(f"unknown scene category {category!r}; known: {[TRAIN, *CATEGORIES]}")
-    return 1 + CATEGORIES.index(category)
+    if category not in EVAL_CATEGORIES:
+        raise ValueError(f"unknown scene category {category!r}; known: "
+                         f"{[TRAIN, *EVAL_CATEGORIES]}")
+    return 1 + EVAL_CATEGORIES.index(category)
+
+
+def scenario(category: str) -> str:
+    """The Fig. 7 scenario a category stands for: a buried category's covered twin, else itself
+    (`TRAIN` for training banks)."""
+    category_code(category)
+    return category.removesuffix(BURIED)
 
 
 def drop_rng(category: str, seed: int, index: int, attempt: int,
@@ -59,7 +73,8 @@ def drop_rng(category: str, seed: int, index: int, attempt: int,
       seed: the bank's seed.
       index: the scene's index within the bank.
       attempt: the drop attempt number.
-      stream: which draws: 0 the drop itself, 1 the acceptance test, 2 the tags, 3 the covers.
+      stream: which draws: 0 the drop itself, 1 the acceptance test, 2 the tags, 3 the second
+        wave (covers, `cover_target`; the rest of a buried pile, `drop_onto`).
 
     Returns:
       A numpy `Generator`, the same for the same arguments.
@@ -165,11 +180,15 @@ def sample_drop(category: str, seed: int, index: int, attempt: int, cfg) -> Drop
     Training (§6.2): 0 to `max_piles` piles (0: scattered over the table), every object assigned
     to a random pile and dropped from a random pose about its centre. Evaluation (§7, Fig. 7):
     5-15 distractors plus a target; LOS categories drop the target last (scattered, or on top of
-    the pile), NLOS ones lay a small target (<= NLOS_TARGET_MAX long) flat at a pile's centre and
-    drop two larger items straight onto it before the rest of the pile.
+    the pile). NLOS ones (§7: "fully occluded by at least another larger item in the pile") lay a
+    small target (<= NLOS_TARGET_MAX long) flat at a pile's centre, drop the rest of the pile
+    around it and, once settled, lay two larger flat boxes over it (`cover_target`); their buried
+    versions (`BURIED_CATEGORIES`) drop those two boxes first, lying flat at a random yaw from
+    straight above the target, and the rest of the pile in a second wave from random poses over
+    the pile's centre onto the settled target (`drop_onto`).
 
     Args:
-      category: `TRAIN` or one of `CATEGORIES`.
+      category: `TRAIN` or one of `EVAL_CATEGORIES`.
       seed: the bank's seed.
       index: the scene's index within the bank.
       attempt: the drop attempt number (a failed drop is retried with the next).
@@ -189,10 +208,11 @@ def sample_drop(category: str, seed: int, index: int, attempt: int, cfg) -> Drop
     qpos = np.zeros((m, 7))
     placer = _Placer(rng, cfg.workspace.lower, cfg.workspace.upper)
 
-    def drop(slot, item, centre, spread, candidates=_CANDIDATES):
+    def drop(slot, item, centre, spread, candidates=_CANDIDATES, flat=False):
         items[slot], used[slot] = item, True
         qpos[slot, :3] = placer.place(LIBRARY[item].rbound, centre, spread, candidates)
-        qpos[slot, 3:] = _random_quat(rng)
+        qpos[slot, 3:] = (_rest_pose(LIBRARY[item], rng.uniform(0, 2 * np.pi))[1] if flat
+                          else _random_quat(rng))
 
     def pick_item(slot, ok=lambda it: True):
         choices = items_of(int(layout[slot]), ok)
@@ -208,7 +228,8 @@ def sample_drop(category: str, seed: int, index: int, attempt: int, cfg) -> Drop
             drop(slot, pick_item(slot), centres[pile_of[slot]] if n_piles else None,
                  _spread(cfg, n_in))
     else:
-        nlos = category.startswith("nlos")
+        kind = scenario(category)
+        buried, nlos = category != kind, kind.startswith("nlos")
         lo_dis = max(sc.min_distractors, min(NLOS_MIN_DISTRACTORS, sc.max_distractors)) \
             if nlos else sc.min_distractors
         n_dis = int(rng.integers(lo_dis, sc.max_distractors + 1))
@@ -219,11 +240,11 @@ def sample_drop(category: str, seed: int, index: int, attempt: int, cfg) -> Drop
         t_item = pick_item(target, small)
         others = [s for s in slots if s != target][:n_dis]
         n_piles = {"los_scattered": 0, "los_one_pile": 1, "nlos_one_pile": 1,
-                   "nlos_two_piles": 2, "nlos_big_small_pile": 2}[category]
+                   "nlos_two_piles": 2, "nlos_big_small_pile": 2}[kind]
         centres = _pile_centres(rng, n_piles, cfg)
-        if category == "nlos_two_piles":
+        if kind == "nlos_two_piles":
             n_first = (n_dis + 1) // 2
-        elif category == "nlos_big_small_pile":
+        elif kind == "nlos_big_small_pile":
             n_first = max(n_dis - max(2, n_dis // 4), 2)
         else:
             n_first = n_dis
@@ -239,10 +260,17 @@ def sample_drop(category: str, seed: int, index: int, attempt: int, cfg) -> Drop
             longer = lambda it: (it.geom_type == GEOM_BOX
                                  and np.sort(it.extents)[1] >= NLOS_COVER_WIDTH)
             covers = [s for s in first if items_of(int(layout[s]), longer)][:NLOS_COVERS]
-        for s in [s for s in first if s not in covers]:
-            drop(s, pick_item(s), centres[0] if n_piles else None, _spread(cfg, n_first))
-        for c in covers:  # the second wave: laid flat over the settled target (`cover_target`)
-            items[c], used[c], wave[c] = pick_item(c, longer), True, 1
+        if buried:  # the covers fall flat onto the target; the rest of its pile onto them later
+            for c in covers:
+                drop(c, pick_item(c, longer), qpos[target, :2], NLOS_OVER_SPREAD, candidates=1,
+                     flat=True)
+            for s in [s for s in first if s not in covers]:  # `drop_onto`
+                items[s], used[s], wave[s] = pick_item(s), True, 1
+        else:
+            for s in [s for s in first if s not in covers]:
+                drop(s, pick_item(s), centres[0] if n_piles else None, _spread(cfg, n_first))
+            for c in covers:  # the second wave: laid flat over the settled target (`cover_target`)
+                items[c], used[c], wave[c] = pick_item(c, longer), True, 1
         for s in second:
             drop(s, pick_item(s), centres[1], _spread(cfg, len(second)))
         if not nlos:  # LOS: the target comes last, scattered or onto the pile
@@ -260,6 +288,23 @@ def top_height(geom_type: int, size: np.ndarray, pos: np.ndarray, rot: np.ndarra
     if geom_type == GEOM_CAPSULE:
         return float(pos[2] + size[0] + size[1] * abs(rot[2, 2]))
     return float(pos[2] + size[0])
+
+
+def drop_onto(drop: Drop, scene: Scene, qpos: np.ndarray, rng, cfg) -> np.ndarray:
+    """(M, 7) poses of the second wave: each object dropped from a random pose over the first
+    pile's centre (N(centre, σ of a pile of the wave's size)), just clear of the bounding spheres
+    of the settled first wave (`scene`'s active slots) and of the wave's earlier objects, so that
+    the rest of a buried target's pile falls onto it (§7)."""
+    qpos = np.array(qpos, float).reshape(-1, 7)
+    placer = _Placer(rng, cfg.workspace.lower, cfg.workspace.upper)
+    for j in np.flatnonzero(scene.active):
+        placer.add(np.asarray(scene.pos[j], float), LIBRARY[int(drop.items[j])].rbound)
+    later = np.flatnonzero(drop.wave == 1)
+    for c in later:
+        qpos[c, :3] = placer.place(LIBRARY[int(drop.items[c])].rbound, drop.piles[0],
+                                   _spread(cfg, len(later)), candidates=1)
+        qpos[c, 3:] = _random_quat(rng)
+    return qpos
 
 
 def cover_target(drop: Drop, scene: Scene, qpos: np.ndarray, rng) -> np.ndarray:
