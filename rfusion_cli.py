@@ -322,11 +322,13 @@ def build_parser() -> argparse.ArgumentParser:
                       help="where the figure goes (default: %(default)s)")
     demo.set_defaults(func=cmd_demo)
 
-    from envs.scenes import CATEGORIES, TRAIN
+    from envs.scenes import EVAL_CATEGORIES, TRAIN
     scenes = sub.add_parser("scenes", help="generate a bank of settled scenes (.npz)")
     _add_config_args(scenes)
-    scenes.add_argument("--category", required=True, choices=[TRAIN, *CATEGORIES],
-                        help="'train' (§6.2) or an evaluation category of Fig. 7")
+    scenes.add_argument("--category", required=True, choices=[TRAIN, *EVAL_CATEGORIES],
+                        help="'train' (§6.2), an evaluation category of Fig. 7 (NLOS targets "
+                             "under flat covers) or an NLOS one with '_buried' (the target "
+                             "buried by the drop itself, generator version 2)")
     scenes.add_argument("--count", type=int, required=True, help="number of scenes")
     scenes.add_argument("--seed", type=int, default=0, help="bank seed (default: %(default)s)")
     scenes.add_argument("--out", type=Path, required=True, help="output .npz path")

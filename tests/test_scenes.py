@@ -1,5 +1,6 @@
 """Scenes: object library, settling and its check, categories, banks and the shipped banks."""
 
+import dataclasses
 import json
 import zipfile
 from pathlib import Path
@@ -11,7 +12,9 @@ import numpy as np
 import pytest
 
 from envs.scenes import (
+    BURIED_CATEGORIES,
     CATEGORIES,
+    EVAL_CATEGORIES,
     LIBRARY,
     TRAIN,
     BankError,
@@ -20,6 +23,7 @@ from envs.scenes import (
     check_settled,
     drops,
     generate_bank,
+    generator_version,
     library,
     load_bank,
     sample_drop,
@@ -72,7 +76,7 @@ def test_model_geoms_are_the_library_items_slot_for_slot():
         assert model.body_mass[1 + j] == pytest.approx(it.mass)
 
 
-@pytest.mark.parametrize("category", [TRAIN, *CATEGORIES])
+@pytest.mark.parametrize("category", [TRAIN, *EVAL_CATEGORIES])
 def test_drops_are_deterministic_and_start_without_interpenetration(category):
     a, b = (sample_drop(category, 7, 2, 1, CFG) for _ in range(2))
     np.testing.assert_array_equal(a.qpos, b.qpos)
@@ -128,7 +132,25 @@ def _first_hit(model, data, origin, point):
     return int(geomid[0]) - 1   # slot, -1 for the table, -2 for nothing
 
 
-@pytest.mark.parametrize("category", CATEGORIES)
+def _target_points(bank, i, rng, n=24):
+    t = int(bank.target[i])
+    return bank.pos[i, t] + visibility._interior_points(
+        rng, int(bank.geom_type[i, t]), bank.size[i, t], n) @ bank.rot[i, t].T
+
+
+def _seen_from_the_camera_grid(bank, i, rng):
+    """Share of the rays from the generator's camera grid (within a top-down camera's view cone)
+    to fresh points inside scene i's target that MuJoCo's mj_ray finds meeting the target first."""
+    model, data = _mj_scene(bank, i)
+    cone = visibility.view_cone_cos(CFG)
+    t = int(bank.target[i])
+    return np.mean([_first_hit(model, data, c, p) == t
+                    for c in visibility.camera_positions(CFG).astype(np.float64)
+                    for p in _target_points(bank, i, rng)
+                    if -(p - c)[2] >= cone * np.linalg.norm(p - c)])
+
+
+@pytest.mark.parametrize("category", EVAL_CATEGORIES)
 def test_shipped_nlos_targets_are_hidden_and_los_targets_seen_by_mujocos_ray_caster(category):
     """Independent of the generator's JAX ray caster: MuJoCo's mj_ray, other target points.
 
@@ -136,27 +158,60 @@ def test_shipped_nlos_targets_are_hidden_and_los_targets_seen_by_mujocos_ray_cas
     reach box's top and bottom), and hidden means no ray of the generator's sample of 64 target
     points: another sample may find a sliver (about 1 NLOS scene in 15 shows a grazing ray to
     under 1% of 24 fresh points), so this allows slivers below 1% in at most 2 of 10 scenes."""
-    bank = load_bank(DATA / f"eval_{category}.npz", expect_category=category)
+    bank = load_bank(DATA / f"eval_{category}.npz", expect_category=category, cfg=CFG)
+    assert bank.header["generator_version"] == generator_version(category)
     rng = np.random.default_rng(0)
-    cone = visibility.view_cone_cos(CFG)
     hi = CFG.workspace.reach_upper
     slivers = 0
     for i in range(10):
-        model, data = _mj_scene(bank, i)
-        t = int(bank.target[i])
-        pts = bank.pos[i, t] + visibility._interior_points(
-            rng, int(bank.geom_type[i, t]), bank.size[i, t], 24) @ bank.rot[i, t].T
         if category.startswith("nlos"):  # the generator's camera grid, other target points
-            seen = [_first_hit(model, data, c, p) == t
-                    for c in visibility.camera_positions(CFG).astype(np.float64) for p in pts
-                    if -(p - c)[2] >= cone * np.linalg.norm(p - c)]
-            assert np.mean(seen) < 0.01, (i, np.mean(seen))
-            slivers += any(seen)
+            seen = _seen_from_the_camera_grid(bank, i, rng)
+            assert seen < 0.01, (i, seen)
+            slivers += seen > 0
         else:
+            model, data = _mj_scene(bank, i)
+            t = int(bank.target[i])
             c = np.array([bank.pos[i, t, 0], bank.pos[i, t, 1], hi[2]])
-            seen = np.mean([_first_hit(model, data, c, p) == t for p in pts])
+            seen = np.mean([_first_hit(model, data, c, p) == t
+                            for p in _target_points(bank, i, rng)])
             assert seen >= CFG.scenes.los_visible - 0.15, (i, seen)
     assert slivers <= 2, slivers
+
+
+@pytest.fixture(scope="module")
+def buried_bank():
+    """Two buried one-pile scenes, and the second regenerated alone, with the flat covers'
+    placement disabled (seed 261207: 0 and 4 re-drops, cheap)."""
+    def no_covers(*args):
+        raise AssertionError("a buried scene must not lay covers (cover_target)")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(banks, "cover_target", no_covers)
+        return [generate_bank("nlos_one_pile_buried", n, 261207, SMALL, backend="rollout",
+                              settle_steps=SHORT, start=start) for n, start in ((2, 0), (1, 1))]
+
+
+def test_buried_scenes_are_deterministic_hidden_and_drop_the_pile_onto_the_target(buried_bank):
+    """Buried NLOS scenes (generator version 2) regenerate bit for bit, lay no covers, and their
+    targets are hidden from the whole camera grid by MuJoCo's mj_ray; in the drop the target
+    rests on the table at the pile centre, two large boxes fall flat straight onto it and the
+    rest of the pile waits for the second wave (`drop_onto`), not for `cover_target`."""
+    a, again = buried_bank
+    for k in banks.BANK_ARRAYS:
+        np.testing.assert_array_equal(getattr(again, k)[0], getattr(a, k)[1], err_msg=k)
+    assert a.header["generator_version"] == banks.GENERATOR_VERSION == 2
+    rng = np.random.default_rng(1)
+    for i in range(a.num_scenes):
+        assert _seen_from_the_camera_grid(a, i, rng) < 0.01, i
+        drop = sample_drop("nlos_one_pile_buried", 261207, i, int(a.attempts[i]), SMALL)
+        np.testing.assert_array_equal(np.where(drop.used, drop.items, -1), a.item[i])
+        t, first = drop.target, np.flatnonzero(drop.used & (drop.wave == 0))
+        covers = [j for j in first if j != t]
+        assert len(covers) == drops.NLOS_COVERS and drop.qpos[t, 2] < 0.05
+        for c in covers:   # straight above the target, lying flat (body z up)
+            assert np.linalg.norm(drop.qpos[c, :2] - drop.qpos[t, :2]) < 0.05
+            assert drop.qpos[c, 2] > drop.qpos[t, 2]
+            assert abs(drop.qpos[c, 4]) < 1e-9 and abs(drop.qpos[c, 5]) < 1e-9
+        assert np.sum(drop.wave == 1) == int(drop.used.sum()) - 1 - drops.NLOS_COVERS
 
 
 def test_shipped_tags_sit_on_the_surface_with_tangent_dipoles():
@@ -297,6 +352,7 @@ def test_shipped_banks_regenerate_from_their_seeds():
         h = bank.header
         i = int(np.argmin(bank.attempts))
         again = generate_bank(h["category"], 1, h["seed"], CFG, backend=h["backend"], start=i)
+        assert again.header["generator_version"] == h["generator_version"] == 1
         for k in ("item", "active", "target", "attempts", "geom_type"):
             np.testing.assert_array_equal(getattr(again, k)[0], getattr(bank, k)[i], err_msg=k)
         for k in ("pos", "rot", "tag_pos", "tag_axis"):
@@ -349,3 +405,40 @@ def test_rollout_and_mjx_settle_into_physically_equivalent_piles():
     assert abs(r["height"] - m["height"]) < 0.008, stats
     assert abs(r["top"] - m["top"]) < 0.02, stats
     assert abs(r["spread"] - m["spread"]) < 0.25 * r["spread"], stats
+
+
+def test_banks_record_and_are_checked_against_their_categorys_generator_version(
+        buried_bank, small_bank, tmp_path):
+    """Version 2 banks of a buried category load; one claiming version 1, or a flat-cover
+    category's (version 1) bank claiming version 2, is refused naming the field."""
+    path = save_bank(buried_bank[0], tmp_path / "buried.npz")
+    _assert_banks_equal(load_bank(path, expect_category="nlos_one_pile_buried"), buried_bank[0])
+    assert [generator_version(c) for c in (TRAIN, *EVAL_CATEGORIES)] == \
+        [1] * (1 + len(CATEGORIES)) + [2] * len(BURIED_CATEGORIES)
+    for src, version in ((path, 1), (small_bank[1], 2)):
+        bad = _rewrite(src, tmp_path / "bad.npz", _set_header("generator_version", version))
+        with pytest.raises(BankError, match="field 'header.generator_version'"):
+            load_bank(bad)
+
+
+def test_burial_measure_counts_the_items_over_a_target_and_its_depth():
+    """benchmarks/burial.py on a hand-made scene: a 4 cm tall box under a 2 cm board that
+    overhangs it (1 item above, 2 cm deep everywhere), a ball beside it that is not above it."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("burial", ROOT / "benchmarks" / "burial.py")
+    burial = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(burial)
+    f32 = lambda x: np.asarray([x], np.float32)  # noqa: E731
+    bank = banks.Bank(
+        header={"category": "nlos_one_pile"},
+        geom_type=np.asarray([[GEOM_BOX, GEOM_BOX, GEOM_SPHERE]], np.int32),
+        size=f32([[0.05, 0.03, 0.02], [0.10, 0.08, 0.01], [0.04, 0.0, 0.0]]),
+        pos=f32([[0.0, 0.0, 0.02], [0.01, 0.0, 0.05], [0.2, 0.0, 0.04]]),
+        rot=f32(np.tile(np.eye(3), (3, 1, 1))), active=np.ones((1, 3), bool),
+        item=np.zeros((1, 3), np.int32), tag_pos=f32(np.zeros((3, 3))),
+        tag_axis=f32(np.zeros((3, 3))), target=np.zeros(1, np.int32),
+        attempts=np.zeros(1, np.int32))
+    above, depth = burial.burial(bank, 0, 32, np.random.default_rng(0))
+    assert above == 1 and depth == pytest.approx(0.02, abs=1e-6)
+    board_gone = dataclasses.replace(bank, active=np.array([[True, False, True]]))
+    assert burial.burial(board_gone, 0, 32, np.random.default_rng(0)) == (0, 0.0)
