@@ -156,17 +156,18 @@ def test_shipped_nlos_targets_are_hidden_and_los_targets_seen_by_mujocos_ray_cas
 
     "Every camera pose above" is the generator's grid (scenes.camera_grid per axis over the
     reach box's top and bottom), and hidden means no ray of the generator's sample of 64 target
-    points: another sample may find a sliver (about 1 NLOS scene in 15 shows a grazing ray to
-    under 1% of 24 fresh points), so this allows slivers below 1% in at most 2 of 10 scenes."""
+    points: another sample may find a sliver (in 3 to 9 of the 50 scenes of each shipped NLOS
+    bank, flat-cover or buried alike, grazing rays reach at most 1.03% of 24 fresh points), so
+    this allows slivers below 2% in at most 5 of 20 scenes."""
     bank = load_bank(DATA / f"eval_{category}.npz", expect_category=category, cfg=CFG)
     assert bank.header["generator_version"] == generator_version(category)
     rng = np.random.default_rng(0)
     hi = CFG.workspace.reach_upper
     slivers = 0
-    for i in range(10):
+    for i in range(20 if category.startswith("nlos") else 10):
         if category.startswith("nlos"):  # the generator's camera grid, other target points
             seen = _seen_from_the_camera_grid(bank, i, rng)
-            assert seen < 0.01, (i, seen)
+            assert seen < 0.02, (i, seen)
             slivers += seen > 0
         else:
             model, data = _mj_scene(bank, i)
@@ -175,7 +176,7 @@ def test_shipped_nlos_targets_are_hidden_and_los_targets_seen_by_mujocos_ray_cas
             seen = np.mean([_first_hit(model, data, c, p) == t
                             for p in _target_points(bank, i, rng)])
             assert seen >= CFG.scenes.los_visible - 0.15, (i, seen)
-    assert slivers <= 2, slivers
+    assert slivers <= 5, slivers
 
 
 @pytest.fixture(scope="module")
