@@ -25,7 +25,8 @@ BURIED = "_buried"       # suffix: the NLOS category with its target buried by t
 BURIED_CATEGORIES = tuple(c + BURIED for c in CATEGORIES if c.startswith("nlos"))
 EVAL_CATEGORIES = (*CATEGORIES, *BURIED_CATEGORIES)
 NLOS_TARGET_MAX = 0.10   # NLOS targets: items at most this long (m), not balls (they roll out)
-NLOS_COVERS = 2          # NLOS: flat boxes laid over the target (§7: hidden by a larger item),
+NLOS_COVERS = 2          # NLOS: flat boxes laid (buried: dropped) over the target (§7: hidden
+                         # by a larger item),
 NLOS_COVER_WIDTH = 0.10  # each at least this wide (m) in its narrower direction
 NLOS_OVER_SPREAD = 0.01  # buried: σ of the covers' drop points about the target (m)
 NLOS_MIN_DISTRACTORS = 10  # NLOS piles hold 10-15 items (§9.5: "similar number of items")
