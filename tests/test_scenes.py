@@ -182,12 +182,12 @@ def test_shipped_nlos_targets_are_hidden_and_los_targets_seen_by_mujocos_ray_cas
 @pytest.fixture(scope="module")
 def buried_bank():
     """Two buried one-pile scenes, and the second regenerated alone, with the flat covers'
-    placement disabled (seed 261207: 0 and 4 re-drops, cheap)."""
+    placement disabled (seed 261209: 1 and 2 re-drops, cheap)."""
     def no_covers(*args):
         raise AssertionError("a buried scene must not lay covers (cover_target)")
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(banks, "cover_target", no_covers)
-        return [generate_bank("nlos_one_pile_buried", n, 261207, SMALL, backend="rollout",
+        return [generate_bank("nlos_one_pile_buried", n, 261209, SMALL, backend="rollout",
                               settle_steps=SHORT, start=start) for n, start in ((2, 0), (1, 1))]
 
 
@@ -203,7 +203,7 @@ def test_buried_scenes_are_deterministic_hidden_and_drop_the_pile_onto_the_targe
     rng = np.random.default_rng(1)
     for i in range(a.num_scenes):
         assert _seen_from_the_camera_grid(a, i, rng) < 0.01, i
-        drop = sample_drop("nlos_one_pile_buried", 261207, i, int(a.attempts[i]), SMALL)
+        drop = sample_drop("nlos_one_pile_buried", 261209, i, int(a.attempts[i]), SMALL)
         np.testing.assert_array_equal(np.where(drop.used, drop.items, -1), a.item[i])
         t, first = drop.target, np.flatnonzero(drop.used & (drop.wave == 0))
         covers = [j for j in first if j != t]

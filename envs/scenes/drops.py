@@ -185,7 +185,7 @@ def sample_drop(category: str, seed: int, index: int, attempt: int, cfg) -> Drop
     small target (<= NLOS_TARGET_MAX long) flat at a pile's centre, drop the rest of the pile
     around it and, once settled, lay two larger flat boxes over it (`cover_target`); their buried
     versions (`BURIED_CATEGORIES`) drop those two boxes first, lying flat at a random yaw from
-    straight above the target, and the rest of the pile in a second wave from random poses over
+    straight above the target, and the rest of the pile in a second wave from random poses about
     the pile's centre onto the settled target (`drop_onto`).
 
     Args:
@@ -292,10 +292,11 @@ def top_height(geom_type: int, size: np.ndarray, pos: np.ndarray, rot: np.ndarra
 
 
 def drop_onto(drop: Drop, scene: Scene, qpos: np.ndarray, rng, cfg) -> np.ndarray:
-    """(M, 7) poses of the second wave: each object dropped from a random pose over the first
-    pile's centre (N(centre, σ of a pile of the wave's size)), just clear of the bounding spheres
-    of the settled first wave (`scene`'s active slots) and of the wave's earlier objects, so that
-    the rest of a buried target's pile falls onto it (§7)."""
+    """(M, 7) poses of the second wave: each object dropped from a random pose about the first
+    pile's centre onto the settled first wave (`scene`'s active slots), at the lowest of a few
+    drop points (N(centre, σ of a pile of the wave's size)) clear of the bounding spheres of what
+    lies there and of the wave's earlier objects, as the first wave is dropped, so that the rest
+    of a buried target's pile falls onto it in a compact heap (§7)."""
     qpos = np.array(qpos, float).reshape(-1, 7)
     placer = _Placer(rng, cfg.workspace.lower, cfg.workspace.upper)
     for j in np.flatnonzero(scene.active):
@@ -303,7 +304,7 @@ def drop_onto(drop: Drop, scene: Scene, qpos: np.ndarray, rng, cfg) -> np.ndarra
     later = np.flatnonzero(drop.wave == 1)
     for c in later:
         qpos[c, :3] = placer.place(LIBRARY[int(drop.items[c])].rbound, drop.piles[0],
-                                   _spread(cfg, len(later)), candidates=1)
+                                   _spread(cfg, len(later)))
         qpos[c, 3:] = _random_quat(rng)
     return qpos
 
