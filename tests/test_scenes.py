@@ -156,8 +156,8 @@ def test_shipped_nlos_targets_are_hidden_and_los_targets_seen_by_mujocos_ray_cas
 
     "Every camera pose above" is the generator's grid (scenes.camera_grid per axis over the
     reach box's top and bottom), and hidden means no ray of the generator's sample of 64 target
-    points: another sample may find a sliver (in 3 to 9 of the 50 scenes of each shipped NLOS
-    bank, flat-cover or buried alike, grazing rays reach at most 1.03% of 24 fresh points), so
+    points: another sample may find a sliver (in 4 to 6 of the 50 scenes of each shipped NLOS
+    bank, flat-cover or buried alike, grazing rays reach at most 1.4% of 24 fresh points), so
     this allows slivers below 2% in at most 5 of 20 scenes."""
     bank = load_bank(DATA / f"eval_{category}.npz", expect_category=category, cfg=CFG)
     assert bank.header["generator_version"] == generator_version(category)
