@@ -1,7 +1,7 @@
 """The `rfusion` command line: the one entry point above every package.
 
     rfusion demo   [--policy PATH] [--ggcnn PATH] [--set KEY=VALUE ...] [--episodes N]
-                   [--scene N] [--seed S] [--out DIR]
+                   [--scene N] [--targets N] [--seed S] [--out DIR]
     rfusion config [--config PATH] [--set KEY=VALUE ...]
     rfusion train  [--config PATH] [--set KEY=VALUE ...] (--out RUN_DIR | --resume RUN_DIR)
     rfusion sweep  [--config PATH] [--set KEY=VALUE ...] [--grid KEY=V1,V2,... ...] [--seeds N]
@@ -9,7 +9,8 @@
     rfusion train-grasp [--config PATH] [--set KEY=VALUE ...] (--out RUN_DIR | --resume RUN_DIR)
     rfusion eval   [--policy PATH] [--no-vision-policy PATH] [--bank PATH ...]
                    [--methods rfusion,array,no_rl_vision,rl_no_vision,no_rotation,random]
-                   [--orientation-scenes N] [--seed S] --out DIR
+                   [--orientation-scenes N] [--retrieval [--targets N] [--retrieval-scenes N]]
+                   [--seed S] --out DIR
     rfusion scenes --category CATEGORY|train --count N --seed S --out PATH.npz [--backend B]
     rfusion run    --robot sim|ur5e [--config PATH] [--set hardware.host=ADDRESS] [--dry-run]
     rfusion replay SESSION
@@ -57,6 +58,7 @@ def cmd_demo(args) -> int:
     import jax
     import numpy as np
 
+    from agents.evaluation.ordered import demo_ordered, parse_targets
     from agents.evaluation.retrieval import GRASPING, demo_retrieval
     from agents.search.baselines import array_scan
     from agents.search.dqn import greedy_policy, load_policy
@@ -68,6 +70,7 @@ def cmd_demo(args) -> int:
 
     if args.episodes < 1:
         raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
+    targets = parse_targets(args.targets)
     cfg, network, params, header = load_policy(args.policy)
     cfg = with_sections(cfg, load_config(DEFAULT_CONFIG), GRASPING, args.overrides)
     env = SearchEnv(cfg)
@@ -113,6 +116,15 @@ def cmd_demo(args) -> int:
 
     bank = load_bank(REPO_ROOT / "data" / "eval_nlos_two_piles.npz",
                      expect_category="nlos_two_piles")
+    if targets > 1:
+        print(f"3. Retrieve {targets} items in order (§2) from NLOS two-pile scene {args.scene}, "
+              f"re-using the carved cloud and the valid readings between them, with the policy "
+              f"and GG-CNN ({args.ggcnn}) (compiling ...)", flush=True)
+        items = demo_ordered(cfg, network, params, args.ggcnn, bank, args.scene, targets,
+                             jax.random.PRNGKey(args.seed), lambda line: print(line, flush=True))
+        print(f"   retrieved {sum(r['success'] for r in items)} of {targets} items in "
+              f"{sum(r['picks'] for r in items)} picks")
+        return 0
     print(f"3. Localize, declutter and retrieve (§5) on NLOS two-pile scene {args.scene}, with "
           f"the policy and GG-CNN ({args.ggcnn}) (compiling ...)", flush=True)
     result = demo_retrieval(cfg, network, params, args.ggcnn, bank, args.scene,
@@ -263,8 +275,15 @@ def cmd_eval(args) -> int:
     from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
     from agents.evaluation.evaluate import run_eval
+    from agents.evaluation.ordered import parse_targets
     banks = args.bank or sorted((REPO_ROOT / "data").glob("eval_*.npz"))
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    targets = parse_targets(args.targets)
+    if args.retrieval_scenes is not None and args.retrieval_scenes < 1:
+        raise ValueError(f"--retrieval-scenes must be at least 1, got {args.retrieval_scenes}")
+    if args.retrieval and targets > 1:  # every list drawn before anything is computed
+        from agents.evaluation.ordered import target_lists
+        target_lists(banks, targets, args.seed, args.retrieval_scenes)
     with Progress(SpinnerColumn(), TextColumn("[bold]eval"), TextColumn("{task.description}"),
                   TimeElapsedColumn()) as bar:
         task = bar.add_task("loading")
@@ -272,14 +291,24 @@ def cmd_eval(args) -> int:
                           tuple(args.overrides), no_vision_policy=args.no_vision_policy,
                           orientation_scenes=args.orientation_scenes, episodes=args.episodes,
                           progress=lambda msg: bar.update(task, description=msg))
-        if args.retrieval:
+        if args.retrieval and targets > 1:
+            from agents.evaluation.ordered import add_ordered, run_ordered_eval
+            from rfusion_jax.config import load_config
+            ordered = run_ordered_eval(
+                load_config(DEFAULT_CONFIG, args.overrides), args.policy, args.ggcnn, banks,
+                targets, args.seed, Path(args.out) / "retrieval",
+                progress=lambda msg: bar.update(task, description=msg),
+                scenes=args.retrieval_scenes)
+            add_ordered(args.out, ordered)
+        elif args.retrieval:
             from agents.evaluation.report import add_retrieval
             from agents.evaluation.retrieval import run_retrieval_eval
             from rfusion_jax.config import load_config
             retrieval = run_retrieval_eval(
                 load_config(DEFAULT_CONFIG, args.overrides), args.policy, args.ggcnn, banks,
                 args.seed, Path(args.out) / "retrieval",
-                progress=lambda msg: bar.update(task, description=msg))
+                progress=lambda msg: bar.update(task, description=msg),
+                scenes=args.retrieval_scenes)
             add_retrieval(args.out, retrieval)
             result["retrieval"] = json.loads((Path(args.out) / "summary.json").read_text())[
                 "retrieval"]
@@ -289,11 +318,20 @@ def cmd_eval(args) -> int:
         print(f"{name:<13} {r['n']:>5} {100 * r['median_error_m']:>9.2f}cm "
               f"{100 * r['p90_error_m']:>6.1f}cm {r['median_travel_m']:>12.2f} m "
               f"{r['median_vantage_points']:>8.0f} {100 * r['success_rate']:>7.0f}%")
+    print("banks: " + ", ".join(f"{b['path']} ({b['category']}, {b['scenes']} scenes, bank "
+                                f"seed {b['seed']}, generator v{b['generator_version']})"
+                                for b in result["bank"]) + f"; seed {args.seed}")
+
+    def picks(r):
+        return ("no success" if r["median_picks"] is None else
+                f"median picks {r['median_picks']:.1f}, p90 {r['p90_picks']:.1f}")
     for cat, r in result.get("retrieval", {}).items():
-        picks = ("no success" if r["median_picks"] is None else
-                 f"median picks {r['median_picks']:.1f}, p90 {r['p90_picks']:.1f}")
+        v = r["vision_only"]
         print(f"retrieval {cat:<20} n {r['n']:>3}  success {100 * r['success_rate']:>4.0f}%  "
-              f"{picks}")
+              f"{picks(r)}  | vision-only: success {100 * v['success_rate']:.0f}%, {picks(v)}")
+    if args.retrieval and targets > 1:
+        from agents.evaluation.ordered import ordered_lines
+        print("\n".join(ordered_lines(ordered)))
     print(f"summary: {Path(args.out) / 'summary.json'}; report: {Path(args.out) / 'report.md'}")
     return 0
 
@@ -317,6 +355,9 @@ def build_parser() -> argparse.ArgumentParser:
                       help="GG-CNN weights (default: the shipped ones)")
     demo.add_argument("--scene", type=int, default=13,
                       help="NLOS two-pile scene retrieved in step 3 (default: %(default)s)")
+    demo.add_argument("--targets", default="1", metavar="N",
+                      help="step 3 retrieves N items of the scene in order, re-using the carved "
+                           "cloud and valid readings between them (default: %(default)s)")
     demo.add_argument("--seed", type=int, default=0, help="PRNG seed (default: %(default)s)")
     demo.add_argument("--out", type=Path, default=Path("runs/demo"),
                       help="where the figure goes (default: %(default)s)")
@@ -386,6 +427,13 @@ def build_parser() -> argparse.ArgumentParser:
                          "vision-only baseline) into OUT/retrieval and the report")
     ev.add_argument("--ggcnn", type=Path, default=REPO_ROOT / "checkpoints" / "ggcnn.msgpack",
                     help="GG-CNN weights for --retrieval (default: the shipped ones)")
+    ev.add_argument("--targets", default="1", metavar="N",
+                    help="with --retrieval: retrieve N items of each scene in order (the "
+                         "designated target, then N-1 others drawn with the seed), re-using "
+                         "and from scratch, instead of Fig. 10, 14 and Table 2 (default: "
+                         "%(default)s)")
+    ev.add_argument("--retrieval-scenes", type=int, default=None, metavar="N",
+                    help="with --retrieval: the first N scenes of each bank (default: all)")
     ev.add_argument("--orientation-scenes", type=int, default=20,
                     help="scenes per bank for Table 1, at each of 6 tag orientations "
                          "(0: skip; default: %(default)s)")

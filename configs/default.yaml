@@ -128,6 +128,8 @@ retrieval:  # retrieval loop
   max_picks: 12  # grasp attempts of one episode before it counts as failed
   max_localizations: 3  # localization rounds of one episode (the first plus re-localizations after the target moved), §5
   settle_steps: 500  # physics steps the rest re-settles for after a lift (MuJoCo C rollout)
+  carry_readings: 6  # ordered multi-item retrieval: at most this many readings of a later item's tag, the newest valid ones taken at earlier vantage points, start its localization round
+  resettle_radius: 0.15  # ordered multi-item retrieval: after a lift the carved cloud is restored within this x-y distance of the grasp, where the pile may have re-settled (m)
 
 train:  # DQN training
   seed: 0  # PRNG seed

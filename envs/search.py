@@ -375,6 +375,43 @@ class SearchEnv:
             s, _ = jax.lax.scan(more, s, jax.random.split(k_more, cfg.env.start_points - 1))
         return s, self.observation(s)
 
+    def resume(self, key: jax.Array, task: Task, prior: SearchState
+               ) -> tuple[SearchState, jax.Array]:
+        """A localization round that starts from what earlier rounds left (ordered multi-item
+        retrieval, envs/ordered.py) rather than from nothing: `prior`'s table plane and carved
+        cloud, and the readings in its first `prior.t` slots (readings of this task's tag taken
+        at earlier vantage points and still valid), then a first vantage point at
+        `prior.wrist`, `prior.yaw`. The violation counts are recounted from those readings
+        (Eq. 2); the clusters, the estimate, the stopping rule's history and the travel start
+        afresh, so the rule still needs `localize.stop_consecutive` new readings.
+
+        Args:
+          key: PRNG key of the first vantage point's reading, view and fusion.
+          task: the `Task` (scene now, and the tag to localize).
+          prior: a `SearchState` (its task unused) with wrist, yaw, plane, possible and, in
+            slots [0, t) of tx, rx, round_trip and valid, the carried readings; t must leave
+            at least one slot free.
+
+        Returns:
+          (state, obs) after that first vantage point, as `reset` returns them.
+        """
+        s = self.blank_state(task, prior.wrist, prior.yaw)
+        kept = prior.valid & (jnp.arange(prior.valid.shape[0]) < prior.t)
+        points = voxel_centres(self.grid)
+
+        def count(violations, i):
+            reading = RangeReading(round_trip=prior.round_trip[i], snr_db=jnp.zeros(()),
+                                   valid=kept[i])
+            return add_reading(violations, points, prior.tx[i], prior.rx[i], reading,
+                               self.tolerance), None
+        violations, _ = jax.lax.scan(count, s.violations, jnp.arange(kept.shape[0]))
+        s = s.replace(t=prior.t, plane=prior.plane, possible=prior.possible,
+                      violations=violations, wrists=prior.wrists, yaws=prior.yaws,
+                      tx=prior.tx, rx=prior.rx, round_trip=jnp.where(kept, prior.round_trip, 0.0),
+                      valid=kept)
+        s = self._measure(key, s, prior.wrist, prior.yaw)
+        return s, self.observation(s)
+
     def clip_to_reach(self, target: jax.Array) -> jax.Array:
         """A wrist target clipped to the reach box (docs/architecture.md §2)."""
         ws = self.cfg.workspace

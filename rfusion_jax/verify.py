@@ -13,7 +13,8 @@ All take arrays (jittable, vmappable, numpy-friendly): one reading, or the readi
 poses along a leading axis.
 
 Offers `hold_verified` and `any_hold_verified` (a lifted reading), `hold_decided` (an unreadable
-hold, from beside the pile) and `target_moved` (before a retry).
+hold, from beside the pile), `target_moved` (before a retry) and `reading_changed` (a later
+item's tag across an earlier item's lifts).
 """
 
 from __future__ import annotations
@@ -68,6 +69,26 @@ def target_moved(reading: RangeReading, estimate: jax.Array, tx: jax.Array, rx: 
     """
     predicted = round_trip_distance(jnp.asarray(estimate), jnp.asarray(tx), jnp.asarray(rx))
     return reading.valid & (jnp.abs(reading.round_trip - predicted) > tolerance)
+
+
+def reading_changed(before: RangeReading, after: RangeReading, tolerance: float) -> jax.Array:
+    """() bool: a tag read twice from one pose (same antennas, same yaw) may have moved in
+    between (ordered multi-item retrieval: a later item's tag across the lifts of an earlier
+    one). True when either reading is invalid (no evidence that it stayed) or their round
+    trips differ by more than `tolerance` (the `target_moved` test with the first reading in
+    place of an estimate's round trip).
+
+    Args:
+      before: `RangeReading` taken first (() round_trip in m, valid).
+      after: `RangeReading` taken later from the same pose.
+      tolerance: largest round-trip difference still counted as unmoved (m, config
+        retrieval.relocalize_tolerance).
+
+    Returns:
+      () bool, True when the tag may have moved.
+    """
+    return ~(before.valid & after.valid) | (
+        jnp.abs(after.round_trip - before.round_trip) > tolerance)
 
 
 def any_hold_verified(readings: RangeReading, fingertip: jax.Array, tx: jax.Array,

@@ -212,6 +212,7 @@ def run_eval(policy_path, bank_paths, methods, seed: int, out_dir,
                            for i, d in enumerate(TAG_ORIENTATIONS_DEG)}
     result = {"methods": {m: summary(info) for m, info in infos.items()},
               "bank": [{"path": repo_relative(p), "category": bk.category, "scenes": bk.num_scenes,
+                        "seed": bk.header["seed"],
                         "generator_version": bk.header["generator_version"]}
                        for p, bk in zip(bank_paths, banks)],
               "commit": _git_commit(), "config_hash": config_hash(cfg), "seed": seed,

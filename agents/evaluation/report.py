@@ -320,8 +320,9 @@ def render_report(out_dir) -> str:
     lines = ["# RFusion in simulation: our numbers beside the paper's", "",
              f"Commit `{summary['commit'] or 'unknown'}`, config hash `{summary['config_hash']}`, "
              f"seed {summary['seed']}; banks: "
-             + ", ".join(f"{b['category']} ({b['scenes']} scenes, generator v"
-                         f"{b['generator_version']})" for b in summary["bank"]) + ".", "",
+             + ", ".join(f"{b.get('path', '?')}: {b['category']} ({b['scenes']} scenes, bank "
+                         f"seed {b.get('seed', '?')}, generator v{b['generator_version']})"
+                         for b in summary["bank"]) + ".", "",
              "Every number is recomputed from the JSON files beside this one "
              "(`agents/evaluation/report.py: render_report`); intervals are percentile-bootstrap "
              f"95% intervals over episodes ({BOOTSTRAP_RESAMPLES} resamples, paired where two "
@@ -507,10 +508,11 @@ def retrieval_rows(retrieval_dir) -> list[dict]:
         if f"rfusion.{c}.success" not in ep:
             continue
         ok = ep[f"rfusion.{c}.success"].astype(bool)
+        of_10 = RETRIEVAL["table2_successes_of_10"].get(c)  # None: a category of ours
         rows.append(_row(f"{c}: success rate", "§9.5, Table 2", float(ok.mean()),
-                         RETRIEVAL["table2_successes_of_10"][c] / 10, len(ok),
+                         None if of_10 is None else of_10 / 10, len(ok),
                          bootstrap_ci(np.mean, ok.astype(float)), "%"))
-        for m, label, paper in (("rfusion", "RFusion", RETRIEVAL["fig14_median_picks"][c]),
+        for m, label, paper in (("rfusion", "RFusion", RETRIEVAL["fig14_median_picks"].get(c)),
                                 ("vision_only", "vision-only mechanical search",  # [5]: piles
                                  RETRIEVAL["vision_only_median_picks"]
                                  if c.startswith("nlos") else None)):
@@ -563,14 +565,16 @@ def _episodes_problem(ep: dict[str, np.ndarray], groups: dict[str, tuple[str, ..
 
 def add_retrieval(out_dir, retrieval: dict) -> None:
     """Adds the retrieval evaluation (its files under `out_dir/retrieval`) to `summary.json`
-    (the "retrieval" entry: per category n, success rate, median and p90 picks),
+    (the "retrieval" entry: per category n, success rate, median and p90 picks, and the same
+    of the vision-only baseline on the same scenes),
     `report.json` and `report.md`."""
     out = Path(out_dir)
     summary = read_json(out / "summary.json", SUMMARY_SCHEMA)
     finite = lambda v: v if np.isfinite(v) else None  # noqa: E731  (no picks: nothing succeeded)
-    summary["retrieval"] = {c: {k: finite(r[k]) for k in ("n", "success_rate", "median_picks",
-                                                          "p90_picks")}
-                            for c, r in retrieval["table2"]["rfusion"].items()}
+    keys = ("n", "success_rate", "median_picks", "p90_picks")
+    summary["retrieval"] = {c: {**{k: finite(r[k]) for k in keys}, "vision_only": {
+        k: finite(retrieval["fig14"]["vision_only"][c][k]) for k in keys}}
+        for c, r in retrieval["fig14"]["rfusion"].items()}
     write_atomic(out / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
     report = read_json(out / "report.json", REPORT_SCHEMA)
     report["rows"] = [r for r in report["rows"] if not r["section"].startswith(

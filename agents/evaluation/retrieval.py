@@ -137,6 +137,16 @@ def retrieval_episodes(renv: RetrievalEnv, bank: Bank, estimates: np.ndarray, ke
     return _stack(rows)
 
 
+def first_scenes(bank: Bank, n: int | None) -> Bank:
+    """The bank cut to its first `n` scenes (all when n is None or not fewer)."""
+    import dataclasses
+    if n is None or n >= bank.num_scenes:
+        return bank
+    return dataclasses.replace(bank, header={**bank.header, "count": n}, **{
+        f.name: getattr(bank, f.name)[:n] for f in dataclasses.fields(bank)
+        if f.name != "header"})
+
+
 def injected_estimates(bank: Bank, error: float, seed: int) -> np.ndarray:
     """(N, 3) estimates exactly `error` from each scene's tag in a uniformly random direction
     (§8.3: errors added to the ground-truth location)."""
@@ -185,7 +195,8 @@ def _write_json(path: Path, data: dict) -> None:
 
 def run_retrieval_eval(cfg: Config | None, policy_path, ggcnn_path, bank_paths, seed: int,
                        out_dir, progress: Callable[[str], None] | None = None,
-                       planner: tuple[View, Plan] | None = None) -> dict:
+                       planner: tuple[View, Plan] | None = None,
+                       scenes: int | None = None) -> dict:
     """The whole retrieval evaluation; writes fig10/fig14/table2 .json/.png and
     `episodes.npz` under `out_dir` and returns the "retrieval" dict.
 
@@ -203,6 +214,7 @@ def run_retrieval_eval(cfg: Config | None, policy_path, ggcnn_path, bank_paths, 
       out_dir: directory the files are written to (created).
       progress: called with one-line progress messages, or None.
       planner: (view, plan) to use instead of GG-CNN, or None.
+      scenes: the first this many scenes of each bank; None: all.
 
     Returns:
       {"fig10", "fig14", "table2" (their JSON dicts), "files", "seed", "banks", "policy",
@@ -227,7 +239,7 @@ def run_retrieval_eval(cfg: Config | None, policy_path, ggcnn_path, bank_paths, 
     renv = RetrievalEnv(pcfg, grasp_intrinsics(pcfg))
     ours, vision, injected = {}, {}, {e: None for e in FIG10_ERRORS}
     for b, path in enumerate(bank_paths):
-        bank = load_bank(path)
+        bank = first_scenes(load_bank(path), scenes)
         if bank.category not in CATEGORIES:
             raise ValueError(f"{path}: retrieval needs an evaluation bank, got "
                              f"{bank.category!r}")

@@ -41,8 +41,15 @@ def rollout(env: SearchEnv, policy: Callable[[jax.Array, jax.Array], jax.Array],
       (T,) bool and `env.info`'s fields.
     """
     k_reset, k_run = jax.random.split(key)
-    state, obs = env.reset(k_reset, task)
+    return rollout_from(env, policy, k_run, *env.reset(k_reset, task), stopping_rule)
 
+
+def rollout_from(env: SearchEnv, policy: Callable[[jax.Array, jax.Array], jax.Array],
+                 key: jax.Array, state: SearchState, obs: jax.Array,
+                 stopping_rule: bool = True) -> tuple[SearchState, dict]:
+    """`rollout` from a given first (state, obs) (`env.reset`'s, or `env.resume`'s, which
+    starts from earlier rounds' carved cloud and readings): the policy steps until done or out
+    of slots; `key` is split once per remaining step. Returns as `rollout`."""
     def record(state):
         return {**env.info(state), "estimate": state.history[-1], "fresh": state.history_ok[-1]}
 
@@ -54,7 +61,7 @@ def rollout(env: SearchEnv, policy: Callable[[jax.Array, jax.Array], jax.Array],
 
     first = record(state)
     (state, _), steps = jax.lax.scan(body, (state, obs), jax.random.split(
-        k_run, env.cfg.env.max_vantage_points - env.cfg.env.start_points))
+        key, env.cfg.env.max_vantage_points - env.cfg.env.start_points))
     return state, jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, steps)
 
 

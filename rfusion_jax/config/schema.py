@@ -367,6 +367,12 @@ class RetrievalConfig(_Section):
                                     "re-localizations after the target moved), §5", lo=1)
     settle_steps: int = _field(500, "physics steps the rest re-settles for after a lift "
                                "(MuJoCo C rollout)", lo=1)
+    carry_readings: int = _field(6, "ordered multi-item retrieval: at most this many readings "
+                                 "of a later item's tag, the newest valid ones taken at earlier "
+                                 "vantage points, start its localization round", lo=0)
+    resettle_radius: float = _field(0.15, "ordered multi-item retrieval: after a lift the "
+                                    "carved cloud is restored within this x-y distance of the "
+                                    "grasp, where the pile may have re-settled (m)", lo=0.0)
 
 
 @_frozen
