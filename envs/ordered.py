@@ -149,13 +149,13 @@ class OrderedEnv:
 
     def prior(self, memory: Memory, position: int, wrist, yaw) -> SearchState:
         """The `SearchEnv.resume` prior of item `position`: the memory's plane and cloud and
-        the newest retrieval.carry_readings valid readings of its tag, at `wrist`, `yaw`."""
+        the newest retrieval.carry_readings valid readings of its tag (at most
+        env.max_vantage_points - localize.stop_consecutive, so that the stopping rule can
+        fire on new ones), at `wrist`, `yaw`."""
         senv = self.senv
         t_max = senv.cfg.env.max_vantage_points
-        carry = self.renv.cfg.retrieval.carry_readings
-        if carry > t_max - 2:
-            raise ValueError(f"retrieval.carry_readings={carry}: must leave the stopping rule "
-                             f"at least two of env.max_vantage_points={t_max} slots")
+        carry = min(self.renv.cfg.retrieval.carry_readings,   # room for the stopping rule
+                    t_max - senv.cfg.localize.stop_consecutive)
         tx, rx, rt = (a[-carry:] if carry else a[:0] for a in memory.readings.get(
             position, (np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))))
         n = len(rt)
