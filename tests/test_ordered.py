@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_retrieval import INTR, QUIET_RF, depth_planner, make_scene, view
 
 import rfusion_cli
 from agents.evaluation.ordered import choose_targets, parse_targets
@@ -21,7 +22,6 @@ from rfusion_jax.config import load_config
 from rfusion_jax.files import REPO_ROOT
 from rfusion_jax.types import RangeReading
 from rfusion_jax.verify import reading_changed
-from test_retrieval import INTR, QUIET_RF, depth_planner, make_scene, view
 
 SMOKE = load_config([REPO_ROOT / "configs/default.yaml", REPO_ROOT / "configs/smoke.yaml"])
 QUIET = dataclasses.replace(SMOKE, rf=QUIET_RF)
