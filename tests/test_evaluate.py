@@ -238,12 +238,19 @@ def test_retrieval_results_join_the_summary_and_the_report(evaluation, tmp_path)
     np.savez(out / "retrieval" / "episodes.npz",
              **{f"{m}.{c}.{k}": v for m in ("rfusion", "vision_only") for c, e in eps.items()
                 for k, v in e.items()}, **{"injected_1cm.efficiency": rng.random(20)})
-    add_retrieval(out, {"table2": {"rfusion": {c: picks_summary(e) for c, e in eps.items()}}})
+    vision = {c: {"success": rng.random(10) < 0.5, "picks": rng.integers(2, 9, 10)}
+              for c in eps}
+    add_retrieval(out, {"fig14": {"rfusion": {c: picks_summary(e) for c, e in eps.items()},
+                                  "vision_only": {c: picks_summary(e)
+                                                  for c, e in vision.items()}}})
     summary = json.loads((out / "summary.json").read_text())
-    ok = eps["nlos_one_pile"]["success"]
-    assert summary["retrieval"]["nlos_one_pile"]["success_rate"] == pytest.approx(ok.mean())
-    assert summary["retrieval"]["nlos_one_pile"]["median_picks"] == pytest.approx(
-        np.median(eps["nlos_one_pile"]["picks"][ok]))
+    for got, e in ((summary["retrieval"]["nlos_one_pile"], eps["nlos_one_pile"]),
+                   (summary["retrieval"]["nlos_one_pile"]["vision_only"],
+                    vision["nlos_one_pile"])):   # ours, and the baseline on the same scenes
+        ok = e["success"]
+        assert got["success_rate"] == pytest.approx(ok.mean())
+        assert got["median_picks"] == pytest.approx(np.median(e["picks"][ok]))
+        assert got["p90_picks"] == pytest.approx(np.percentile(e["picks"][ok], 90))
     rows = {r["quantity"]: r for r in json.loads((out / "report.json").read_text())["rows"]}
     for c in eps:  # each row beside the paper's own number for its scenario (Table 2, Fig. 10)
         assert rows[f"{c}: success rate"]["paper"] == RETRIEVAL["table2_successes_of_10"][c] / 10
