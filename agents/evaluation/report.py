@@ -522,6 +522,12 @@ def retrieval_rows(retrieval_dir) -> list[dict]:
             rows.append(_row(f"{c}: {label} median picks (successful episodes)",
                              "§9.3, Fig. 14", _median(picks) if len(picks) else None, paper,
                              int(good.sum()), ci, "picks"))
+            rows.append(_row(f"{c}: {label} p90 picks (successful episodes)", "§9.3, Fig. 14",
+                             _p90(picks) if len(picks) else None, None, int(good.sum()),
+                             bootstrap_ci(_p90, picks) if len(picks) > 1 else None, "picks"))
+        v = ep[f"vision_only.{c}.success"].astype(float)   # the baseline on the same scenes
+        rows.append(_row(f"{c}: vision-only mechanical search success rate", "§9.5, Table 2",
+                         float(v.mean()), None, len(v), bootstrap_ci(np.mean, v), "%"))
     for e in FIG10_ERRORS:
         key = f"injected_{100 * e:.0f}cm.efficiency"
         if key in ep:
