@@ -70,7 +70,7 @@ def cmd_demo(args) -> int:
 
     if args.episodes < 1:
         raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
-    targets = parse_targets(args.targets)
+    n_items = parse_targets(args.targets)
     cfg, network, params, header = load_policy(args.policy)
     cfg = with_sections(cfg, load_config(DEFAULT_CONFIG), GRASPING, args.overrides)
     env = SearchEnv(cfg)
@@ -116,13 +116,13 @@ def cmd_demo(args) -> int:
 
     bank = load_bank(REPO_ROOT / "data" / "eval_nlos_two_piles.npz",
                      expect_category="nlos_two_piles")
-    if targets > 1:
-        print(f"3. Retrieve {targets} items in order (§2) from NLOS two-pile scene {args.scene}, "
+    if n_items > 1:
+        print(f"3. Retrieve {n_items} items in order (§2) from NLOS two-pile scene {args.scene}, "
               f"re-using the carved cloud and the valid readings between them, with the policy "
               f"and GG-CNN ({args.ggcnn}) (compiling ...)", flush=True)
-        items = demo_ordered(cfg, network, params, args.ggcnn, bank, args.scene, targets,
+        items = demo_ordered(cfg, network, params, args.ggcnn, bank, args.scene, n_items,
                              jax.random.PRNGKey(args.seed), lambda line: print(line, flush=True))
-        print(f"   retrieved {sum(r['success'] for r in items)} of {targets} items in "
+        print(f"   retrieved {sum(r['success'] for r in items)} of {n_items} items in "
               f"{sum(r['picks'] for r in items)} picks")
         return 0
     print(f"3. Localize, declutter and retrieve (§5) on NLOS two-pile scene {args.scene}, with "
