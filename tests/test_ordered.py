@@ -185,3 +185,10 @@ def test_eval_refuses_a_broken_bank_with_the_loaders_error(tmp_path, capsys):
                              "--out", str(tmp_path / "out")])
     err = capsys.readouterr().err.strip()
     assert code == 2 and err == f"rfusion eval: error: {loader.value}"
+
+
+def test_demo_refuses_a_bad_targets_value_in_one_line(tmp_path, capsys):
+    code = rfusion_cli.main(["demo", "--targets", "two", "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert code == 2 and err.strip() == ("rfusion demo: error: --targets must be a whole number "
+                                         "of items, got 'two'")
