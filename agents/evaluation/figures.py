@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from envs.scenes import scenario
 from envs.viewer import pyplot
 
 _LABELS = {"los_scattered": "LOS\nscattered", "los_one_pile": "LOS\n1 pile",
@@ -64,7 +65,7 @@ def save_fig14(path, fig14: dict) -> Path:
         hi = np.array([r.get("p90_picks", np.nan) for r in rows], float) - med
         ax.errorbar(np.arange(len(cats)) + dx, med, yerr=[lo, hi], fmt="o", capsize=4,
                     label=label)
-    paper = [fig14["paper_median_picks"].get(c) for c in cats]
+    paper = [fig14["paper_median_picks"].get(scenario(c)) for c in cats]  # buried: its twin
     ax.scatter(np.arange(len(cats)), [np.nan if p is None else p for p in paper], marker="x",
                color="k", label="paper median (RFusion)")
     n_los = sum(c.startswith("los") for c in cats)
@@ -86,7 +87,7 @@ def save_table2(path, table2: dict) -> Path:
     x = np.arange(len(cats))
     ax.bar(x - 0.18, [100 * ours[c]["success_rate"] for c in cats], 0.36,
            label="ours (simulation)")
-    paper = [table2["paper_successes_of_10"].get(c) for c in cats]
+    paper = [table2["paper_successes_of_10"].get(scenario(c)) for c in cats]
     ax.bar(x + 0.18, [np.nan if p is None else 10 * p for p in paper], 0.36, color="tab:gray",
            label="paper (10 trials each)")
     for i, c in enumerate(cats):

@@ -23,7 +23,7 @@ import numpy as np
 from agents.evaluation.retrieval import GRASPING, first_scenes, grasp_planner
 from agents.search.rollout import bank_episode_keys, greedy_episode, rollout_from
 from envs.ordered import OrderedEnv, Search, run_ordered
-from envs.scenes import CATEGORIES, Bank
+from envs.scenes import EVAL_CATEGORIES, Bank
 from envs.search import SearchEnv
 from rfusion_jax.config import Config, with_sections
 from rfusion_jax.files import repo_relative, write_atomic, write_npz_atomic
@@ -64,7 +64,7 @@ def target_lists(bank_paths, n: int, seed: int, scenes: int | None = None
     from envs.scenes import load_bank
     banks = [first_scenes(load_bank(p), scenes) for p in bank_paths]
     for path, bank in zip(bank_paths, banks):
-        if bank.category not in CATEGORIES:
+        if bank.category not in EVAL_CATEGORIES:
             raise ValueError(f"{path}: retrieval needs an evaluation bank, got "
                              f"{bank.category!r}")
     return banks, [[choose_targets(bank, i, n, seed, str(path)) for i in range(bank.num_scenes)]
@@ -120,7 +120,7 @@ def run_ordered_eval(cfg: Config | None, policy_path, ggcnn_path, bank_paths, n:
       cfg: config whose grasp and retrieval sections replace the policy's; None: the policy's.
       policy_path: the search policy file.
       ggcnn_path: GG-CNN weights, unused with `planner`.
-      bank_paths: evaluation banks (any category of `envs.scenes.CATEGORIES`); scene i of bank
+      bank_paths: evaluation banks (any of `envs.scenes.EVAL_CATEGORIES`); scene i of bank
         b has key fold_in(fold_in(key(seed), b), i).
       n: items per list (`choose_targets`).
       seed: seed of the keys and of the lists.

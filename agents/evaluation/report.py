@@ -500,19 +500,20 @@ def write_report(out_dir, infos: dict, steps: dict | None, stopped: dict | None,
 def retrieval_rows(retrieval_dir) -> list[dict]:
     """Report rows for the retrieval evaluation: success and picks per scenario against
     Table 2 and Fig. 14, vision-only mechanical search against [5], Fig. 10's efficiencies."""
-    from envs.scenes import CATEGORIES
+    from envs.scenes import EVAL_CATEGORIES, scenario
 
     ep = read_retrieval_episodes(Path(retrieval_dir) / "episodes.npz")
     rows = []
-    for c in CATEGORIES:
+    for c in EVAL_CATEGORIES:
         if f"rfusion.{c}.success" not in ep:
             continue
         ok = ep[f"rfusion.{c}.success"].astype(bool)
-        of_10 = RETRIEVAL["table2_successes_of_10"].get(c)  # None: a category of ours
+        fig7 = scenario(c)  # a buried category beside the paper's scenario it stands for
+        of_10 = RETRIEVAL["table2_successes_of_10"].get(fig7)  # None: a category of ours
         rows.append(_row(f"{c}: success rate", "§9.5, Table 2", float(ok.mean()),
                          None if of_10 is None else of_10 / 10, len(ok),
                          bootstrap_ci(np.mean, ok.astype(float)), "%"))
-        for m, label, paper in (("rfusion", "RFusion", RETRIEVAL["fig14_median_picks"].get(c)),
+        for m, label, paper in (("rfusion", "RFusion", RETRIEVAL["fig14_median_picks"].get(fig7)),
                                 ("vision_only", "vision-only mechanical search",  # [5]: piles
                                  RETRIEVAL["vision_only_median_picks"]
                                  if c.startswith("nlos") else None)):
@@ -543,9 +544,9 @@ def read_retrieval_episodes(path: str | Path) -> dict[str, np.ndarray]:
     """The arrays of the retrieval evaluation's `episodes.npz`, checked: each category's
     `rfusion` and `vision_only` groups hold matching `success` and `picks` arrays, each
     injected-error group an `efficiency` array; `ReportError` naming the file otherwise."""
-    from envs.scenes import CATEGORIES
+    from envs.scenes import EVAL_CATEGORIES
     ep = read_episodes(path)
-    groups = {f"{m}.{c}": ("success", "picks") for c in CATEGORIES
+    groups = {f"{m}.{c}": ("success", "picks") for c in EVAL_CATEGORIES
               if f"rfusion.{c}.success" in ep for m in ("rfusion", "vision_only")}
     groups.update({f"injected_{100 * e:.0f}cm": ("efficiency",) for e in FIG10_ERRORS
                    if f"injected_{100 * e:.0f}cm.efficiency" in ep})

@@ -36,7 +36,7 @@ from envs.retrieval import (
     run_mechanical_search,
     run_retrieval,
 )
-from envs.scenes import CATEGORIES, Bank
+from envs.scenes import EVAL_CATEGORIES, Bank
 from envs.search import SearchEnv
 from rfusion_jax.config import Config, with_sections
 from rfusion_jax.files import repo_relative, write_atomic, write_npz_atomic
@@ -181,8 +181,9 @@ def efficiency_summary(episodes: dict) -> dict:
 
 
 def by_category(per_bank: dict[str, dict], summarize: Callable[[dict], dict]) -> dict:
-    """{category: summarize(episodes)} in the order of Fig. 7 (banks of a category joined)."""
-    return {c: summarize(per_bank[c]) for c in CATEGORIES if c in per_bank}
+    """{category: summarize(episodes)} in the order of Fig. 7, the buried categories after the
+    flat-cover ones (`envs.scenes.EVAL_CATEGORIES`; banks of a category joined)."""
+    return {c: summarize(per_bank[c]) for c in EVAL_CATEGORIES if c in per_bank}
 
 
 def _join(a: dict | None, b: dict) -> dict:
@@ -240,7 +241,7 @@ def run_retrieval_eval(cfg: Config | None, policy_path, ggcnn_path, bank_paths, 
     ours, vision, injected = {}, {}, {e: None for e in FIG10_ERRORS}
     for b, path in enumerate(bank_paths):
         bank = first_scenes(load_bank(path), scenes)
-        if bank.category not in CATEGORIES:
+        if bank.category not in EVAL_CATEGORIES:
             raise ValueError(f"{path}: retrieval needs an evaluation bank, got "
                              f"{bank.category!r}")
         n, c = bank.num_scenes, bank.category
