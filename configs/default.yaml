@@ -87,6 +87,7 @@ grasp:  # grasping
   max_width_px: 64.0  # gripper opening (px) that width 1 stands for
   stroke: 0.085  # gripper stroke (m): Robotiq 2F-85
   width_margin: 0.01  # opening beyond the predicted width (m), up to the stroke
+  clearance: 0.003  # slack (m) the open fingertips must leave about the chord of the item they close on: a grasp is planned only where the chord fits the fingertips' spacing minus this (a one-sided grasp puts it beyond the edge it sees); 3 mm leaves the paperback (14.0 cm, 5 mm under the 14.5 cm reach) 2 mm for the chord's pixel error
   grasp_depth: 0.02  # fingertips close this far below the surface seen (m), at most half the height above the table
   refine: true  # refine GG-CNN's grasp on the depth crop: centre it on the top item's chord, across the direction its chords at angles about GG-CNN's fit
   refine_angle_step_deg: 10.0  # refinement: spacing of the candidate closing angles about GG-CNN's (deg)
@@ -94,12 +95,15 @@ grasp:  # grasping
   refine_one_sided: true  # refinement: an item running off the crop on one side is grasped across its seen edge, fully open
   refine_samples: 257  # refinement: depth samples along each closing line, which spans the reach either side of the pixel
   retry_exclusion_radius: 0.02  # after a grasp that lifted nothing, pixels this near its centre in x-y are not picked (m): about a fingertip's width, a third of a small item (4-7 cm across), so a retry closes elsewhere; 0 repeats the grasp
+  wide_replans: 2  # with refine: after a peak whose grasp crosses an item too wide to hold, the planner takes the next peak retry_exclusion_radius from it, up to this many times (0: the grasp is returned invalid)
 
 grasp_train:  # GG-CNN training
   seed: 0  # PRNG seed
   bank: data/train.npz  # scenes of the training crops, relative to the repository
   val_banks: data/eval_*.npz  # glob of the held-out validation banks (every designated target)
   train_crops: 3000  # training crops rendered before training
+  target_banks: data/grasp_train_nlos_*.npz  # glob of banks with designated targets (never the validation banks) whose targets' crops are added: the covers over buried targets
+  target_crops: 1000  # augmented crops above target_banks' designated targets, added to train_crops (0: none)
   crop_slots: 16  # a training crop renders this many objects nearest its centre
   steps: 2000  # Adam steps
   batch_size: 16  # crops per step

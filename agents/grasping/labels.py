@@ -19,9 +19,9 @@ no loss weight.
 Augmentation is done by the camera, exactly: rotation is the camera's yaw, zoom its height
 (scaled about `grasp.view_height`), and the crop centre is the tag plus an estimate error.
 
-Offers `render_crop` and `render_crops` (a `CropSet`), `grasp_labels` (with `render_with_slots`
-and `object_grasps`), and the metric `grasp_correct` (`grasp_rectangle`, `polygon_iou`,
-`angle_difference`).
+Offers `render_crop` and `render_crops` (a `CropSet`, joined by `concat_crops`),
+`grasp_labels` (with `render_with_slots` and `object_grasps`), and the metric `grasp_correct`
+(`grasp_rectangle`, `polygon_iou`, `angle_difference`).
 """
 
 from __future__ import annotations
@@ -299,6 +299,23 @@ def render_crops(key: jax.Array, tasks, cfg: Config, augment: bool, chunk: int =
     depth, maps, truth, estimate, cam_pos, cam_rot = jax.tree.map(
         lambda *xs: np.concatenate(xs), *parts)
     return CropSet(depth, maps, truth, estimate, cam_pos, cam_rot)
+
+
+def concat_crops(*sets: CropSet) -> CropSet:
+    """The crops of `sets` in order, as one `CropSet`; ground truth of fewer slots is padded
+    with absent ones (a scene of fewer slots than `grasp_train.crop_slots` keeps them all)."""
+    slots = max(s.truth["present"].shape[1] for s in sets)
+
+    def pad(x):
+        return np.pad(x, [(0, 0), (0, slots - x.shape[1])] + [(0, 0)] * (x.ndim - 2))
+
+    return CropSet(depth=np.concatenate([s.depth for s in sets]),
+                   maps={k: np.concatenate([s.maps[k] for s in sets]) for k in sets[0].maps},
+                   truth={k: np.concatenate([pad(s.truth[k]) for s in sets])
+                          for k in sets[0].truth},
+                   estimate=np.concatenate([s.estimate for s in sets]),
+                   cam_pos=np.concatenate([s.cam_pos for s in sets]),
+                   cam_rot=np.concatenate([s.cam_rot for s in sets]))
 
 
 # --- The rectangle metric (Jiang et al. 2011; GG-CNN §V) -------------------------------------

@@ -10,8 +10,9 @@ it becomes a `GraspPose` for a Robotiq 2F-85 (85 mm stroke). Everything is writt
 and is pure: callers jit and vmap.
 
 `plan_grasp` is the whole step; its parts are `attention_mask` (`attention_radius`),
-`grasp_at_pixel`, `refine_grasp` (`closing_chord`, `across_angle`, `near_shortest`) and
-`near_avoided`, with the view `grasp_camera_pose` and `grasp_intrinsics`.
+`grasp_at_pixel`, `refine_grasp` (`closing_chord`, `across_angle`, `near_shortest`, `fits`,
+`wider_than_reach`) and `near_avoided`, with the view `grasp_camera_pose` and
+`grasp_intrinsics`.
 """
 
 from __future__ import annotations
@@ -148,6 +149,14 @@ def grasp_reach(cfg: Config) -> float:
     return cfg.grasp.stroke + cfg.retrieval.grip_compliance
 
 
+def fits(chord, spacing, clearance: float):
+    """Whether an item `chord` (m) across the closing line fits between open fingertips
+    `spacing` (m) apart (the opening plus the grip compliance, `held_object`'s; at most
+    `grasp_reach`) with at least `clearance` (m) of slack: the planner's one test of a grasp
+    the gripper can hold."""
+    return chord + clearance <= spacing
+
+
 def project_to_pixels(intrinsics: Intrinsics, cam_pos: jax.Array, cam_rot: jax.Array,
                       points: jax.Array) -> tuple[jax.Array, jax.Array]:
     """The nearest pixel (flat index, row-major) of world points (N, 3) and whether it lies in
@@ -194,15 +203,16 @@ def closing_chord(points: jax.Array, has_depth: jax.Array, index: jax.Array,
     own surface point is, when that is nearer: the side face of a box seen below the closing
     height). It is *bounded* when both first samples below lie in the crop.
 
-    The grasp centred on the chord opens `width_for(chord)`; it is ok when the open fingertips
-    (the opening plus `compliance` apart, as `held_object` has them) clear the chord and
-    nothing else seen above the closing height lies between them and it (beyond the crop,
-    unseen, it may: the fingertips' descent there is a risk the robot takes).
+    The grasp centred on the chord opens `width_for(chord)`; it is ok when the chord fits the
+    open fingertips (the opening plus `compliance` apart, as `held_object` has them, `fits`:
+    at least `clearance` of slack) and nothing else seen above the closing height lies between
+    them and it (beyond the crop, unseen, it may: the fingertips' descent there is a risk the
+    robot takes).
 
     When one end lies in the crop and the run goes on to the crop's edge at the other (an
     item wider than the view: a cover close under the camera), the *hedge* opens the full
     `reach` with the fingertip `clearance` beyond the seen end: it holds the item whenever
-    its chord is within reach - clearance, and the run seen must be.
+    its chord fits the reach (`fits`), and the run seen must.
 
     Args:
       points: (H*W, 3) the crop's deprojected surface points (m, world; `deproject`).
@@ -216,7 +226,8 @@ def closing_chord(points: jax.Array, has_depth: jax.Array, index: jax.Array,
       width_for: chord length (m) -> opening (m) of the grasp centred on it.
       compliance: extra fingertip spacing (m, config retrieval.grip_compliance).
       reach: full opening of a hedge (m, `grasp_reach`).
-      clearance: fingertip clearance beyond the seen end of a hedge (m).
+      clearance: slack the open fingertips leave about a chord (m, config grasp.clearance),
+        all beyond the seen end for a hedge.
 
     Returns:
       A `Chord` of () fields (positions in m along the line from `surface`).
@@ -249,11 +260,11 @@ def closing_chord(points: jax.Array, has_depth: jax.Array, index: jax.Array,
                         above)
 
     tips = (width_for(chord) + compliance) / 2                     # open fingertips about mid
-    ok = bounded & clear(mid - tips, mid + tips) & (chord < 2 * tips)
-    hedge_r = stop_r & open_l & clear(edge_r, edge_r + clearance) & (
-        edge_r - offsets[lft] < reach - clearance)
-    hedge_l = stop_l & open_r & clear(edge_l - clearance, edge_l) & (
-        offsets[r] - edge_l < reach - clearance)
+    ok = bounded & clear(mid - tips, mid + tips) & fits(chord, 2 * tips, clearance)
+    hedge_r = stop_r & open_l & clear(edge_r, edge_r + clearance) & fits(
+        edge_r - offsets[lft], reach, clearance)
+    hedge_l = stop_l & open_r & clear(edge_l - clearance, edge_l) & fits(
+        offsets[r] - edge_l, reach, clearance)
     hedge = jnp.where(hedge_r, edge_r + clearance - reach / 2, edge_l - clearance + reach / 2)
     hedge_ok = hedge_r | hedge_l
     return Chord(mid=jnp.where(ok, mid, 0.0), length=jnp.where(bounded, chord, 0.0),
@@ -314,8 +325,10 @@ def refine_grasp(cfg: Config, intrinsics: Intrinsics, grasp: GraspPose, index: j
     (a cover close under the camera) is grasped across its seen edge: the edge's normal from
     the edge's distances along the candidate lines near the shortest (`across_angle` again:
     d(φ) = h / cos(φ - φ0)); along it, the chord if both ends show and it is ok, else the full
-    stroke with the near fingertip `grasp.width_margin` / 2 beyond the edge (`Chord.hedge`).
-    Otherwise, or when the grasp is invalid, it is returned unchanged.
+    stroke with the near fingertip `grasp.clearance` beyond the edge (`Chord.hedge`).
+    Otherwise, or when the grasp is invalid, it is returned unchanged. A chord is ok, and a
+    hedge taken, only when it fits the open fingertips with `grasp.clearance` to spare
+    (`fits`: the paperback, 14.0 cm across, fits the 14.5 cm reach only with at most 5 mm).
 
     Args:
       cfg: the whole config (static; grasp.refine_*, width_margin, stroke,
@@ -329,24 +342,13 @@ def refine_grasp(cfg: Config, intrinsics: Intrinsics, grasp: GraspPose, index: j
 
     Returns:
       The `GraspPose` with centre, yaw and width refined where a chord was taken (else
-      `grasp` itself); quality and valid as given.
+      `grasp` itself); quality as given; valid as given, except that a grasp kept along
+      GG-CNN's own line where that line's chord shows both ends and does not fit the reach
+      (`fits`, `grasp.clearance`) is invalid: the gripper cannot hold it at any centre.
     """
     g = cfg.grasp
-    chex.assert_shape([depth], (intrinsics.height, intrinsics.width))
-    points, has_depth = deproject(depth, intrinsics, cam_pos, cam_rot)
-    surface = points[index]
-    reach = grasp_reach(cfg)
-    offsets = jnp.linspace(-reach, reach, g.refine_samples + 1 - g.refine_samples % 2)
-    width_for = lambda chord: jnp.minimum(chord + g.width_margin, g.stroke)  # noqa: E731
-
-    def chord_at(yaw):
-        direction = jnp.stack([jnp.cos(yaw), jnp.sin(yaw), jnp.zeros_like(yaw)])
-        line = surface + offsets[:, None] * direction
-        pixel, seen = project_to_pixels(intrinsics, cam_pos, cam_rot, line)
-        return closing_chord(points, has_depth, pixel, seen, offsets, direction, surface,
-                             grasp.centre[2], width_for, cfg.retrieval.grip_compliance, reach,
-                             g.width_margin / 2)
-
+    chord_at, surface = _chords(cfg, intrinsics, grasp, index, depth, cam_pos, cam_rot)
+    width_for = _width_for(cfg)
     turn = jnp.deg2rad(g.refine_angle_step_deg) * jnp.arange(-g.refine_angles,
                                                                g.refine_angles + 1)
     ch = jax.vmap(chord_at)(grasp.yaw + turn)
@@ -375,9 +377,54 @@ def refine_grasp(cfg: Config, intrinsics: Intrinsics, grasp: GraspPose, index: j
     centre = (surface + mid * jnp.stack([jnp.cos(yaw), jnp.sin(yaw), 0.0])).at[2].set(
         grasp.centre[2])
     use = grasp.valid & two_sided
+    own = jax.tree.map(lambda x: x[g.refine_angles], ch)           # GG-CNN's line (turn 0)
     return grasp.replace(centre=jnp.where(use, centre, grasp.centre),
                          yaw=jnp.where(use, jnp.arctan2(jnp.sin(yaw), jnp.cos(yaw)), grasp.yaw),
-                         width=jnp.where(use, width, grasp.width))
+                         width=jnp.where(use, width, grasp.width),
+                         valid=grasp.valid & (use | ~_wider_than_reach(cfg, own)))
+
+
+def _width_for(cfg: Config):
+    """Chord (m) -> opening (m) of the grasp centred on it: chord + width_margin, up to the
+    stroke."""
+    return lambda chord: jnp.minimum(chord + cfg.grasp.width_margin, cfg.grasp.stroke)
+
+
+def _chords(cfg: Config, intrinsics: Intrinsics, grasp: GraspPose, index: jax.Array,
+            depth: jax.Array, cam_pos: jax.Array, cam_rot: jax.Array):
+    """(chord_at, surface): chord_at(yaw) is the top item's `Chord` along the closing line at
+    world `yaw` through pixel `index`'s surface point `surface` (3,), at `grasp`'s closing
+    height (`closing_chord`, `grasp.refine_samples` samples over `grasp_reach` either side)."""
+    g = cfg.grasp
+    chex.assert_shape([depth], (intrinsics.height, intrinsics.width))
+    points, has_depth = deproject(depth, intrinsics, cam_pos, cam_rot)
+    surface = points[index]
+    reach = grasp_reach(cfg)
+    offsets = jnp.linspace(-reach, reach, g.refine_samples + 1 - g.refine_samples % 2)
+
+    def chord_at(yaw):
+        direction = jnp.stack([jnp.cos(yaw), jnp.sin(yaw), jnp.zeros_like(yaw)])
+        line = surface + offsets[:, None] * direction
+        pixel, seen = project_to_pixels(intrinsics, cam_pos, cam_rot, line)
+        return closing_chord(points, has_depth, pixel, seen, offsets, direction, surface,
+                             grasp.centre[2], _width_for(cfg), cfg.retrieval.grip_compliance,
+                             reach, g.clearance)
+    return chord_at, surface
+
+
+def _wider_than_reach(cfg: Config, chord: Chord) -> jax.Array:
+    """Both ends of the chord show and it does not fit the reach (`fits`): no grasp along
+    this line holds the item."""
+    return chord.bounded & ~fits(chord.length, grasp_reach(cfg), cfg.grasp.clearance)
+
+
+def wider_than_reach(cfg: Config, intrinsics: Intrinsics, grasp: GraspPose, index: jax.Array,
+                     depth: jax.Array, cam_pos: jax.Array, cam_rot: jax.Array) -> jax.Array:
+    """() bool: the top item along `grasp`'s closing line through pixel `index` shows both
+    ends in the depth crop and is too wide for the gripper to hold (`fits` with
+    `grasp.clearance` against `grasp_reach`), whatever the grasp's centre and opening."""
+    chord_at, _ = _chords(cfg, intrinsics, grasp, index, depth, cam_pos, cam_rot)
+    return _wider_than_reach(cfg, chord_at(grasp.yaw))
 
 
 def near_avoided(intrinsics: Intrinsics, cam_pos: jax.Array, cam_rot: jax.Array,
@@ -434,7 +481,14 @@ def plan_grasp(network: GGCNN, params, cfg: Config, depth: jax.Array, cam_pos: j
         whichever of its pixels was picked), GG-CNN's own grasp at that pixel is kept. None,
         or no valid slot, gives the grasp without `avoid`.
 
-    Returns a `GraspPose`; valid=False (and no NaN) when no pixel in the mask has depth.
+    With `grasp.refine`, a grasp across an item too wide to hold (`refine_grasp` found no
+    closing line through its pixel that fits, and that pixel's own line shows both ends of a
+    chord wider than the reach: `wider_than_reach`) is never returned: the next peak at least
+    `grasp.retry_exclusion_radius` from it (and from `avoid`) is taken instead, up to
+    `grasp.wide_replans` times.
+
+    Returns a `GraspPose`; valid=False (and no NaN) when no pixel in the mask has depth, or
+    when every peak tried crosses an item too wide to hold (its centre and yaw kept).
     """
     g = cfg.grasp
     intr = grasp_intrinsics(cfg)
@@ -444,19 +498,36 @@ def plan_grasp(network: GGCNN, params, cfg: Config, depth: jax.Array, cam_pos: j
     maps = post_process({k: v[0] for k, v in maps.items()}, g.sigma)
     mask = attention_mask(intr, cam_pos, cam_rot, depth, estimate,
                           attention_radius(cfg, object_extent), g.min_surface_height)
-    index, found = select_peak(maps["quality"], mask)
+    first, found = select_peak(maps["quality"], mask)
+
+    def at(excluded):
+        """The grasp at the peak outside `excluded` (at the first peak if none is), and
+        whether the peak lies outside."""
+        other, elsewhere = select_peak(maps["quality"], mask & ~excluded)
+        index = jnp.where(elsewhere, other, first)
+        grasp = grasp_at_pixel(cfg, intr, maps, index, found, depth, cam_pos, cam_rot,
+                               estimate)
+        if g.refine:  # static: the config says whether to refine
+            refined = refine_grasp(cfg, intr, grasp, index, depth, cam_pos, cam_rot)
+            if avoid is not None:
+                back = _near_any(refined.centre[:2], centres, valid, g.retry_exclusion_radius)
+                kept = grasp.replace(valid=grasp.valid & ~wider_than_reach(
+                    cfg, intr, grasp, index, depth, cam_pos, cam_rot))
+                refined = jax.tree.map(lambda a, b: jnp.where(elsewhere & back, a, b), kept,
+                                       refined)
+            grasp = refined
+        return grasp, elsewhere
+
+    excluded = jnp.zeros(mask.shape, bool)
     if avoid is not None:  # static: whether the caller keeps failed grasps
         centres, valid = avoid
         excluded = near_avoided(intr, cam_pos, cam_rot, depth, centres, valid,
                                 g.retry_exclusion_radius)
-        other, elsewhere = select_peak(maps["quality"], mask & ~excluded)
-        index = jnp.where(elsewhere, other, index)
-    grasp = grasp_at_pixel(cfg, intr, maps, index, found, depth, cam_pos, cam_rot, estimate)
-    if g.refine:  # static: the config says whether to refine
-        refined = refine_grasp(cfg, intr, grasp, index, depth, cam_pos, cam_rot)
-        if avoid is not None:
-            back = _near_any(refined.centre[:2], centres, valid, g.retry_exclusion_radius)
-            refined = jax.tree.map(lambda a, b: jnp.where(elsewhere & back, a, b), grasp,
-                                   refined)
-        grasp = refined
+    grasp, _ = at(excluded)
+    for _ in range(g.wide_replans if g.refine else 0):  # static
+        wide = found & ~grasp.valid                     # too wide to hold
+        excluded = excluded | near_avoided(intr, cam_pos, cam_rot, depth, grasp.centre[None],
+                                           wide[None], g.retry_exclusion_radius)
+        again, moved = at(excluded)
+        grasp = jax.tree.map(lambda a, b: jnp.where(wide & moved, a, b), again, grasp)
     return grasp

@@ -1,16 +1,18 @@
 """`rfusion train-grasp`: GG-CNN trained with optax on simulated crops (agents/grasping/labels.py).
 
 Training crops come from the training bank (each drawn (scene, object) gives a crop above its
-tag with the augmentations of `render_crop`); validation crops are the grasping view above the
-tag of every designated target of the held-out evaluation banks. The loss is GG-CNN's: the sum
+tag with the augmentations of `render_crop`) and from the designated targets of
+`grasp_train.target_banks` (buried targets under their covers, generated with seeds of their
+own); validation crops are the grasping view above the tag of every designated target of the
+held-out evaluation banks. The loss is GG-CNN's: the sum
 of the mean squared errors of the four maps (the angle maps weighted 0 where any angle works).
 Every `checkpoint_interval` steps: validation (loss, and the rectangle criterion: IoU > 0.25
 and angle within 30°, for the best grasp of the whole crop and for the best grasp inside the RF
 attention mask), a line of `metrics.jsonl`, `checkpoint.msgpack` (parameters, optimizer state,
 step: `resume` continues exactly) and `ggcnn.msgpack` (the weights, `save_ggcnn`).
 
-`run_grasp_training` runs it; its parts are `training_crops`, `validation_crops`, `ggcnn_loss`,
-`make_step`, `predict`, `score` and `validate`.
+`run_grasp_training` runs it; its parts are `training_crops`, `validation_crops`
+(`validation_banks`), `ggcnn_loss`, `make_step`, `predict`, `score` and `validate`.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ import optax
 
 from agents.checkpoint import CheckpointError, load, save
 from agents.grasping.ggcnn import GGCNN, MAPS, init_ggcnn, post_process, save_ggcnn, select_peak
-from agents.grasping.labels import CropSet, grasp_correct, render_crops
+from agents.grasping.labels import CropSet, concat_crops, grasp_correct, render_crops
 from agents.grasping.planner import attention_mask, grasp_intrinsics
 from envs.scenes import load_bank
 from rfusion_jax.config import Config, ConfigError, config_hash, to_dict
@@ -39,26 +41,59 @@ CHECKPOINT = "checkpoint.msgpack"
 WEIGHTS = "ggcnn.msgpack"
 
 
+def _banks(key: str, pattern: str) -> list:
+    """The banks matching the glob `pattern` (config key `key`), sorted by path."""
+    paths = sorted(glob.glob(str(repo_path(pattern))))
+    if not paths:
+        raise FileNotFoundError(f"{key} = {pattern!r} matches no file")
+    return [load_bank(path) for path in paths]
+
+
+def _target_tasks(banks: list):
+    """A batched `envs.search.Task` over every designated target of `banks` (same slots)."""
+    return jax.tree.map(lambda *xs: jnp.concatenate(xs),
+                        *(bank.tasks(*bank.episodes()) for bank in banks))
+
+
 def training_crops(cfg: Config, progress=None) -> CropSet:
     """`grasp_train.train_crops` augmented crops of (scene, object) pairs drawn uniformly from
-    the training bank."""
+    the training bank, and `grasp_train.target_crops` more above designated targets drawn
+    uniformly from `grasp_train.target_banks` (buried targets: the top item in the view is the
+    wide cover over them, rare in the training bank). A target bank that shares a category and
+    seed with a validation bank (so its scenes) is refused."""
     t = cfg.grasp_train
+    rng = np.random.default_rng(t.seed)
     bank = load_bank(repo_path(t.bank), expect_category="train")
     scenes, targets = bank.episodes()
-    pick = np.random.default_rng(t.seed).integers(0, len(scenes), t.train_crops)
-    return render_crops(jax.random.PRNGKey(t.seed), bank.tasks(scenes[pick], targets[pick]),
+    pick = rng.integers(0, len(scenes), t.train_crops)
+    crops = render_crops(jax.random.PRNGKey(t.seed), bank.tasks(scenes[pick], targets[pick]),
+                         cfg, augment=True, progress=progress)
+    if t.target_crops == 0:
+        return crops
+    banks = _banks("grasp_train.target_banks", t.target_banks)
+    held_out = {(b.category, b.header["seed"]) for b in validation_banks(cfg)}
+    for b in banks:
+        if (b.category, b.header["seed"]) in held_out:
+            raise ConfigError("grasp_train.target_banks", t.target_banks,
+                              f"holds {b.category!r} seed {b.header['seed']}, the scenes of a "
+                              f"validation bank ({t.val_banks})")
+    tasks = _target_tasks(banks)
+    pick = rng.integers(0, int(tasks.tag.shape[0]), t.target_crops)
+    more = render_crops(jax.random.PRNGKey(t.seed + 3), jax.tree.map(lambda x: x[pick], tasks),
                         cfg, augment=True, progress=progress)
+    return concat_crops(crops, more)
+
+
+def validation_banks(cfg: Config) -> list:
+    """The held-out banks `grasp_train.val_banks`, sorted by path (the order of
+    `validation_crops`)."""
+    return _banks("grasp_train.val_banks", cfg.grasp_train.val_banks)
 
 
 def validation_crops(cfg: Config, progress=None) -> CropSet:
-    """The grasping view above every designated target of the validation banks."""
-    paths = sorted(glob.glob(str(repo_path(cfg.grasp_train.val_banks))))
-    if not paths:
-        raise FileNotFoundError(f"grasp_train.val_banks = {cfg.grasp_train.val_banks!r} "
-                                f"matches no file")
-    banks = [load_bank(path) for path in paths]
-    tasks = jax.tree.map(lambda *xs: jnp.concatenate(xs),
-                         *(bank.tasks(*bank.episodes()) for bank in banks))
+    """The grasping view above every designated target of the validation banks, bank after
+    bank (`validation_banks`)."""
+    tasks = _target_tasks(validation_banks(cfg))
     return render_crops(jax.random.PRNGKey(cfg.grasp_train.seed + 2), tasks, cfg,
                         augment=False, progress=progress)
 

@@ -267,6 +267,12 @@ class GraspConfig(_Section):
     stroke: float = _field(0.085, "gripper stroke (m): Robotiq 2F-85", lo=0.0, lo_open=True)
     width_margin: float = _field(0.01, "opening beyond the predicted width (m), up to the stroke",
                                  lo=0.0)
+    clearance: float = _field(0.003, "slack (m) the open fingertips must leave about the chord "
+                              "of the item they close on: a grasp is planned only where the "
+                              "chord fits the fingertips' spacing minus this (a one-sided grasp "
+                              "puts it beyond the edge it sees); 3 mm leaves the paperback "
+                              "(14.0 cm, 5 mm under the 14.5 cm reach) 2 mm for the chord's "
+                              "pixel error", lo=0.0)
     grasp_depth: float = _field(0.02, "fingertips close this far below the surface seen (m), "
                                 "at most half the height above the table", lo=0.0)
     refine: bool = _field(True, "refine GG-CNN's grasp on the depth crop: centre it on the top "
@@ -289,6 +295,10 @@ class GraspConfig(_Section):
                                            "(4-7 cm across), so a retry closes elsewhere; 0 "
                                            "repeats the grasp",
                                            lo=0.0)
+    wide_replans: int = _field(2, "with refine: after a peak whose grasp crosses an item too "
+                               "wide to hold, the planner takes the next peak "
+                               "retry_exclusion_radius from it, up to this many times (0: the "
+                               "grasp is returned invalid)", lo=0)
 
     def check(self):
         if self.crop_size % 12:
@@ -306,6 +316,11 @@ class GraspTrainConfig(_Section):
     val_banks: str = _field("data/eval_*.npz", "glob of the held-out validation banks (every "
                             "designated target)")
     train_crops: int = _field(3000, "training crops rendered before training", lo=1)
+    target_banks: str = _field("data/grasp_train_nlos_*.npz", "glob of banks with designated "
+                               "targets (never the validation banks) whose targets' crops are "
+                               "added: the covers over buried targets")
+    target_crops: int = _field(1000, "augmented crops above target_banks' designated targets, "
+                               "added to train_crops (0: none)", lo=0)
     crop_slots: int = _field(16, "a training crop renders this many objects nearest its centre",
                              lo=1)
     steps: int = _field(2000, "Adam steps", lo=1)

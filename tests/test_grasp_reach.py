@@ -1,0 +1,156 @@
+"""The planner never returns a grasp across an item wider than the gripper's reach: it closes
+across the item's narrow side instead, takes another peak, or returns none. Checked against
+`envs.retrieval.held_object` (vertical ray casts of the primitives) and a float64 chord."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from agents.grasping.planner import (
+    fits,
+    grasp_at_pixel,
+    grasp_camera_pose,
+    grasp_intrinsics,
+    grasp_reach,
+    image_angle,
+    plan_grasp,
+    project_to_pixels,
+    refine_grasp,
+)
+from envs.retrieval import NO_ITEM, held_object
+from rfusion_jax.camera import render_depth
+from rfusion_jax.config import config_from_dict
+from rfusion_jax.types import GEOM_BOX, Scene
+
+CFG = config_from_dict({})
+INTR = grasp_intrinsics(CFG)
+SAMPLES, COMPLIANCE = CFG.retrieval.closing_samples, CFG.retrieval.grip_compliance
+WIDE = (0.08, 0.10, 0.015)        # 16 x 20 cm: wider than the 14.5 cm reach every way
+PAPERBACK = (0.10, 0.07, 0.015)   # 20 x 14 cm (envs/scenes/library.py)
+BLOCK = (0.02, 0.02, 0.02)        # a 4 cm toy block
+
+
+def _yaw(a):
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]], np.float32)
+
+
+def _scene(size, yaw, block_on=False):
+    """A flat box centred at the origin and a 4 cm block on it 4.5 cm out (inactive unless
+    `block_on`): two slots either way, so every case compiles once."""
+    pos = np.array([[0.0, 0.0, size[2]], [0.0, 0.045, 2 * size[2] + BLOCK[2]]], np.float32)
+    return Scene(geom_type=jnp.full(2, GEOM_BOX, jnp.int32),
+                 size=jnp.asarray([size, BLOCK], jnp.float32), pos=jnp.asarray(pos),
+                 rot=jnp.asarray(np.stack([_yaw(yaw), _yaw(0.0)])),
+                 active=jnp.asarray([True, block_on]), table_active=jnp.asarray(True),
+                 table_half=jnp.zeros(2, jnp.float32))
+
+
+def _chord64(size, yaw, centre, closing_yaw):
+    """float64 reference: the box's chord (m) along the closing line through `centre`."""
+    d = np.array([math.cos(closing_yaw), math.sin(closing_yaw)])
+    s = np.linspace(-0.3, 0.3, 60001)
+    local = (np.asarray(centre[:2], np.float64) + s[:, None] * d) @ _yaw(yaw)[:2, :2]
+    inside = np.all(np.abs(local) <= np.asarray(size[:2]), axis=1)
+    return float(s[inside].max() - s[inside].min()) if inside.any() else 0.0
+
+
+@jax.jit
+def _refined(scene, surface, closing_yaw):
+    """GG-CNN's full-width grasp at the pixel that sees `surface`, closing along world
+    `closing_yaw`, and that grasp refined, in the grasping view above the origin."""
+    estimate = jnp.array([0.0, 0.0, 0.03])
+    cam_pos, cam_rot = grasp_camera_pose(CFG, estimate)
+    depth = render_depth(scene, cam_pos, cam_rot, INTR)
+    (index,), _ = project_to_pixels(INTR, cam_pos, cam_rot, surface[None])
+    theta = image_angle(cam_rot, jnp.stack([jnp.cos(closing_yaw), jnp.sin(closing_yaw), 0.0]))
+    maps = {"quality": jnp.ones(depth.shape), "angle": jnp.full(depth.shape, theta),
+            "width": jnp.full(depth.shape, 2.0)}
+    grasp = grasp_at_pixel(CFG, INTR, maps, index, jnp.asarray(True), depth, cam_pos, cam_rot,
+                           estimate)
+    return grasp, refine_grasp(CFG, INTR, grasp, index, depth, cam_pos, cam_rot)
+
+
+def test_fits_is_the_reach_less_the_clearance():
+    reach, c = grasp_reach(CFG), CFG.grasp.clearance
+    assert reach == pytest.approx(0.145) and c == pytest.approx(0.003)
+    assert bool(fits(0.140, reach, c)) and not bool(fits(0.143, reach, c))
+    assert not bool(fits(0.16, reach, 0.0))
+
+
+@pytest.mark.parametrize("yaw,closing", [(0.3, 0.3), (0.3, 1.9), (2.0, 2.6)])
+def test_no_grasp_is_returned_across_an_item_wider_than_the_reach(yaw, closing):
+    """Every line through the box's middle crosses at least 16 cm of it: the grasp along
+    GG-CNN's line (held_object: not held) comes back invalid, and the refinement found no
+    other."""
+    scene = _scene(WIDE, yaw)
+    surface = jnp.array([0.005, -0.01, 2 * WIDE[2]])
+    before, after = _refined(scene, surface, jnp.float32(closing))
+    assert bool(before.valid) and not bool(after.valid)
+    assert _chord64(WIDE, yaw, np.asarray(before.centre), float(before.yaw)) > grasp_reach(CFG)
+    assert int(held_object(scene, before, SAMPLES, COMPLIANCE)) == NO_ITEM
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(after))
+
+
+@pytest.mark.parametrize("yaw,err", [(0.4, math.radians(85)), (2.2, math.radians(-80))])
+def test_a_paperback_seen_along_its_length_is_grasped_across_its_narrow_side(yaw, err):
+    """GG-CNN closing along the paperback's 20 cm side (too wide to hold): the planner turns
+    the grasp across its 14 cm side, where the gripper holds it."""
+    scene = _scene(PAPERBACK, yaw)
+    across = yaw + math.pi / 2                   # the box's local y (7 cm half side)
+    surface = jnp.array([0.01, 0.005, 2 * PAPERBACK[2]])
+    before, after = _refined(scene, surface, jnp.float32(across + err))
+    assert _chord64(PAPERBACK, yaw, np.asarray(before.centre), float(before.yaw)) > \
+        grasp_reach(CFG)
+    assert bool(after.valid)
+    d = (float(after.yaw) - across) % math.pi
+    assert min(d, math.pi - d) < math.radians(5)
+    chord = _chord64(PAPERBACK, yaw, np.asarray(after.centre), float(after.yaw))
+    assert fits(chord, float(after.width) + COMPLIANCE, 0.0)
+    assert int(held_object(scene, after, SAMPLES, COMPLIANCE)) == 0
+
+
+class _Maps:
+    """A stand-in network whose 'parameters' are the four raw maps it returns."""
+
+    def apply(self, params, depth):
+        return {k: v[None] for k, v in params.items()}
+
+
+def _two_peaks(cam_pos, cam_rot, first, second):
+    """Quality maps with a high peak at world point `first` and a lower one at `second`."""
+    (a, b), _ = project_to_pixels(INTR, cam_pos, cam_rot, jnp.stack([first, second]))
+    v, u = np.mgrid[0:INTR.height, 0:INTR.width]
+    bump = lambda k, h: h * np.exp(-((u - k % INTR.width) ** 2 +  # noqa: E731
+                                     (v - k // INTR.width) ** 2) / 8.0)
+    q = bump(int(a), 0.9) + bump(int(b), 0.6)
+    return {"quality": jnp.asarray(q, jnp.float32), "cos": jnp.ones(q.shape, jnp.float32),
+            "sin": jnp.zeros(q.shape, jnp.float32), "width": jnp.full(q.shape, 2.0, jnp.float32)}
+
+
+@jax.jit
+def _plan(scene, maps, estimate):
+    cam_pos, cam_rot = grasp_camera_pose(CFG, estimate)
+    depth = render_depth(scene, cam_pos, cam_rot, INTR)
+    return plan_grasp(_Maps(), maps, CFG, depth, cam_pos, cam_rot, estimate)
+
+
+@pytest.mark.parametrize("block_on", [False, True])
+def test_the_planner_takes_another_peak_or_none_after_one_too_wide_to_hold(block_on):
+    """The best peak lies on the 16 x 20 cm box: with a block on the box inside the mask the
+    planner grasps the block (the next peak); with none it returns no valid grasp."""
+    scene = _scene(WIDE, 0.3, block_on)
+    estimate = jnp.array([0.0, 0.0, 0.03])
+    maps = _two_peaks(*grasp_camera_pose(CFG, estimate), jnp.array([0.0, 0.0, 0.03]),
+                      scene.pos[1] + jnp.array([0.0, 0.0, BLOCK[2]]))
+    g = _plan(scene, maps, estimate)
+    if block_on:
+        assert bool(g.valid) and int(held_object(scene, g, SAMPLES, COMPLIANCE)) == 1
+        np.testing.assert_allclose(np.asarray(g.centre[:2]), np.asarray(scene.pos[1, :2]),
+                                   atol=0.006)
+    else:
+        assert not bool(g.valid)
+        assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(g))
