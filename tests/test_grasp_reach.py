@@ -1,6 +1,7 @@
 """The planner never returns a grasp across an item wider than the gripper's reach: it closes
 across the item's narrow side instead, takes another peak, or returns none. Checked against
-`envs.retrieval.held_object` (vertical ray casts of the primitives) and a float64 chord."""
+`envs.retrieval.held_object` (vertical ray casts of the primitives) and a float64 chord. And
+GG-CNN's training never draws crops from the validation banks' scenes."""
 
 import math
 
@@ -22,7 +23,7 @@ from agents.grasping.planner import (
 )
 from envs.retrieval import NO_ITEM, held_object
 from rfusion_jax.camera import render_depth
-from rfusion_jax.config import config_from_dict
+from rfusion_jax.config import ConfigError, config_from_dict
 from rfusion_jax.types import GEOM_BOX, Scene
 
 CFG = config_from_dict({})
@@ -154,3 +155,10 @@ def test_the_planner_takes_another_peak_or_none_after_one_too_wide_to_hold(block
     else:
         assert not bool(g.valid)
         assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(g))
+
+
+def test_training_refuses_target_banks_that_hold_validation_scenes():
+    from agents.grasping.train import training_crops
+    bad = config_from_dict({}, ["grasp_train.target_banks=data/eval_nlos_*.npz"])
+    with pytest.raises(ConfigError, match="grasp_train.target_banks.*nlos.*seed 0"):
+        training_crops(bad)

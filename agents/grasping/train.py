@@ -62,21 +62,21 @@ def training_crops(cfg: Config, progress=None) -> CropSet:
     wide cover over them, rare in the training bank). A target bank that shares a category and
     seed with a validation bank (so its scenes) is refused."""
     t = cfg.grasp_train
-    rng = np.random.default_rng(t.seed)
-    bank = load_bank(repo_path(t.bank), expect_category="train")
-    scenes, targets = bank.episodes()
-    pick = rng.integers(0, len(scenes), t.train_crops)
-    crops = render_crops(jax.random.PRNGKey(t.seed), bank.tasks(scenes[pick], targets[pick]),
-                         cfg, augment=True, progress=progress)
-    if t.target_crops == 0:
-        return crops
-    banks = _banks("grasp_train.target_banks", t.target_banks)
+    banks = _banks("grasp_train.target_banks", t.target_banks) if t.target_crops else []
     held_out = {(b.category, b.header["seed"]) for b in validation_banks(cfg)}
     for b in banks:
         if (b.category, b.header["seed"]) in held_out:
             raise ConfigError("grasp_train.target_banks", t.target_banks,
                               f"holds {b.category!r} seed {b.header['seed']}, the scenes of a "
                               f"validation bank ({t.val_banks})")
+    rng = np.random.default_rng(t.seed)
+    bank = load_bank(repo_path(t.bank), expect_category="train")
+    scenes, targets = bank.episodes()
+    pick = rng.integers(0, len(scenes), t.train_crops)
+    crops = render_crops(jax.random.PRNGKey(t.seed), bank.tasks(scenes[pick], targets[pick]),
+                         cfg, augment=True, progress=progress)
+    if not banks:
+        return crops
     tasks = _target_tasks(banks)
     pick = rng.integers(0, int(tasks.tag.shape[0]), t.target_crops)
     more = render_crops(jax.random.PRNGKey(t.seed + 3), jax.tree.map(lambda x: x[pick], tasks),
