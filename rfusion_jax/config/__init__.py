@@ -11,6 +11,7 @@ An unknown key, a wrong type or an out-of-range value raises `ConfigError` namin
 key, the bad value and the file or override that set it.
 """
 
+from rfusion_jax.config.fields import ConfigError
 from rfusion_jax.config.loading import (
     config_from_dict,
     config_hash,
@@ -24,7 +25,6 @@ from rfusion_jax.config.loading import (
 from rfusion_jax.config.schema import (
     CameraConfig,
     Config,
-    ConfigError,
     EnvConfig,
     FeaturesConfig,
     FusionConfig,

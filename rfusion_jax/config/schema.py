@@ -9,75 +9,9 @@ and `ConfigError`.
 
 from __future__ import annotations
 
-import dataclasses
 import math
-from typing import Any
 
-from rfusion_jax.files import one_line
-
-FILE_KEY = "<file>"  # the key of an error about a whole config file (unreadable, not YAML)
-
-
-class ConfigError(ValueError):
-    """A configuration value is unknown, of the wrong type or out of range, or a config file is
-    unreadable; `source` names where the key was set (a file, or `--set KEY=VALUE`)."""
-
-    def __init__(self, key: str, value: Any, why: str, source: str | None = None):
-        self.key, self.value, self.why, self.source = key, value, why, source
-        if key == FILE_KEY:
-            super().__init__(f"config file {source or value}: {why}")
-        else:
-            where = f" (set in {source})" if source else ""
-            super().__init__(f"config key '{key}' = {_brief(value)}{where}: {why}")
-
-    def at(self, source: str | None) -> ConfigError:
-        """The same error, naming `source` as where its key was set."""
-        return ConfigError(self.key, self.value, self.why, source)
-
-
-def _brief(value: Any) -> str:
-    """`repr(value)` on one line, at most 120 characters."""
-    return one_line(repr(value), 120)
-
-
-def _field(default: Any, doc: str, *, lo: float | None = None, hi: float | None = None,
-           lo_open: bool = False, choices: tuple[str, ...] | None = None) -> Any:
-    """A config field with its doc and valid range [lo, hi] ((lo, hi] when lo_open)."""
-    meta = {"doc": doc, "lo": lo, "hi": hi, "lo_open": lo_open, "choices": choices}
-    if isinstance(default, type) and dataclasses.is_dataclass(default):
-        return dataclasses.field(default_factory=default, metadata=meta)
-    return dataclasses.field(default=default, metadata=meta)
-
-
-def _check_range(name: str, value: Any, meta: dict) -> None:
-    items = value if isinstance(value, tuple) else (value,)
-    for v in items:
-        if isinstance(v, float) and not math.isfinite(v):
-            raise ConfigError(name, value, "must be finite")
-        lo, hi = meta.get("lo"), meta.get("hi")
-        if lo is not None and (v <= lo if meta.get("lo_open") else v < lo):
-            raise ConfigError(name, value, f"must be {'>' if meta.get('lo_open') else '>='} {lo}")
-        if hi is not None and v > hi:
-            raise ConfigError(name, value, f"must be <= {hi}")
-    if meta.get("choices") is not None and value not in meta["choices"]:
-        raise ConfigError(name, value, f"must be one of {list(meta['choices'])}")
-
-
-class _Section:
-    """Base of every config section: validates its own fields on construction."""
-
-    def __post_init__(self):
-        for f in dataclasses.fields(self):
-            _check_range(f.name, getattr(self, f.name), f.metadata)
-        self.check()
-
-    def check(self) -> None:
-        """Cross-field checks; raise ConfigError(field_name, value, why)."""
-
-
-_frozen = dataclasses.dataclass(frozen=True)
-
-Vec3 = tuple[float, float, float]
+from rfusion_jax.config.fields import ConfigError, Vec3, _field, _frozen, _Section
 
 
 @_frozen
@@ -267,6 +201,12 @@ class GraspConfig(_Section):
     stroke: float = _field(0.085, "gripper stroke (m): Robotiq 2F-85", lo=0.0, lo_open=True)
     width_margin: float = _field(0.01, "opening beyond the predicted width (m), up to the stroke",
                                  lo=0.0)
+    clearance: float = _field(0.003, "slack (m) the open fingertips must leave about the chord "
+                              "of the item they close on: a grasp is planned only where the "
+                              "chord fits the fingertips' spacing minus this (a one-sided grasp "
+                              "puts it beyond the edge it sees); 3 mm leaves the paperback "
+                              "(14.0 cm, 5 mm under the 14.5 cm reach) 2 mm for the chord's "
+                              "pixel error", lo=0.0)
     grasp_depth: float = _field(0.02, "fingertips close this far below the surface seen (m), "
                                 "at most half the height above the table", lo=0.0)
     refine: bool = _field(True, "refine GG-CNN's grasp on the depth crop: centre it on the top "
@@ -289,6 +229,10 @@ class GraspConfig(_Section):
                                            "(4-7 cm across), so a retry closes elsewhere; 0 "
                                            "repeats the grasp",
                                            lo=0.0)
+    wide_replans: int = _field(2, "with refine: after a peak whose grasp crosses an item too "
+                               "wide to hold, the planner takes the next peak "
+                               "retry_exclusion_radius from it, up to this many times (0: the "
+                               "grasp is returned invalid)", lo=0)
 
     def check(self):
         if self.crop_size % 12:
@@ -306,6 +250,11 @@ class GraspTrainConfig(_Section):
     val_banks: str = _field("data/eval_*.npz", "glob of the held-out validation banks (every "
                             "designated target)")
     train_crops: int = _field(3000, "training crops rendered before training", lo=1)
+    target_banks: str = _field("data/grasp_train_nlos_*.npz", "glob of banks with designated "
+                               "targets (never the validation banks) whose targets' crops are "
+                               "added: the covers over buried targets")
+    target_crops: int = _field(1000, "augmented crops above target_banks' designated targets, "
+                               "added to train_crops (0: none)", lo=0)
     crop_slots: int = _field(16, "a training crop renders this many objects nearest its centre",
                              lo=1)
     steps: int = _field(2000, "Adam steps", lo=1)
