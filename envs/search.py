@@ -51,7 +51,8 @@ from rfusion_jax.features import displacement, rf_dop
 from rfusion_jax.fusion import add_reading, masked_kmeans, reading_tolerance
 from rfusion_jax.localize import best_estimate, should_stop, trilaterate
 from rfusion_jax.reward import episode_reward
-from rfusion_jax.rf import safe_norm, sample_range
+from rfusion_jax.channel import sample_reading
+from rfusion_jax.rf import safe_norm
 from rfusion_jax.types import RangeReading, Scene, pytree_dataclass
 
 OBS_SIZE = 16
@@ -64,6 +65,8 @@ class Task:
     scene: Scene
     tag: jax.Array       # (3,) tag position (m)
     tag_axis: jax.Array  # (3,) unit dipole axis
+    material: jax.Array | None = None  # (M, 2) (n, α Np/m) per slot, for rf.model: channel
+    #                                    (envs.scenes.library.slot_materials)
 
 
 @pytree_dataclass
@@ -133,7 +136,8 @@ def action_grid(cfg: Config) -> jax.Array:
 
 
 def range_with_rotation(key: jax.Array, cfg: Config, tag: jax.Array, tag_axis: jax.Array,
-                        wrist: jax.Array, yaw: jax.Array) -> tuple[RangeReading, jax.Array]:
+                        wrist: jax.Array, yaw: jax.Array, scene: Scene | None = None,
+                        material: jax.Array | None = None) -> tuple[RangeReading, jax.Array]:
     """A reading at `wrist`, rotating by `rotation_step_deg` while it is invalid (§4.3).
 
     Returns the first valid reading (the last try if none is) and the yaw it was taken at.
@@ -145,6 +149,8 @@ def range_with_rotation(key: jax.Array, cfg: Config, tag: jax.Array, tag_axis: j
       tag_axis: (3,) the tag's dipole axis (`Task.tag_axis`).
       wrist: (3,) wrist position (m, world).
       yaw: () gripper yaw of the first try (rad).
+      scene, material: the scene and its per-slot (n, α) (`Task.material`), which the
+        channel model (`rf.model: channel`, `rfusion_jax.channel.sample_reading`) needs.
 
     Returns:
       (reading, yaw): the chosen `RangeReading` of () fields and the () yaw (rad) it was
@@ -155,7 +161,8 @@ def range_with_rotation(key: jax.Array, cfg: Config, tag: jax.Array, tag_axis: j
 
     def one(k, y):
         tx, rx, axis = antennas(cfg, wrist, y)
-        return sample_range(k, tag, tx, rx, tag_axis, axis, cfg.rf)
+        return sample_reading(k, tag, tx, rx, tag_axis, axis, scene, material, cfg.rf,
+                              cfg.channel)
 
     readings = jax.vmap(one)(jax.random.split(key, tries), yaws)
     pick = jnp.where(jnp.any(readings.valid), jnp.argmax(readings.valid), tries - 1)
@@ -227,7 +234,9 @@ class SearchEnv:
         """Simulated reading and view at a new vantage point, then `update`."""
         cfg, c = self.cfg, self.cfg.camera
         k_read, k_view, k_plane, k_fuse = jax.random.split(key, 4)
-        reading, yaw = range_with_rotation(k_read, cfg, s.task.tag, s.task.tag_axis, wrist, yaw)
+        task = s.task
+        reading, yaw = range_with_rotation(k_read, cfg, task.tag, task.tag_axis, wrist, yaw,
+                                           task.scene, task.material)
         if cfg.env.use_vision:
             cam_pos, cam_rot = camera_pose(cfg, wrist, yaw)
             depth = render_depth(s.task.scene, cam_pos, cam_rot, self.intrinsics, c.max_range,

@@ -8,8 +8,8 @@ receive chain captures the tag's backscatter of that tone at each hop. The tag s
 two reflection states, so the captured tone takes two complex values; their difference is the
 tag's channel at that frequency (`tag_channel`), its spread the noise. Which state is which is
 not known without decoding the tag's bits, so the channel is known up to its sign, and the
-round trip follows from the slope of its π-ambiguous phase over the hops (`sweep_reading`,
-`ranging.phase_slope_round_trip`): with 27 MHz hops that leaves air paths up to c / (4 · 27 MHz)
+round trip follows from the squared channel over the hops (`sweep_reading`,
+`ranging.channel_round_trip`, the estimator the simulator uses): with 27 MHz hops that leaves air paths up to c / (4 · 27 MHz)
 ≈ 2.8 m unambiguous, after the cables' delay (`hardware.range_offset`) is removed.
 
 Only this per-hop processing is here, tested on synthetic captures. A radio driver must solve
@@ -32,7 +32,7 @@ import math
 import numpy as np
 
 from hardware.interfaces import TagReading
-from hardware.ranging import phase_slope_round_trip, plausible
+from hardware.ranging import channel_round_trip, plausible
 
 HOP_START_HZ, HOP_STOP_HZ, HOP_STEP_HZ = 950e6, 1200e6, 27e6  # §6.1
 KMEANS_ITERS = 10
@@ -69,14 +69,15 @@ def tag_channel(samples: np.ndarray) -> tuple[complex, float]:
     return h, 10.0 * math.log10(max(abs(h) ** 2, 1e-30) / max(noise, 1e-30))
 
 
-def sweep_reading(hw, epc: str, freqs: np.ndarray, channels: np.ndarray, snrs: np.ndarray,
+def sweep_reading(cfg, epc: str, freqs: np.ndarray, channels: np.ndarray, snrs: np.ndarray,
                   snr_threshold_db: float, stamp: float) -> TagReading:
-    """A TagReading from one sweep's per-hop channels: the phase slope over the hops whose SNR
-    reaches the threshold (a delay τ turns the channel by exp(-j 2π f τ))."""
+    """A TagReading from one sweep's per-hop channels (a delay τ turns the channel by
+    exp(-j 2π f τ)): `ranging.channel_round_trip`, the simulator's estimator, over the hops
+    whose SNR reaches the threshold, the channel known up to its sign."""
+    hw = cfg.hardware
     good = snrs >= snr_threshold_db
-    round_trip, _, used = phase_slope_round_trip(freqs[good], -np.angle(channels[good]),
-                                                 pi_ambiguous=True, offset=hw.range_offset)
-    valid = used >= 3 and plausible(round_trip, hw)
+    round_trip, used = channel_round_trip(cfg, freqs, channels, good, pi_ambiguous=True)
+    valid = used >= cfg.channel.min_hops and plausible(round_trip, hw)
     snr = float(np.median(snrs[good])) if np.any(good) else float(np.max(snrs))
     return TagReading(epc, round_trip if valid else 0.0, snr, bool(valid), stamp, freqs,
                       channels)

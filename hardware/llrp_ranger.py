@@ -25,7 +25,7 @@ phase is corrected by its channel's offset before the fit (`calibrate_offsets`,
 `apply_offsets`); a channel missing from the table is refused, naming it.
 
 A read collects reports for the dwell and turns them into a round trip with
-`ranging.phase_slope_round_trip` (π-ambiguous phases), the SNR as the median RSSI above
+`ranging.channel_round_trip` (the simulator's estimator, on π-ambiguous phases), the SNR as the median RSSI above
 `hardware.noise_floor_dbm`, and the per-channel channel estimate; a round trip outside
 (0, `hardware.max_round_trip`] is refused (`ranging.plausible`). The reading's stamp is the
 newest report's reader timestamp on this host's `time.monotonic()` (`DeviceClock`: a report the
@@ -47,7 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from hardware.interfaces import DeviceClock, HardwareError, TagReading, probe
-from hardware.ranging import C, phase_slope_round_trip, plausible
+from hardware.ranging import C, channel_round_trip, plausible
 from rfusion_jax.config import Config, HardwareConfig
 from rfusion_jax.files import REPO_ROOT
 
@@ -141,6 +141,7 @@ class LLRPRanger:
     name = "LLRP reader"
 
     def __init__(self, cfg: Config):
+        self.cfg = cfg
         hw = self.hw = cfg.hardware
         self.address = f"{hw.reader_host}:{hw.reader_port}"
         if not hw.epc:
@@ -178,6 +179,7 @@ class LLRPRanger:
         except ValueError as e:
             self.close()
             raise HardwareError(self.name, self.address, str(e)) from None
+        channel_round_trip(cfg, self.table[:2], np.ones(2, complex), np.ones(2, bool), True)
         if self.table.size < hw.llrp_min_channels:
             self.close()
             raise HardwareError(self.name, self.address, f"hop table {HOP_TABLE_ID} has "
@@ -233,7 +235,7 @@ class LLRPRanger:
                 phases = apply_offsets(freqs, phases, self.offsets)
             except ValueError as e:
                 raise HardwareError(self.name, self.address, str(e)) from None
-        return reading_from_reports(self.hw, self.epc, freqs, phases, rssi, stamp)
+        return reading_from_reports(self.cfg, self.epc, freqs, phases, rssi, stamp)
 
     def close(self) -> None:
         try:
@@ -242,11 +244,14 @@ class LLRPRanger:
             pass
 
 
-def reading_from_reports(hw: HardwareConfig, epc: str, freqs: np.ndarray, phases: np.ndarray,
+def reading_from_reports(cfg: Config, epc: str, freqs: np.ndarray, phases: np.ndarray,
                          rssi: np.ndarray, stamp: float) -> TagReading:
-    """A TagReading from the reads of one dwell: frequency (Hz), phase (rad), RSSI (dBm)."""
-    round_trip, _, used = phase_slope_round_trip(freqs, phases, pi_ambiguous=True,
-                                                 offset=hw.range_offset)
+    """A TagReading from the reads of one dwell: frequency (Hz), phase (rad, growing with the
+    path: the channel is exp(−jφ)), RSSI (dBm); the round trip from
+    `ranging.channel_round_trip`, the estimator the simulator uses."""
+    hw = cfg.hardware
+    round_trip, used = channel_round_trip(cfg, freqs, np.exp(-1j * np.asarray(phases)),
+                                          np.ones(np.shape(freqs), bool), pi_ambiguous=True)
     unique = np.unique(freqs)
     channel = np.array([np.mean(10 ** (rssi[freqs == f] / 20) * np.exp(
         1j * phases[freqs == f])) for f in unique])

@@ -1,56 +1,69 @@
-"""Round-trip distance from the phase of a tag's channel across frequencies (§6.1, [30]).
+"""Round-trip distance from a tag's measured channel across frequencies (§6.1, [30]), through the
+estimator the simulator uses (`rfusion_jax.tof.estimate_round_trip`).
 
 A backscatter path of length d (= ‖tag − tx‖ + ‖tag − rx‖) delays the carrier by τ = d / c, so
-the phase grows linearly with frequency, φ(f) = 2π f d / c + φ₀ (mod 2π), and d = c / (2π) ·
-dφ/df. Commercial readers report φ only up to π (the tag's two backscatter states are not told
-apart): with `pi_ambiguous` the phases are doubled first, 2φ = 4π f d / c + 2φ₀ (mod 2π),
-which removes the ambiguity at the price of halving the unambiguous step between adjacent
-frequencies. A known system delay (cables, `hardware.range_offset`) is removed before
-unwrapping, so only the air path must respect that step. Repeated reads of one frequency are
-averaged on the unit circle; the slope is the least-squares line through the unwrapped phases
-in frequency order.
+the channel turns as h(f) ∝ exp(−j 2π f d / c). Commercial readers, and a two-state capture
+whose states are not told apart, know the channel only up to its sign (its phase modulo π):
+with `pi_ambiguous` the channel is squared first, h² ∝ exp(−j 2π f (2d) / c), the estimate
+halved. A known system delay (cables, `hardware.range_offset`) is removed before estimating.
+Repeated reads of one frequency are averaged on the complex plane. The hops are padded to a
+multiple of `_PAD` with masked hops, so that a reader's varying hop set compiles one program,
+not one per read (a ranger compiles it when it connects, `channel_round_trip` of two hops).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
+import jax
 import numpy as np
 
-C = 299_792_458.0  # m/s
+from rfusion_jax.config import Config
+from rfusion_jax.tof import C, estimate_round_trip
+
+_PAD = 64  # hops: the 10 of §6.1 and an FCC reader's 50 channels share one program
+_estimate = jax.jit(estimate_round_trip, static_argnames="cfg")
 
 
 def plausible(round_trip: float, hw) -> bool:
     """A measured round trip is usable: finite, positive and at most `hw.max_round_trip`
-    (a negative slope or a path beyond the workspace is a failed fit, not a range)."""
+    (a negative delay or a path beyond the workspace is a failed fit, not a range)."""
     return math.isfinite(round_trip) and 0.0 < round_trip <= hw.max_round_trip
 
 
-def phase_slope_round_trip(frequencies: np.ndarray, phases: np.ndarray, pi_ambiguous: bool,
-                           offset: float = 0.0) -> tuple[float, float, int]:
-    """(round trip (m), rms residual of the phase fit (rad), frequencies used).
+def channel_round_trip(cfg: Config, frequencies: np.ndarray, channel: np.ndarray,
+                       valid: np.ndarray, pi_ambiguous: bool) -> tuple[float, int]:
+    """(round trip (m), frequencies used) of a measured channel, system delay removed.
 
     Args:
+      cfg: the config (`channel.*` of the estimator; `hardware.range_offset`, and
+        `hardware.max_round_trip`, which bounds the candidate round trips).
       frequencies: (N,) Hz of each read (repeats allowed).
-      phases: (N,) rad, growing with path length, any wrapping.
-      pi_ambiguous: the phases are known only modulo π (LLRP readers).
-      offset: system delay as a path length (m), removed before the fit: the result is the
-        air path only.
+      channel: (N,) complex channel of each read, ∝ exp(−j 2π f d / c).
+      valid: (N,) bool: reads that count.
+      pi_ambiguous: the channel is known only up to its sign.
 
-    Fewer than two distinct frequencies give (nan, nan, n).
+    Fewer than two distinct valid frequencies give (nan, n).
     """
     f = np.asarray(frequencies, np.float64)
-    phi = np.asarray(phases, np.float64) - 2.0 * np.pi * f * offset / C
-    if f.shape != phi.shape or f.ndim != 1:
-        raise ValueError(f"frequencies {f.shape} and phases {phi.shape} must be equal 1-D")
-    m = 2.0 if pi_ambiguous else 1.0
+    h = np.asarray(channel, np.complex128)
+    if f.shape != h.shape or f.ndim != 1 or np.shape(valid) != f.shape:
+        raise ValueError(f"frequencies {f.shape}, channel {h.shape} and valid "
+                         f"{np.shape(valid)} must be equal 1-D")
+    m = 2 if pi_ambiguous else 1
+    f, h = f[np.asarray(valid, bool)], h[np.asarray(valid, bool)]
+    h = (h * np.exp(2j * np.pi * f * cfg.hardware.range_offset / C)) ** m
     unique, index = np.unique(f, return_inverse=True)
     if unique.size < 2:
-        return float("nan"), float("nan"), int(unique.size)
+        return float("nan"), int(unique.size)
     mean = np.zeros(unique.size, complex)
-    np.add.at(mean, index, np.exp(1j * m * phi))
-    psi = np.unwrap(np.angle(mean))
-    slope, intercept = np.polyfit(unique, psi, 1)
-    residual = psi - (slope * unique + intercept)
-    return float(C * slope / (2.0 * np.pi * m)), float(np.sqrt(np.mean(residual**2)) / m), \
-        int(unique.size)
+    np.add.at(mean, index, h)
+    size = _PAD * math.ceil(unique.size / _PAD)
+    pad = size - unique.size
+    est = _estimate(np.pad(unique, (0, pad), constant_values=unique[0]).astype(np.float32),
+                    np.pad(mean, (0, pad)).astype(np.complex64),
+                    np.arange(size) < unique.size,
+                    cfg=dataclasses.replace(cfg.channel,
+                                            max_round_trip=m * cfg.hardware.max_round_trip))
+    return (float(est.round_trip) / m if bool(est.ok) else float("nan")), int(unique.size)

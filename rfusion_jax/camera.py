@@ -13,7 +13,8 @@ runs only its own primitive, grouped by type as `mjx.ray` groups geoms; otherwis
 runs for every slot and the slot's own is selected (`ray_geom`).
 
 Also offers `deproject` (a depth image to world points), `ray_scene` and the per-primitive
-`ray_*` routines, `pixel_rays`, `add_depth_noise`, `intrinsics_from_config`, and the camera
+`ray_*` routines, the chords of segments through slots (`segment_chord`, `slot_chords`, for the
+RF channel's paths through items), `pixel_rays`, `add_depth_noise`, `intrinsics_from_config`, and the camera
 rotations `look_at` and `top_down_rotation`.
 """
 
@@ -179,6 +180,45 @@ def ray_geom(geom_type, size, o, d):
     for code, routine in RAY_ROUTINES.items():
         t = jnp.where(geom_type == code, routine(size, o, d), t)
     return t
+
+
+def segment_chord(routine, size, a, b):
+    """Length of the segment a → b (geom frame, (3,) each) inside a convex primitive: the
+    `routine`'s entry distance from a point beyond the primitive on either side of the line
+    (its bounding radius ≤ 2‖size‖), so the entry and the exit both come from MuJoCo's own
+    root and face choices; 0 when the line misses or the chord lies outside the segment."""
+    d = [b[k] - a[k] for k in range(3)]
+    dd = jnp.maximum(_dot(d, d), _MINVAL)
+    centre = -_dot(a, d) / dd                              # the line's closest approach
+    reach = 2.0 * jnp.sqrt(_dot(size, size) / dd) + 1e-3   # beyond the primitive, in units of d
+    lo, hi = centre - reach, centre + reach
+    t_in = lo + routine(size, [a[k] + lo * d[k] for k in range(3)], d)
+    t_out = hi - routine(size, [a[k] + hi * d[k] for k in range(3)], [-x for x in d])
+    inside = jnp.minimum(t_out, 1.0) - jnp.maximum(t_in, 0.0)
+    return jnp.where(jnp.isfinite(t_in) & (inside > 0), inside, 0.0) * jnp.sqrt(dd)
+
+
+def slot_chords(scene: Scene, a: jax.Array, b: jax.Array) -> jax.Array:
+    """(M,) length (m) of slot m's segment a[m] → b[m] (world, (M, 3) each) inside slot m's
+    primitive (`segment_chord`), 0 for inactive slots; grouped by the static slot layout
+    where known (`_ray_scene_image`), else every routine runs for every slot (`ray_geom`)."""
+    def chord(routine, size, pos, rot, active, a, b):
+        a_g = to_frame(rot, [a[k] - pos[k] for k in range(3)])
+        b_g = to_frame(rot, [b[k] - pos[k] for k in range(3)])
+        return jnp.where(active, segment_chord(routine, size, a_g, b_g), 0.0)
+
+    geoms = (scene.size, scene.pos, scene.rot, scene.active, a, b)
+    if scene.slot_types is None:
+        return jax.vmap(lambda t, *g: chord(lambda *r: ray_geom(t, *r), *g))(
+            scene.geom_type, *geoms)
+    types = np.asarray(scene.slot_types)
+    out = jnp.zeros(types.shape[0])
+    for geom_type, routine in RAY_ROUTINES.items():
+        idx = np.flatnonzero(types == geom_type)
+        if idx.size:
+            out = out.at[idx].set(jax.vmap(lambda *g, r=routine: chord(r, *g))(
+                *[x[idx] for x in geoms]))
+    return out
 
 
 def to_frame(rot, v):

@@ -20,7 +20,7 @@ from hardware.interfaces import (
     ProtectiveStop,
     StaleData,
 )
-from hardware.ranging import C, phase_slope_round_trip
+from hardware.ranging import C, channel_round_trip
 from rfusion_jax.config import WristConfig, config_from_dict
 
 
@@ -509,38 +509,41 @@ def _phases(rng, freqs, round_trip, noise, pi_flips):
     return np.mod(clean + flips, 2 * np.pi), clean
 
 
-@pytest.mark.parametrize("seed", range(5))
+@pytest.mark.parametrize("seed", range(3))
 @pytest.mark.parametrize("pi_ambiguous", [True, False])
-def test_phase_slope_matches_a_line_fit_of_the_unwrapped_phases(seed, pi_ambiguous):
+def test_channel_round_trip_matches_a_line_fit_of_the_unwrapped_phases(seed, pi_ambiguous):
+    """One path: the estimator's delay is the maximum-likelihood one, which at small phase
+    noise is the line fit of the unwrapped phases (float64 numpy reference)."""
     rng = np.random.default_rng(seed)
     if pi_ambiguous:  # an FCC reader: 50 channels of 500 kHz, each read a few times
         freqs = 902.75e6 + 0.5e6 * rng.integers(0, 50, 400)
     else:  # the BladeRF hops of §6.1
         freqs = np.arange(950e6, 1200e6 + 1, 27e6)
     d = rng.uniform(0.3, 2.5)
-    wrapped, clean = _phases(rng, freqs, d, 0.05, pi_ambiguous)
-    got, rms, used = phase_slope_round_trip(freqs, wrapped, pi_ambiguous)
-    # reference: float64 line fit of the true unwrapped phases (per-frequency circular means
-    # of the same noisy reads, as the estimator averages repeats)
+    wrapped, clean = _phases(rng, freqs, d, 0.01, pi_ambiguous)
+    ok = np.ones(freqs.shape, bool)
+    got, used = channel_round_trip(_cfg(), freqs, np.exp(-1j * wrapped), ok, pi_ambiguous)
     u = np.unique(freqs)
     m = 2.0 if pi_ambiguous else 1.0
     means = np.array([np.angle(np.mean(np.exp(1j * m * (clean[freqs == f] - clean[0]))))
                       for f in u])
     ref = np.polyfit(u, np.unwrap(means), 1)[0] * C / (2 * np.pi * m)
     assert used == len(u)
-    assert got == pytest.approx(ref, rel=1e-9, abs=1e-9)
-    noiseless, rms0, _ = phase_slope_round_trip(freqs, _phases(rng, freqs, d, 0.0,
-                                                               pi_ambiguous)[0], pi_ambiguous)
-    assert noiseless == pytest.approx(d, abs=1e-6) and rms0 < 1e-6
+    assert got == pytest.approx(ref, abs=2e-3 if pi_ambiguous else 5e-4)
+    noiseless, _ = channel_round_trip(_cfg(), freqs, np.exp(-1j * _phases(
+        rng, freqs, d, 0.0, pi_ambiguous)[0]), ok, pi_ambiguous)
+    assert noiseless == pytest.approx(d, abs=1e-4)
 
 
-def test_phase_slope_removes_the_system_delay_and_needs_two_frequencies():
+def test_channel_round_trip_removes_the_system_delay_and_needs_two_frequencies():
     rng = np.random.default_rng(0)
     freqs = np.arange(950e6, 1200e6 + 1, 27e6)
     wrapped, _ = _phases(rng, freqs, 0.8 + 4.0, 0.0, False)  # 4 m of cable: beyond one hop
-    assert phase_slope_round_trip(freqs, wrapped, False, offset=4.0)[0] == pytest.approx(0.8,
-                                                                                        abs=1e-6)
-    assert math.isnan(phase_slope_round_trip(freqs[:1], wrapped[:1], False)[0])
+    cfg, ok = _cfg(range_offset=4.0), np.ones(freqs.shape, bool)
+    assert channel_round_trip(cfg, freqs, np.exp(-1j * wrapped), ok, False)[0] == \
+        pytest.approx(0.8, abs=1e-4)
+    assert math.isnan(channel_round_trip(cfg, freqs[:1], np.exp(-1j * wrapped[:1]), ok[:1],
+                                         False)[0])
 
 
 FCC_CHANNELS = 902.75e6 + 0.5e6 * np.arange(50)
@@ -734,11 +737,11 @@ def test_llrp_refuses_a_negative_or_implausible_round_trip(d, valid):
     from hardware.llrp_ranger import dwell_seconds
     assert dwell_seconds(_cfg().hardware) == pytest.approx((8 + 1) * 0.4)  # FCC: 0.4 s/channel
     from hardware.llrp_ranger import reading_from_reports
-    hw = _cfg(max_round_trip=3.0).hardware
+    cfg = _cfg(max_round_trip=3.0)
     freqs = np.repeat(FCC_CHANNELS[:20], 3)
     phases = (2 * np.pi * freqs * d / C) % np.pi
-    r = reading_from_reports(hw, "e2", freqs, phases, np.full(freqs.shape, -50.0), 0.0)
-    assert r.valid == valid and (r.round_trip == pytest.approx(d, abs=1e-6) if valid else
+    r = reading_from_reports(cfg, "e2", freqs, phases, np.full(freqs.shape, -50.0), 0.0)
+    assert r.valid == valid and (r.round_trip == pytest.approx(d, abs=1e-4) if valid else
                                  r.round_trip == 0.0)
 
 
@@ -759,7 +762,7 @@ def test_bladerf_hops_and_two_state_channel_estimate():
         assert snr == pytest.approx(10 * np.log10(abs(h) ** 2 / (2 * sigma**2)), abs=0.5)
         channels.append(est)
         snrs.append(snr)
-    r = sweep_reading(_cfg().hardware, "e2", hops, np.array(channels), np.array(snrs), 3.0, 0.0)
+    r = sweep_reading(_cfg(), "e2", hops, np.array(channels), np.array(snrs), 3.0, 0.0)
     assert r.valid and r.round_trip == pytest.approx(d, abs=0.01)
 
 

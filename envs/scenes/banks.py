@@ -24,7 +24,7 @@ from envs.scenes.drops import (
     num_slots,
     sample_drop,
 )
-from envs.scenes.library import LIBRARY
+from envs.scenes.library import LIBRARY, slot_materials
 from envs.scenes.physics import build_model, check_settled, default_backend, in_workspace, settle
 from envs.scenes.tags import surface_tag
 from envs.scenes.visibility import camera_positions, target_visibility
@@ -146,7 +146,8 @@ class Bank:
         scene = self.scene(i)
         return Task(scene=jax.tree.map(jnp.asarray, scene),
                     tag=jnp.asarray(self.tag_pos[i, target]),
-                    tag_axis=jnp.asarray(self.tag_axis[i, target]))
+                    tag_axis=jnp.asarray(self.tag_axis[i, target]),
+                    material=jnp.asarray(slot_materials(self.item[i])))
 
     def tasks(self, indices: Sequence[int] | np.ndarray,
               targets: Sequence[int] | np.ndarray | None = None):
@@ -169,7 +170,8 @@ class Bank:
                       table_active=jnp.ones(n, bool), table_half=jnp.zeros((n, 2), jnp.float32),
                       slot_types=self.slot_types)
         return Task(scene=scene, tag=jnp.asarray(self.tag_pos[idx, tgt]),
-                    tag_axis=jnp.asarray(self.tag_axis[idx, tgt]))
+                    tag_axis=jnp.asarray(self.tag_axis[idx, tgt]),
+                    material=jnp.asarray(slot_materials(self.item[idx])))
 
 
 def _accept(category: str, drop: Drop, scene: Scene, cfg, rng) -> str:

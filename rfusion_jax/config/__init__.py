@@ -23,6 +23,7 @@ from rfusion_jax.config.loading import (
 )
 from rfusion_jax.config.schema import (
     CameraConfig,
+    ChannelConfig,
     Config,
     ConfigError,
     EnvConfig,
@@ -42,7 +43,7 @@ from rfusion_jax.config.schema import (
 )
 
 __all__ = [
-    "CameraConfig", "Config", "ConfigError", "EnvConfig", "FeaturesConfig", "FusionConfig",
+    "CameraConfig", "ChannelConfig", "Config", "ConfigError", "EnvConfig", "FeaturesConfig", "FusionConfig",
     "GraspConfig", "GraspTrainConfig", "HardwareConfig", "LocalizeConfig", "RFConfig",
     "RetrievalConfig", "RewardConfig", "ScenesConfig", "TrainConfig",
     "WorkspaceConfig", "WristConfig", "config_from_dict", "config_hash", "config_value", "describe",

@@ -19,7 +19,8 @@ from typing import Any
 
 import yaml
 
-from rfusion_jax.config.schema import FILE_KEY, Config, ConfigError
+from rfusion_jax.config.fields import FILE_KEY, ConfigError
+from rfusion_jax.config.schema import Config
 from rfusion_jax.files import one_line
 
 
