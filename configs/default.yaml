@@ -15,6 +15,7 @@ wrist:  # hand-eye calibration
   antenna_axis: [1.0, 0.0, 0.0]  # linear polarization axis of both antennas
 
 rf:  # ranging model
+  model: gaussian  # reading model: gaussian (the paper's simulator, §6.2) or channel (the wideband channel and estimator, `channel.*`)
   delta: 0.035  # δ: 90th percentile of round-trip error (m), Eq. 1-2, fn. 1
   outlier_rate: 0.05  # probability that a reading is a multipath outlier
   outlier_max: 0.3  # outliers add a uniform extra path in [0, this] (m)
@@ -22,6 +23,25 @@ rf:  # ranging model
   ref_distance: 0.5  # one-way distance at which SNR = snr_ref_db (m)
   snr_threshold_db: 3.0  # readings below this SNR are discarded (dB), §4.3
   coupling_floor: 0.0001  # floor on the polarization coupling, avoids log(0)
+
+channel:  # wideband backscatter channel (rf.model: channel)
+  hop_start: 950000000.0  # first hop (Hz), §6.1
+  hop_stop: 1200000000.0  # last hop at most this (Hz), §6.1
+  hop_step: 27000000.0  # hop step (Hz), §6.1: 10 hops
+  max_low_hops: 10  # a sweep with more hops than this below rf.snr_threshold_db is repeated, §6.1
+  sweep_retries: 4  # most repeats of a sweep, §6.1
+  integration_db: 44.8  # gain of each hop's channel estimate over the per-sample SNR (dB): 10 log10 of the 30,000 samples per tag state of a hop (hardware.bladerf_samples = 60,000, two states)
+  min_hops: 3  # hops above threshold a reading needs (hardware/bladerf_ranger.py)
+  multipath_scale: 0.35  # FITTED ASSUMPTION: amplitude of the scatterers (relative to a direct path of the same length), chosen so that line-of-sight readings have a 90th-percentile round-trip error of δ = 3.5 cm (§3 fn. 1; benchmarks/fit_multipath.py)
+  scatterers: 4  # items nearest the tag that scatter (a handful, issue 17)
+  tag_delay_std: 0.005  # σ of the tag's phase delay b on what it sits on (m); an assumption, the paper gives none
+  table_index: 1.606  # table's refractive index: chipboard εr = 2.58, ITU-R P.2040-1 Table 3
+  table_thickness: 0.025  # table top thickness (m); an assumption (25 mm chipboard)
+  max_round_trip: 4.0  # the estimator's candidate round trips span [0, this] (m)
+  candidates: 200  # candidate round trips of the matched filter
+  refine_rounds: 5  # rounds of continuous refinement of each path's delay
+  first_path_fraction: 0.5  # first path: the earliest with at least this fraction of the strongest amplitude
+  min_separation: 0.5  # a second path closer than this many resolutions c/B to the first is merged into it (Rayleigh)
 
 camera:  # depth camera
   width: 64  # image width (px)

@@ -38,6 +38,7 @@ import jax
 import jax.numpy as jnp
 
 from rfusion_jax.camera import deproject, intrinsics_from_config, render_depth, top_down_rotation
+from rfusion_jax.channel import sample_reading
 from rfusion_jax.cloud import (
     TABLE_PRIOR,
     carve,
@@ -51,7 +52,6 @@ from rfusion_jax.features import displacement, rf_dop
 from rfusion_jax.fusion import add_reading, masked_kmeans, reading_tolerance
 from rfusion_jax.localize import best_estimate, should_stop, trilaterate
 from rfusion_jax.reward import episode_reward
-from rfusion_jax.channel import sample_reading
 from rfusion_jax.rf import safe_norm
 from rfusion_jax.types import RangeReading, Scene, pytree_dataclass
 

@@ -95,7 +95,8 @@ class TagReading:
     `round_trip` is ‖tag − tx‖ + ‖tag − rx‖ (m) with the system delay removed, meaningful
     only when `valid` (the device produced a range); `snr_db` is the reading's SNR.
     `frequencies` (F,) Hz and `channel` (F,) complex hold the per-frequency channel where the
-    device measures one (empty otherwise).
+    device measures one (empty otherwise), ∝ exp(−j 2π f d / c) up to its sign, as
+    `hardware.ranging.channel_round_trip` takes it.
     """
 
     epc: str

@@ -25,8 +25,8 @@ phase is corrected by its channel's offset before the fit (`calibrate_offsets`,
 `apply_offsets`); a channel missing from the table is refused, naming it.
 
 A read collects reports for the dwell and turns them into a round trip with
-`ranging.channel_round_trip` (the simulator's estimator, on π-ambiguous phases), the SNR as the median RSSI above
-`hardware.noise_floor_dbm`, and the per-channel channel estimate; a round trip outside
+`ranging.channel_round_trip` (the simulator's estimator, on π-ambiguous phases), the SNR as
+the median RSSI above `hardware.noise_floor_dbm`, and the per-channel channel estimate; a round trip outside
 (0, `hardware.max_round_trip`] is refused (`ranging.plausible`). The reading's stamp is the
 newest report's reader timestamp on this host's `time.monotonic()` (`DeviceClock`: a report the
 reader delivers late shows its age); with nothing read, the end of the dwell. The
@@ -254,7 +254,7 @@ def reading_from_reports(cfg: Config, epc: str, freqs: np.ndarray, phases: np.nd
                                           np.ones(np.shape(freqs), bool), pi_ambiguous=True)
     unique = np.unique(freqs)
     channel = np.array([np.mean(10 ** (rssi[freqs == f] / 20) * np.exp(
-        1j * phases[freqs == f])) for f in unique])
+        -1j * phases[freqs == f])) for f in unique])
     snr = float(np.median(rssi) - hw.noise_floor_dbm)
     valid = used >= hw.llrp_min_channels and plausible(round_trip, hw)
     return TagReading(epc, round_trip if valid else 0.0, snr, bool(valid), stamp, unique, channel)

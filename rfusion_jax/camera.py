@@ -13,9 +13,9 @@ runs only its own primitive, grouped by type as `mjx.ray` groups geoms; otherwis
 runs for every slot and the slot's own is selected (`ray_geom`).
 
 Also offers `deproject` (a depth image to world points), `ray_scene` and the per-primitive
-`ray_*` routines, the chords of segments through slots (`segment_chord`, `slot_chords`, for the
-RF channel's paths through items), `pixel_rays`, `add_depth_noise`, `intrinsics_from_config`, and the camera
-rotations `look_at` and `top_down_rotation`.
+`ray_*` routines, the chords of segments through slots (`segment_chord`, `slot_chords`, for
+the RF channel's paths through items), `pixel_rays`, `add_depth_noise`,
+`intrinsics_from_config`, and the camera rotations `look_at` and `top_down_rotation`.
 """
 
 from __future__ import annotations

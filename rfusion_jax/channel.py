@@ -11,7 +11,8 @@ each one-way channel a sum of paths A_i exp(-j ω_k L_i) (`one_way_channel`):
 - the direct path: amplitude √(coupling) · ref / L (the tag's dipole pattern and polarization
   match, `rf.polarization_coupling`, and spreading, normalized so that a lone direct path has
   today's `rf.snr_db`), times the transmission of the first Fresnel zone through the items
-  (`fresnel_transmission`: each item's chord adds (n − 1)ℓ of delay and e^{−αℓ} of loss);
+  (`fresnel_transmission`: each item's chord adds (n − 1)ℓ of delay and e^{−αℓ} of loss,
+  averaged over lines that sample the first Fresnel zone);
 - the table's image path (the tag mirrored in z = 0, the table's slab reflection coefficient
   `slab_reflection`), where its specular point lies on the table;
 - `channel.scatterers` single-bounce paths via the centres of the items nearest the tag, with
@@ -81,40 +82,33 @@ def slab_reflection(freqs: jax.Array, index: float, thickness: float) -> jax.Arr
     return r * (1.0 - e) / (1.0 - r**2 * e)
 
 
-def _fresnel_points(a: jax.Array, p: jax.Array, centres: jax.Array, wavelength: float):
-    """(M, 4, 3): for each slot, four points of the first Fresnel zone's disc at the slot's
-    projection on a → p, at r_F / √2 along two normals (with the centre line, an equal-area
-    sampling of the zone), r_F = √(λ d₁ d₂ / (d₁ + d₂))."""
+def _fresnel_offsets(a: jax.Array, p: jax.Array, centres: jax.Array, wavelength: float):
+    """(M, 5, 3): for each slot, the offsets of five lines parallel to a → p that sample the
+    first Fresnel zone at the slot's projection on it: the line itself and four at r_F / √2
+    along two normals (an equal-area sampling of the zone's disc),
+    r_F = √(λ d₁ d₂ / (d₁ + d₂))."""
     length = jnp.maximum(safe_norm(p - a), _EPS)
     u = (p - a) / length
-    t = jnp.clip((centres - a) @ u / length, 0.05, 0.95)
+    t = jnp.clip((centres - a) @ u / length, 0.0, 1.0)
     rho = jnp.sqrt(wavelength * t * (1.0 - t) * length / 2.0)
     helper = jnp.where(jnp.abs(u[2]) < 0.9, jnp.array([0.0, 0.0, 1.0]), jnp.array([1.0, 0.0,
                                                                                    0.0]))
     e1 = jnp.cross(u, helper)
     e1 = e1 / jnp.maximum(safe_norm(e1), _EPS)
     e2 = jnp.cross(u, e1)
-    normals = jnp.stack([e1, -e1, e2, -e2])                                  # (4, 3)
-    on_line = a + (t * length)[:, None] * u                                  # (M, 3)
-    return on_line[:, None, :] + rho[:, None, None] * normals[None]
+    normals = jnp.stack([jnp.zeros(3), e1, -e1, e2, -e2])                    # (5, 3)
+    return rho[:, None, None] * normals[None]
 
 
 def fresnel_transmission(freqs: jax.Array, a: jax.Array, p: jax.Array, scene: Scene,
                          material: jax.Array) -> jax.Array:
     """(K,) complex transmission of the direct path a → p through the scene's items: per slot,
-    the mean over the zone's samples (the centre line and the four `_fresnel_points`, each
-    a → q → p) of exp(−(α + j ω (n − 1)) ℓ), ℓ the sample's chord through the slot; the
-    product over slots. An item narrower than the zone blocks only some samples."""
-    m = scene.pos.shape[0]
-    wavelength = C / jnp.mean(freqs)
-    q = _fresnel_points(a, p, scene.pos, wavelength)                          # (M, 4, 3)
-    ends_a, ends_p = jnp.broadcast_to(a, (m, 4, 3)), jnp.broadcast_to(p, (m, 4, 3))
-    # the nine segments of each slot: a → p, then a → q_s and q_s → p; one trace, vmapped
-    starts = jnp.concatenate([ends_a[:, :1], ends_a, q], axis=1)              # (M, 9, 3)
-    stops = jnp.concatenate([ends_p[:, :1], q, ends_p], axis=1)
-    seg = jax.vmap(lambda s0, s1: slot_chords(scene, s0, s1), in_axes=1, out_axes=1)(
-        starts, stops)                                                        # (M, 9)
-    chords = jnp.concatenate([seg[:, :1], seg[:, 1:5] + seg[:, 5:]], axis=1)  # (M, 5)
+    the mean over the zone's five sample lines (`_fresnel_offsets`) of
+    exp(−(α + j ω (n − 1)) ℓ), ℓ the line's chord through the slot; the product over slots.
+    An item narrower than the zone (a soda can against 9-17 cm) blocks only some lines."""
+    offsets = _fresnel_offsets(a, p, scene.pos, C / jnp.mean(freqs))        # (M, 5, 3)
+    chords = jax.vmap(lambda o: slot_chords(scene, a + o, p + o), in_axes=1, out_axes=1)(
+        offsets)                                                              # (M, 5)
     index, loss = material[:, 0], material[:, 1]
     gamma = loss[None, :] + 1j * (2.0 * jnp.pi / C) * freqs[:, None] * (index[None, :] - 1.0)
     tau = jnp.mean(jnp.exp(-gamma[:, :, None] * chords[None]), axis=-1)      # (K, M)

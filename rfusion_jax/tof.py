@@ -110,7 +110,8 @@ def estimate_round_trip(freqs: jax.Array, channel: jax.Array, valid: jax.Array,
     resolution = C / jnp.maximum(span, 1.0)
     step = 0.25 * resolution                               # Newton steps stay inside the lobe
     mf = jnp.conj(steering(freqs, grid))                   # (N, K): E_nk = exp(+j ω_k d_n)
-    d1 = _power_newton(omega, w * h, grid[jnp.argmax(jnp.abs(mf @ (w * h)))], step, cfg.max_round_trip)
+    top = cfg.max_round_trip
+    d1 = _power_newton(omega, w * h, grid[jnp.argmax(jnp.abs(mf @ (w * h)))], step, top)
     a1 = jnp.sum(w * h * jnp.exp(1j * omega * d1)) / jnp.maximum(jnp.sum(w), 1.0)
     r1 = w * (h - a1 * steering(freqs, d1))
     d2 = _power_newton(omega, r1, grid[jnp.argmax(jnp.abs(mf @ r1))], step, cfg.max_round_trip)

@@ -59,13 +59,13 @@ MATERIALS: dict[str, tuple[float, float]] = {
 
 LIBRARY: tuple[Item, ...] = (
     Item("chalk_box", GEOM_BOX, (0.045, 0.03, 0.02), 0.12, 0.6, "paper"),       # 9 x 6 x 4 cm
-    Item("water_bottle", GEOM_CAPSULE, (0.035, 0.075), 0.50, 0.5, "water"),      # 7 cm across, 22 cm long
+    Item("water_bottle", GEOM_CAPSULE, (0.035, 0.075), 0.50, 0.5, "water"),  # 7 x 22 cm
     Item("tissue_box", GEOM_BOX, (0.12, 0.06, 0.05), 0.25, 0.5, "paper"),        # 24 x 12 x 10 cm
     Item("tennis_ball", GEOM_SPHERE, (0.033,), 0.058, 0.8, "plastic"),             # 6.6 cm
     Item("soda_can", GEOM_CAPSULE, (0.033, 0.028), 0.37, 0.4, "metal"),          # 6.6 x 12.2 cm
     Item("toy_block", GEOM_BOX, (0.02, 0.02, 0.02), 0.03, 0.7, "plastic"),         # 4 cm cube
     Item("tape_roll", GEOM_CAPSULE, (0.03, 0.012), 0.12, 0.6, "plastic"),          # 6 x 8.4 cm roll
-    Item("work_glove", GEOM_BOX, (0.10, 0.05, 0.015), 0.08, 0.9, "fabric"),       # 20 x 10 x 3 cm, flat
+    Item("work_glove", GEOM_BOX, (0.10, 0.05, 0.015), 0.08, 0.9, "fabric"),  # 20 x 10 x 3 cm
     Item("toy_ball", GEOM_SPHERE, (0.06,), 0.10, 0.8, "plastic"),                  # 12 cm
     Item("paperback", GEOM_BOX, (0.10, 0.07, 0.015), 0.35, 0.5, "paper"),        # 20 x 14 x 3 cm
     Item("screwdriver", GEOM_CAPSULE, (0.015, 0.075), 0.10, 0.5, "metal"),       # 3 x 18 cm

@@ -43,7 +43,8 @@ from rfusion_jax.config.schema import (
 )
 
 __all__ = [
-    "CameraConfig", "ChannelConfig", "Config", "ConfigError", "EnvConfig", "FeaturesConfig", "FusionConfig",
+    "CameraConfig", "ChannelConfig", "Config", "ConfigError", "EnvConfig", "FeaturesConfig",
+    "FusionConfig",
     "GraspConfig", "GraspTrainConfig", "HardwareConfig", "LocalizeConfig", "RFConfig",
     "RetrievalConfig", "RewardConfig", "ScenesConfig", "TrainConfig",
     "WorkspaceConfig", "WristConfig", "config_from_dict", "config_hash", "config_value", "describe",
