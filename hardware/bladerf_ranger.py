@@ -10,7 +10,8 @@ tag's channel at that frequency (`tag_channel`), its spread the noise. Which sta
 not known without decoding the tag's bits, so the channel is known up to its sign, and the
 round trip follows from the squared channel over the hops (`sweep_reading`,
 `ranging.channel_round_trip`, the estimator the simulator uses): with 27 MHz hops that leaves
-air paths up to c / (4 · 27 MHz) ≈ 2.8 m unambiguous, after the cables' delay (`hardware.range_offset`) is removed.
+air paths up to c / (4 · 27 MHz) ≈ 2.8 m unambiguous, after the cables' delay
+(`hardware.range_offset`) is removed.
 
 Only this per-hop processing is here, tested on synthetic captures. A radio driver must solve
 four problems before it can range (issue 18), and none has been shown on recorded samples:
