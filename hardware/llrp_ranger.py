@@ -29,10 +29,10 @@ A read collects reports for the dwell and turns them into a round trip with
 the median RSSI above `hardware.noise_floor_dbm`, and the per-channel channel estimate; a
 round trip outside (0, `hardware.max_round_trip`] is refused (`ranging.plausible`). The
 reading's stamp is the newest report's reader timestamp on this host's `time.monotonic()`
-(`DeviceClock`: a report the reader delivers late shows its age); with nothing read, the end of the dwell. The
-connection fails if inventory has not started within `hardware.connect_timeout_s`. The 26 MHz
-of a UHF band makes this a coarse ranger next to the paper's 250 MHz sweep; it serves for
-bring-up and where wideband radios are not available.
+(`DeviceClock`: a report the reader delivers late shows its age); with nothing read, the end
+of the dwell. The connection fails if inventory has not started within
+`hardware.connect_timeout_s`. The 26 MHz of a UHF band makes this a coarse ranger next to the
+paper's 250 MHz sweep; it serves for bring-up and where wideband radios are not available.
 """
 
 from __future__ import annotations
