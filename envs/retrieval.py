@@ -343,7 +343,8 @@ class RetrievalEnv:
         else:
             tag, axis = carry_tag(tag, axis, pos0, rot0, np.asarray(scene.pos)[t],
                                   np.asarray(scene.rot)[t])
-        task = Task(scene=scene, tag=tag.astype(np.float32), tag_axis=axis.astype(np.float32))
+        task = Task(scene=scene, tag=tag.astype(np.float32), tag_axis=axis.astype(np.float32),
+                    material=state.task.material)
         return state.replace(task=task, picks=state.picks + 1, empty_streak=0
                              ).forget_failures(), held
 
