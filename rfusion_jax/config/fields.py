@@ -1,6 +1,8 @@
-"""The machinery of the config schema: `ConfigError`, the field constructor with its doc and
-valid range (`_field`), and the base of every section (`_Section`), which checks each field's
-range on construction. The sections themselves are in `rfusion_jax.config.schema`."""
+"""The building blocks of the configuration's schema: `ConfigError`, `_field` (a field with
+its doc and valid range) and `_Section` (a frozen section that validates itself on
+construction). The sections themselves are in `rfusion_jax.config.schema` and
+`rfusion_jax.config.channel`.
+"""
 
 from __future__ import annotations
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 
+from rfusion_jax.config.channel import ChannelConfig
 from rfusion_jax.config.fields import ConfigError, Vec3, _field, _frozen, _Section
 
 
@@ -48,6 +49,9 @@ class WristConfig(_Section):
 class RFConfig(_Section):
     """Ranging model (§3 Step 1, §4.3, §6.1)."""
 
+    model: str = _field("gaussian", "reading model: gaussian (the paper's simulator, §6.2) or "
+                        "channel (the wideband channel and estimator, `channel.*`)",
+                        choices=("gaussian", "channel"))
     delta: float = _field(0.035, "δ: 90th percentile of round-trip error (m), Eq. 1-2, fn. 1",
                           lo=0.0, lo_open=True)
     outlier_rate: float = _field(0.05, "probability that a reading is a multipath outlier",
@@ -525,6 +529,8 @@ class Config(_Section):
     workspace: WorkspaceConfig = _field(WorkspaceConfig, "workspace and reach boxes")
     wrist: WristConfig = _field(WristConfig, "hand-eye calibration")
     rf: RFConfig = _field(RFConfig, "ranging model")
+    channel: ChannelConfig = _field(ChannelConfig, "wideband backscatter channel (rf.model: "
+                                    "channel)")
     camera: CameraConfig = _field(CameraConfig, "depth camera")
     fusion: FusionConfig = _field(FusionConfig, "geometric fusion")
     features: FeaturesConfig = _field(FeaturesConfig, "RF-visual encoding")
