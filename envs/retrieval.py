@@ -45,7 +45,7 @@ import numpy as np
 from envs.scenes import LIBRARY, build_model, in_workspace, settle, target_visibility, top_height
 from envs.search import Task, antennas, fingertips, range_with_rotation, yaw_matrix
 from rfusion_jax.camera import intrinsics_from_config, ray_geom, render_depth
-from rfusion_jax.config import Config
+from rfusion_jax.config import Config, ConfigError
 from rfusion_jax.rf import sample_range
 from rfusion_jax.types import GraspPose, Intrinsics, RangeReading, Scene, pytree_dataclass
 from rfusion_jax.verify import any_hold_verified, hold_decided, target_moved
@@ -221,7 +221,14 @@ class RetrievalEnv:
     """The retrieval loop's physical steps for one static `Config` (module docstring)."""
 
     def __init__(self, cfg: Config, intrinsics: Intrinsics | None = None):
-        """`intrinsics`: the grasp camera's (default: the configured wrist camera's)."""
+        """`intrinsics`: the grasp camera's (default: the configured wrist camera's).
+
+        Its readings (re-ranging, read-back, the absence test) follow the Gaussian model of
+        `rfusion_jax.rf.sample_range`; `rf.model: channel` is refused here, not half applied."""
+        if cfg.rf.model != "gaussian":
+            raise ConfigError("rf.model", cfg.rf.model, "the retrieval simulation "
+                              "(envs/retrieval.py) ranges with the 'gaussian' model only; the "
+                              "channel model drives the search environment")
         self.cfg = cfg
         self.intrinsics = intrinsics or intrinsics_from_config(cfg.camera)
         r = cfg.retrieval

@@ -297,3 +297,13 @@ def test_position_bound_matches_numpy_fisher_information():
     got = crlb_position(*(jnp.asarray(x, jnp.float32) for x in (tag, tx, rx, sigma)),
                         jnp.asarray(valid))
     np.testing.assert_allclose(np.asarray(got), ref, rtol=1e-3)
+
+
+def test_the_retrieval_simulation_refuses_the_channel_model_by_name():
+    """Retrieval ranges with the Gaussian model only: `rf.model: channel` stops at construction
+    with the key and its value, not at the first re-range deep inside a jitted step."""
+    from envs.retrieval import RetrievalEnv
+    from rfusion_jax.config import ConfigError
+
+    with pytest.raises(ConfigError, match="'rf.model' = 'channel'"):
+        RetrievalEnv(CFG)
