@@ -3,7 +3,7 @@
     python benchmarks/soak.py --steps 10000000 --num-envs 8192 --out docs/benchmarks/soak_gpu.json
     python benchmarks/soak.py --steps 20000 --config configs/smoke.yaml --num-envs 128   # CPU
 
-The steps are split evenly over every bank (the five evaluation categories, `data/eval_*.npz`,
+The steps are split evenly over every bank (every evaluation category, `data/eval_*.npz`,
 and the training bank, `data/train.npz`) and two action sources: uniform random actions and the
 greedy shipped policy (`--policy`). Each segment runs `--num-envs` environments through
 `envs.search.auto_reset` (a new random episode of the bank whenever one ends) in jitted

@@ -7,9 +7,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
-from scipy.optimize import approx_fprime, least_squares
+from scipy.optimize import least_squares
 
 from rfusion_jax.config import LocalizeConfig
 from rfusion_jax.localize import should_stop, trilaterate
@@ -49,29 +49,23 @@ def run(tx, rx, d, valid, init, params=PARAMS, bounds=None):
     return _trilaterate(f32(tx), f32(rx), f32(d), jnp.asarray(valid), f32(init), params, b)
 
 
-def robust_cost(p, tx, rx, d, loss, scale):
-    """scipy's cost ½ Σ s² ρ(r² / s²) in float64."""
-    z = ((np.linalg.norm(p - tx, axis=1) + np.linalg.norm(p - rx, axis=1) - d) / scale) ** 2
-    rho = {"linear": z, "soft_l1": 2 * (np.sqrt(1 + z) - 1), "cauchy": np.log1p(z),
-           "huber": np.where(z <= 1, z, 2 * np.sqrt(z) - 1)}[loss]
-    return 0.5 * scale**2 * rho.sum()
-
-
 @pytest.mark.parametrize("loss", ["linear", "soft_l1", "huber", "cauchy"])
 @settings(max_examples=15, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), n_valid=st.integers(5, N))
+@example(seed=8392, n_valid=5)
 def test_trilaterate_reaches_scipys_robust_minimum(loss, seed, n_valid):
     tag, tx, rx, d, valid, init = problem(seed, n_valid)
     params = dataclasses.replace(PARAMS, loss=loss, max_outliers=0, iterations=30)
     est = run(tx, rx, d, valid, init, params)
     ref = scipy_fit(tx[valid], rx[valid], d[valid], init, loss, params.loss_scale)
-    cost = lambda p: robust_cost(p, tx[valid], rx[valid], d[valid], loss, params.loss_scale)
     ours = np.asarray(est.position, np.float64)
-    if loss == "cauchy" and np.linalg.norm(ours - ref) >= 1e-3:
-        # A non-convex loss: the two may settle in different local minima; ours must then be
-        # a stationary point of the robust cost (float64 finite differences).
-        grad = lambda p: approx_fprime(p, cost, 1e-7)
-        assert np.linalg.norm(grad(ours)) < 1e-3 * np.linalg.norm(grad(init))
+    if np.linalg.norm(ours - ref) >= 1e-3:
+        # The cost is not convex in p (ranges are nonlinear in p, and a non-convex ρ adds more):
+        # from one start, two local solvers may settle in different local minima, e.g. the
+        # mirror images across a near-planar antenna layout (seed 8392, 5 readings). Ours must
+        # then be a local minimum itself: scipy started from it stays within 1 mm.
+        local = scipy_fit(tx[valid], rx[valid], d[valid], ours, loss, params.loss_scale)
+        assert np.linalg.norm(ours - local) < 1e-3
         return
     assert np.linalg.norm(ours - ref) < 1e-3
     r_ref = np.linalg.norm(ref - tx, axis=1) + np.linalg.norm(ref - rx, axis=1) - d

@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from envs.scenes import EVAL_CATEGORIES
 from rfusion_jax.config import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -70,8 +71,7 @@ def test_soak_of_20000_cpu_steps_over_every_bank_and_both_action_sources_finds_n
     r = json.loads(out.read_text())
     assert r["complete"] and r["steps_run"] >= 20_000
     assert {(s["category"], s["actions"]) for s in r["segments"]} == {
-        (c, a) for c in ("los_scattered", "los_one_pile", "nlos_one_pile", "nlos_two_piles",
-                         "nlos_big_small_pile", "train") for a in soak.ACTIONS}
+        (c, a) for c in (*EVAL_CATEGORIES, "train") for a in soak.ACTIONS}
     assert sum(s["steps"] for s in r["segments"]) == r["steps_run"]
     assert r["totals"]["episodes"] > 0
     assert {k: r["totals"][k] for k in soak.COUNTS} == {k: 0 for k in soak.COUNTS}
