@@ -95,11 +95,11 @@ def test_a_slab_over_the_tag_adds_its_excess_optical_path():
     material = jnp.array([[1.58, 0.0]])
     cfg = config_from_dict({"rf": {"model": "channel"}, "channel": {
         "tag_delay_std": 0.0, "integration_db": 80.0, "multipath_scale": 0.0}})
+    read = jax.jit(channel_reading, static_argnums=(8, 9))  # one compile for the three poses
     for x in (-0.05, 0.0, 0.08):
         tx, rx = np.array([x + 0.04, 0.0, 0.45]), np.array([x - 0.04, 0.0, 0.45])
-        r = channel_reading(jax.random.PRNGKey(0), *(jnp.asarray(v, jnp.float32)
-                                                     for v in (tag, tx, rx)), AXIS, AXIS,
-                            slab, material, cfg.rf, cfg.channel)
+        r = read(jax.random.PRNGKey(0), *(jnp.asarray(v, jnp.float32) for v in (tag, tx, rx)),
+                 AXIS, AXIS, slab, material, cfg.rf, cfg.channel)
         dist = [np.linalg.norm(tag - a) for a in (tx, rx)]
         excess = sum(0.58 * 0.03 * d / (0.45 - 0.001) for d in dist)
         assert bool(r.valid)
