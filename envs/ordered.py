@@ -43,13 +43,13 @@ import numpy as np
 
 from envs.retrieval import NO_ITEM, Plan, RetrievalEnv, View, carry_tag, run_retrieval
 from envs.search import SearchEnv, SearchState, Task, antennas, camera_pose, range_with_rotation
-from rfusion_jax.camera import render_depth
 from rfusion_jax.cloud import carve, voxel_centres
 from rfusion_jax.rf import sample_range
 from rfusion_jax.types import RangeReading, pytree_dataclass
 from rfusion_jax.verify import reading_changed
 
 MOVED = 0.01  # m: a carried tag displaced further than this counts as truly moved (diagnostic)
+_NO_READINGS = (np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))  # tx, rx, round_trip of none
 
 # (key, task, prior) -> the final SearchState of one localization round; prior None: from a
 # random start (`SearchEnv.reset`), else `SearchEnv.resume(prior)`.
@@ -106,10 +106,8 @@ class OrderedEnv:
             near = jnp.linalg.norm(xy[:, None] - lifts[None], axis=-1) <= (
                 cfg.retrieval.resettle_radius)
             possible = possible | jnp.any(near & lifted[None], axis=1)
+            depth = senv.render_view(key, scene, wrist, yaw)
             cam_pos, cam_rot = camera_pose(cfg, wrist, yaw)
-            c = cfg.camera
-            depth = render_depth(scene, cam_pos, cam_rot, senv.intrinsics, c.max_range, key,
-                                 c.noise_coeff, c.dropout)
             return carve(senv.grid, possible, depth, senv.intrinsics, cam_pos, cam_rot, plane)
 
         self._inventory, self._reference = jax.jit(inventory), jax.jit(reference)
@@ -157,7 +155,7 @@ class OrderedEnv:
         carry = min(self.renv.cfg.retrieval.carry_readings,   # room for the stopping rule
                     t_max - senv.cfg.localize.stop_consecutive)
         tx, rx, rt = (a[-carry:] if carry else a[:0] for a in memory.readings.get(
-            position, (np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))))
+            position, _NO_READINGS))
         n = len(rt)
         pad = lambda a, shape: np.concatenate([a, np.zeros((t_max - n, *shape))]).astype(
             np.float32)  # noqa: E731
@@ -173,7 +171,7 @@ def _add_readings(memory: Memory, positions, s: SearchState, round_trip, valid) 
     readings = dict(memory.readings)
     tx, rx = np.asarray(s.tx), np.asarray(s.rx)
     for p, rt, ok in zip(positions, round_trip, valid):
-        old = readings.get(p, (np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0)))
+        old = readings.get(p, _NO_READINGS)
         readings[p] = (np.concatenate([old[0], tx[ok]]), np.concatenate([old[1], rx[ok]]),
                        np.concatenate([old[2], rt[ok]]))
     return memory.replace(readings=readings)

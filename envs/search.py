@@ -238,12 +238,19 @@ class SearchEnv:
         reading, yaw = range_with_rotation(k_read, cfg, task.tag, task.tag_axis, wrist, yaw,
                                            task.scene, task.material)
         if cfg.env.use_vision:
-            cam_pos, cam_rot = camera_pose(cfg, wrist, yaw)
-            depth = render_depth(s.task.scene, cam_pos, cam_rot, self.intrinsics, c.max_range,
-                                 k_view, c.noise_coeff, c.dropout)
+            depth = self.render_view(k_view, task.scene, wrist, yaw)
         else:  # static: no camera, nothing rendered; `update` ignores the image
             depth = jnp.zeros((c.height, c.width))
         return self.update(s, wrist, yaw, depth, reading, k_plane, k_fuse, fit_plane)
+
+    def render_view(self, key: jax.Array, scene: Scene, wrist: jax.Array, yaw: jax.Array
+                    ) -> jax.Array:
+        """The wrist camera's simulated z-depth image (H, W) of `scene` at `wrist`, `yaw`, with
+        the `camera` section's sensor noise and dropout drawn from `key`."""
+        c = self.cfg.camera
+        cam_pos, cam_rot = camera_pose(self.cfg, wrist, yaw)
+        return render_depth(scene, cam_pos, cam_rot, self.intrinsics, c.max_range, key,
+                            c.noise_coeff, c.dropout)
 
     def update(self, s: SearchState, wrist, yaw, depth, reading: RangeReading, k_plane, k_fuse,
                fit_plane: bool = False) -> SearchState:
