@@ -179,12 +179,13 @@ class LLRPRanger:
         except ValueError as e:
             self.close()
             raise HardwareError(self.name, self.address, str(e)) from None
-        channel_round_trip(cfg, self.table[:2], np.ones(2, complex), np.ones(2, bool), True)
         if self.table.size < hw.llrp_min_channels:
             self.close()
             raise HardwareError(self.name, self.address, f"hop table {HOP_TABLE_ID} has "
                                 f"{self.table.size} channels, hardware.llrp_min_channels needs "
                                 f"{hw.llrp_min_channels}")
+        # Compile the estimator now (one program for any hop set), not on the first read.
+        channel_round_trip(cfg, self.table[:2], np.ones(2, complex), np.ones(2, bool), True)
 
     def _on_report(self, _reader, reports) -> None:
         rows = []
