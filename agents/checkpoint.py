@@ -89,6 +89,15 @@ def read_header(path: str | Path) -> tuple[dict, Any]:
     return {k: v for k, v in header.items() if k != CHECKSUM_FIELD}, state
 
 
+def check_header(path: str | Path, header: dict, expect: dict | None) -> None:
+    """Raises `CheckpointError` naming the first field of `expect` that `header` (read from
+    `path`) does not hold with the expected value."""
+    for field, value in (expect or {}).items():
+        if header.get(field) != value:
+            raise CheckpointError(f"{path}: header field {field!r} is {header.get(field)!r}, "
+                                  f"expected {value!r}")
+
+
 def load(path: str | Path, template: Any, expect: dict | None = None) -> tuple[Any, dict]:
     """Restores a checkpoint onto `template` (a pytree of arrays of the expected shapes).
 
@@ -101,10 +110,7 @@ def load(path: str | Path, template: Any, expect: dict | None = None) -> tuple[A
       (tree, header). Raises `CheckpointError` naming the first mismatch.
     """
     header, state = read_header(path)
-    for field, value in (expect or {}).items():
-        if header.get(field) != value:
-            raise CheckpointError(f"{path}: header field {field!r} is {header.get(field)!r}, "
-                                  f"expected {value!r}")
+    check_header(path, header, expect)
     flat, treedef = jax.tree_util.tree_flatten_with_path(template)  # shapes only: no fetch
     want = {jax.tree_util.keystr(p): x for p, x in flat}
     missing, extra = sorted(set(want) - set(state)), sorted(set(state) - set(want))

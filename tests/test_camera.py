@@ -245,7 +245,8 @@ def test_scene_from_mujoco_rejects_unsupported_and_overflow():
 @pytest.mark.parametrize("seed", range(3))
 def test_static_slot_types_render_like_types_read_at_run_time(seed):
     """The per-type path (static `slot_types`, each slot its own routine) and the run-time path
-    (every routine, the slot's own selected) are the same function of the scene."""
+    (every routine, the slot's own selected) are the same function of the scene: the same
+    hits and misses, depths equal to float32 rounding (their operations are ordered apart)."""
     rng = np.random.default_rng(100 + seed)
     model = mujoco.MjModel.from_xml_string(random_mjcf(rng, n_objects=12))
     data = mujoco.MjData(model)
@@ -258,7 +259,8 @@ def test_static_slot_types_render_like_types_read_at_run_time(seed):
         typed = render(scene, cam_pos, cam_rot, intrinsics=intr, max_range=5.0)
         untyped = render(scene.replace(slot_types=None), cam_pos, cam_rot, intrinsics=intr,
                          max_range=5.0)
-        np.testing.assert_array_equal(np.asarray(typed), np.asarray(untyped))
+        np.testing.assert_array_equal(np.asarray(typed) == 0, np.asarray(untyped) == 0)
+        np.testing.assert_allclose(np.asarray(typed), np.asarray(untyped), rtol=0, atol=1e-5)
 
 
 def test_with_slot_types_needs_one_layout_for_the_whole_batch():

@@ -201,7 +201,8 @@ def test_resume_gives_the_same_result_as_an_uninterrupted_run(tmp_path, uninterr
 MULTI_HOST_RUN = """
 import os, sys
 root, out, devices, pid, num, port = sys.argv[1], sys.argv[2], *map(int, sys.argv[3:7])
-os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")  # the suite's (tests/conftest.py)
+                           + f" --xla_force_host_platform_device_count={devices}")
 sys.path.insert(0, root)
 import jax
 jax.config.update("jax_cpu_collectives_implementation", "gloo")

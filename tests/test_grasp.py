@@ -196,7 +196,8 @@ def test_render_with_slots_is_render_depth():
     cam_pos, cam_rot = grasp_camera_pose(CFG, task.tag)
     depth, slot = jax.jit(lambda s: render_with_slots(s, cam_pos, cam_rot, INTR, 2.0))(task.scene)
     want = jax.jit(lambda s: render_depth(s, cam_pos, cam_rot, INTR))(task.scene)
-    np.testing.assert_array_equal(depth, want)
+    np.testing.assert_array_equal(np.asarray(depth) == 0, np.asarray(want) == 0)
+    np.testing.assert_allclose(depth, want, rtol=0, atol=1e-5)  # float32 rounding apart
     assert (np.asarray(slot) >= 0).any() and (np.asarray(slot) == -1).any()
 
 
@@ -462,8 +463,10 @@ def test_refinement_narrows_the_opening_to_a_small_item():
     _, after, _, _ = _refine_case(scene, f(pos + [0, 0, 0.02]), f(pos + [0.005, 0, 0.04]),
                                   f(0.5 + math.radians(12)))
     # Lines through an off-centre point cross a square's adjacent sides: no strip to fit,
-    # the shortest chord wins, within a pixel step of across.
-    assert _fold(float(after.yaw) - 0.5) < math.radians(10)
+    # the shortest chord wins, within a pixel step of across. Across either pair of sides: a
+    # square's two chords tie, and rounding picks one.
+    quarter = min(_fold(float(after.yaw) - 0.5), _fold(float(after.yaw) - 0.5 - math.pi / 2))
+    assert quarter < math.radians(10)
     np.testing.assert_allclose(after.centre[:2], pos[:2], atol=0.005)
     assert float(after.width) == pytest.approx(0.04 + CFG.grasp.width_margin, abs=0.005)
     assert int(held_object(scene, after, CFG.retrieval.closing_samples,

@@ -4,6 +4,9 @@ configs/smoke.yaml sizes; nothing non-finite, no wrist out of reach, no negative
 
 import importlib.util
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -65,9 +68,14 @@ def test_step_counts_count_each_violation_it_names(change, count):
 @pytest.mark.slow  # each of 160 environments takes 11 steps per segment: 1-3 episodes
 def test_soak_of_20000_cpu_steps_over_every_bank_and_both_action_sources_finds_nothing(
         tmp_path):
+    """`benchmarks/soak.py` as a user runs it: its own process, XLA's default flags (the
+    suite's compile-fast ones run these 20,000 steps 1.4x slower, tests/conftest.py)."""
     out = tmp_path / "soak.json"
-    soak.main(["--steps", "20000", "--config", str(ROOT / "configs" / "smoke.yaml"),
-               "--num-envs", "160", "--chunk", "11", "--out", str(out)])
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    subprocess.run([sys.executable, str(ROOT / "benchmarks" / "soak.py"), "--steps", "20000",
+                    "--config", str(ROOT / "configs" / "smoke.yaml"), "--num-envs", "160",
+                    "--chunk", "11", "--out", str(out)], cwd=ROOT, env=env, check=True,
+                   timeout=900)
     r = json.loads(out.read_text())
     assert r["complete"] and r["steps_run"] >= 20_000
     assert {(s["category"], s["actions"]) for s in r["segments"]} == {

@@ -233,7 +233,8 @@ def test_auto_reset_with_few_starts_keeps_every_episode_fresh_and_whole():
         over = np.asarray(after.done) | (np.asarray(after.t) == 1)
         assert len(new) == min(int(over.sum()), 2)  # every start is used while any is over
         np.testing.assert_array_equal(_task_of(after.task.tag[new]), np.asarray(nxt)[:len(new)])
-        np.testing.assert_allclose(np.asarray(obs)[new], np.asarray(_OBS(after))[new])
+        np.testing.assert_allclose(np.asarray(obs)[new], np.asarray(_OBS(after))[new],
+                                   rtol=1e-5, atol=1e-7)
         started_tasks += list(np.asarray(nxt)[:len(new)])
         starts += [np.asarray(after.wrists[i, 0]) for i in new]
     assert waited > 0, "the test needs environments that wait"

@@ -23,7 +23,7 @@ import jax
 import numpy as np
 from jax.experimental import multihost_utils
 
-from agents.checkpoint import CheckpointError, load, save
+from agents.checkpoint import CheckpointError, check_header, load, read_header, save
 from agents.search.dqn import load_policy, make_train, save_policy
 from agents.search.rollout import episode_keys, greedy_infos, summary
 from envs.scenes import load_bank
@@ -59,8 +59,20 @@ def run_training(cfg: Config, out_dir: Path, resume: bool = False,
     train = make_train(cfg, tasks, report=on_progress)
     env = SearchEnv(cfg)  # evaluated under the deployed stopping rule, `localize.stop_*`
     key = jax.random.PRNGKey(t.seed)
+    ckpt = out_dir / CHECKPOINT
+    expect = {"kind": "train-state", "config_hash": config_hash(cfg)}
+    # Refused before the compile, not after it: a wrong --resume or --out fails at once.
+    if resume:
+        got = read_header(ckpt)[0]
+        check_header(ckpt, got, expect)
+        if got.get("iteration", 0) > t.iterations:
+            raise CheckpointError(f"{ckpt}: at iteration {got['iteration']}, beyond "
+                                  f"train.iterations={t.iterations}")
+    elif ckpt.exists():
+        raise FileExistsError(f"{out_dir} already holds a run; pass --resume to continue it "
+                              f"or choose another --out")
     carry = jax.jit(train.init)(key)
-    header = {"kind": "train-state", "config": to_dict(cfg), "config_hash": config_hash(cfg)}
+    header = {**expect, "config": to_dict(cfg)}
     if init_policy is not None and not resume:
         _, network, params, policy_header = load_policy(init_policy)
         shape = lambda n: (n.num_actions, tuple(n.hidden))  # noqa: E731
@@ -72,17 +84,8 @@ def run_training(cfg: Config, out_dir: Path, resume: bool = False,
                               target_params=_placed(params, carry.target_params))
         header["init_policy"] = {"path": str(init_policy),
                                  "iteration": policy_header.get("iteration")}
-    ckpt = out_dir / CHECKPOINT
     if resume:
-        loaded, got = load(ckpt, carry, expect={"kind": "train-state",
-                                                "config_hash": config_hash(cfg)})
-        carry = _placed(loaded, carry)
-        if got.get("iteration", 0) > t.iterations:
-            raise CheckpointError(f"{ckpt}: at iteration {got['iteration']}, beyond "
-                                  f"train.iterations={t.iterations}")
-    elif ckpt.exists():
-        raise FileExistsError(f"{out_dir} already holds a run; pass --resume to continue it "
-                              f"or choose another --out")
+        carry = _placed(load(ckpt, carry, expect=expect)[0], carry)
     writes = jax.process_index() == 0
     if writes:
         out_dir.mkdir(parents=True, exist_ok=True)
