@@ -1,0 +1,165 @@
+"""Why retrieval episodes fail: per scene, RFusion (§5) and the vision-only baseline (§9.3),
+with every failed episode's mode, as JSON.
+
+    python benchmarks/retrieval_failures.py --bank data/eval_nlos_one_pile_buried.npz ... \
+        [--scenes N] [--seed 0] --out runs/diag    # one CATEGORY.json per bank
+
+The episodes are the ones `rfusion eval --retrieval` runs for a bank given alone (bank index 0:
+episode i has key fold_in(fold_in(key(seed), 0), i), `bank_episode_keys`), with the shipped
+policy and GG-CNN and configs/default.yaml's grasp and retrieval sections. Per episode: success,
+picks, attempts, aborted, target_lost, the first localization's error and the final estimate's
+error (m), localization rounds, whether the target was ever held, whether a held target failed
+verification, the grasp events (held slot, verified, centre, width, valid) and a failure mode:
+
+  held_not_verified  the target was lifted but not verified (set aside)
+  lost_off_table     the target left the workspace in a re-settle
+  aborted_far        max_empty_grasps empty grasps in a row, the estimate > 5 cm off the tag
+  aborted            the same with the estimate within 5 cm
+  max_picks_far      the pick cap reached, estimate > 5 cm off
+  max_picks          the pick cap reached, estimate within 5 cm
+  other              anything else
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from agents.evaluation.retrieval import GRASPING, grasp_planner, policy_localizer  # noqa: E402
+from agents.grasping.ggcnn import load_ggcnn  # noqa: E402
+from agents.grasping.planner import grasp_intrinsics  # noqa: E402
+from agents.search.dqn import greedy_policy, load_policy  # noqa: E402
+from agents.search.rollout import bank_episode_keys  # noqa: E402
+from envs.retrieval import (  # noqa: E402
+    RetrievalEnv,
+    episode_metrics,
+    run_mechanical_search,
+    run_retrieval,
+)
+from envs.scenes import load_bank  # noqa: E402
+from envs.search import SearchEnv  # noqa: E402
+from rfusion_jax.config import load_config, with_sections  # noqa: E402
+
+FAR = 0.05  # an estimate this far from the tag counts as a bad localization (m)
+
+
+def failure_mode(m: dict, ever_held: bool, held_unverified: bool, final_error: float,
+                 cap: int) -> str:
+    """The failure mode of a failed episode (module docstring)."""
+    if held_unverified:
+        return "held_not_verified"
+    if m["target_lost"]:
+        return "lost_off_table"
+    far = "_far" if final_error > FAR else ""
+    if m["aborted"]:
+        return "aborted" + far
+    if m["attempts"] >= cap:
+        return "max_picks" + far
+    return "other"
+
+
+def grasp_rows(events: list[dict], target: int) -> list[dict]:
+    return [{"held": int(e["held"]), "is_target": int(e["held"]) == target,
+             "verified": bool(e.get("verified", False)),
+             "absent_check": "absent_reading" in e,
+             "centre": [round(float(x), 4) for x in np.asarray(e["grasp"].centre)],
+             "width": round(float(e["grasp"].width), 4),
+             "valid": bool(e["grasp"].valid),
+             "estimate": [round(float(x), 4) for x in np.asarray(e["estimate"])]}
+            for e in events if e["kind"] == "grasp"]
+
+
+def episode_row(state, events, tag0, estimate0, cap: int) -> dict:
+    m = episode_metrics(state)
+    t = state.target
+    grasps = grasp_rows(events, t)
+    ever_held = any(g["is_target"] for g in grasps)
+    held_unverified = any(g["is_target"] and not g["verified"] for g in grasps)
+    final_error = float(np.linalg.norm(np.asarray(state.estimate) - np.asarray(state.task.tag)))
+    row = {**{k: (bool(v) if isinstance(v, (bool, np.bool_)) else v) for k, v in m.items()},
+           "first_error": float(np.linalg.norm(np.asarray(estimate0) - np.asarray(tag0))),
+           "final_error": final_error, "ever_held": ever_held,
+           "held_unverified": held_unverified,
+           "grasps": grasps}
+    if not m["success"]:
+        row["mode"] = failure_mode(m, ever_held, held_unverified, final_error, cap)
+    return row
+
+
+def diagnose(bank, path, args, renv, localize, view, plan) -> None:
+    """Every episode of `bank` by every method in args.methods; prints failures and writes
+    args.out/CATEGORY.json."""
+    n = bank.num_scenes if args.scenes is None else min(args.scenes, bank.num_scenes)
+    keys = list(bank_episode_keys(args.seed, 0, n))
+    cap = renv.cfg.retrieval.max_picks
+    methods = [m for m in args.methods.split(",") if m]
+    out = {"bank": str(path), "category": bank.category, "seed": args.seed, "scenes": n,
+           **{m: [] for m in methods}}
+    t0 = time.perf_counter()
+    for i in range(n):
+        task = bank.task(i)
+        target = int(bank.target[i])
+        estimate = localize(keys[i], task)
+        active = int(np.asarray(task.scene.active).sum())
+        for method in methods:
+            state = renv.reset(task, bank.item[i], target, estimate)
+            if method == "rfusion":
+                state, events = run_retrieval(renv, keys[i], state, localize, view, plan)
+            else:
+                state, events = run_mechanical_search(renv, keys[i], state, view, plan)
+            row = episode_row(state, events, np.asarray(task.tag), estimate, cap)
+            row.update(scene=i, distractors=active - 1)
+            out[method].append(row)
+            if not row["success"]:
+                print(f"scene {i:2d} {method}: FAIL {row['mode']} picks {row['picks']} "
+                      f"attempts {row['attempts']} err {100 * row['first_error']:.1f}->"
+                      f"{100 * row['final_error']:.1f} cm", flush=True)
+        print(f"scene {i:2d} done ({time.perf_counter() - t0:.0f} s)", flush=True)
+    for method in methods:
+        rows = out[method]
+        modes: dict[str, int] = {}
+        for r in rows:
+            if not r["success"]:
+                modes[r["mode"]] = modes.get(r["mode"], 0) + 1
+        picks = np.array([r["picks"] for r in rows if r["success"]], float)
+        out[f"{method}_summary"] = {
+            "n": len(rows), "successes": int(sum(r["success"] for r in rows)),
+            "median_picks": float(np.median(picks)) if picks.size else None,
+            "p90_picks": float(np.percentile(picks, 90)) if picks.size else None,
+            "failure_modes": modes}
+        print(method, json.dumps(out[f"{method}_summary"]))
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / f"{bank.category}.json").write_text(json.dumps(out, indent=1) + "\n")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--bank", required=True, type=Path, nargs="+")
+    ap.add_argument("--scenes", type=int, default=None)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--policy", type=Path, default=REPO / "checkpoints" / "policy.msgpack")
+    ap.add_argument("--ggcnn", type=Path, default=REPO / "checkpoints" / "ggcnn.msgpack")
+    ap.add_argument("--methods", default="rfusion,vision_only")
+    ap.add_argument("--out", type=Path, required=True)
+    args = ap.parse_args(argv)
+
+    pcfg, qnet, qparams, _ = load_policy(args.policy)
+    pcfg = with_sections(pcfg, load_config(REPO / "configs" / "default.yaml"), GRASPING)
+    view, plan = grasp_planner(pcfg, *load_ggcnn(args.ggcnn, pcfg)[:2])
+    localize = policy_localizer(SearchEnv(pcfg), greedy_policy(qnet, qparams))
+    renv = RetrievalEnv(pcfg, grasp_intrinsics(pcfg))
+    for path in args.bank:
+        diagnose(load_bank(path), path, args, renv, localize, view, plan)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
