@@ -116,6 +116,8 @@ grasp:  # grasping
   refine_samples: 257  # refinement: depth samples along each closing line, which spans the reach either side of the pixel
   retry_exclusion_radius: 0.02  # after a grasp that lifted nothing, pixels this near its centre in x-y are not picked (m): about a fingertip's width, a third of a small item (4-7 cm across), so a retry closes elsewhere; 0 repeats the grasp
   wide_replans: 2  # with refine: after a peak whose grasp crosses an item too wide to hold, the planner takes the next peak retry_exclusion_radius from it, up to this many times (0: the grasp is returned invalid)
+  climbs: 2  # a grasp whose closing line, between the open fingertips, passes under a surface more than climb_height above the closing height is re-planned at that surface (the fingers stop on it first), up to this many times (0: never)
+  climb_height: 0.025  # a surface seen this far above the closing height between the open fingertips is something else on top (m): grasp_depth plus 5 mm, under the 3 cm of the thinnest items
 
 grasp_train:  # GG-CNN training
   seed: 0  # PRNG seed

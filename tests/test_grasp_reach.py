@@ -162,3 +162,18 @@ def test_training_refuses_target_banks_that_hold_validation_scenes():
     bad = config_from_dict({}, ["grasp_train.target_banks=data/eval_nlos_*.npz"])
     with pytest.raises(ConfigError, match="grasp_train.target_banks.*nlos.*seed 0"):
         training_crops(bad)
+
+
+@pytest.mark.parametrize("block_on", [False, True])
+def test_a_grasp_under_an_item_resting_on_the_one_grasped_is_made_on_top_of_it(block_on):
+    """GG-CNN's peak lies on the paperback, a 4 cm block resting on it 4.5 cm out along the
+    line the planner closes (across the paperback's 14 cm side): the fingers would stop on the
+    block, which never reaches down to the closing height, and lift nothing. The planner grasps
+    the block instead (§5: remove what is on top); alone, the paperback is grasped itself."""
+    scene = _scene(PAPERBACK, 0.0, block_on)
+    estimate = jnp.array([0.0, 0.0, 0.03])
+    maps = _two_peaks(*grasp_camera_pose(CFG, estimate), jnp.array([0.0, 0.0, 0.03]),
+                      jnp.array([-0.04, -0.03, 0.03]))
+    g = _plan(scene, maps, estimate)
+    assert bool(g.valid)
+    assert int(held_object(scene, g, SAMPLES, COMPLIANCE)) == (1 if block_on else 0)

@@ -11,7 +11,7 @@ and is pure: callers jit and vmap.
 
 `plan_grasp` is the whole step; its parts are `attention_mask` (`attention_radius`),
 `grasp_at_pixel`, `refine_grasp` (`closing_chord`, `across_angle`, `near_shortest`, `fits`,
-`wider_than_reach`) and `near_avoided`, with the view `grasp_camera_pose` and
+`wider_than_reach`), `near_avoided` and `highest_between_fingertips`, with the view `grasp_camera_pose` and
 `grasp_intrinsics`.
 """
 
@@ -458,6 +458,26 @@ def _near_any(xy: jax.Array, centres: jax.Array, valid: jax.Array, radius) -> ja
     return jnp.any(valid & (d2 < radius ** 2), axis=-1)
 
 
+def highest_between_fingertips(cfg: Config, intrinsics: Intrinsics, grasp: GraspPose,
+                               depth: jax.Array, cam_pos: jax.Array, cam_rot: jax.Array
+                               ) -> tuple[jax.Array, jax.Array]:
+    """(index, height): the crop pixel (flat) of the highest surface seen on `grasp`'s closing
+    line between its open fingertips, the opening plus `retrieval.grip_compliance` apart (as
+    `envs.retrieval.held_object` closes them, `grasp.refine_samples` samples), and that
+    surface's height (m, world z; -inf and index 0 where no sample has a return). Descending,
+    the fingers meet this surface first (§5: remove what is on top of the target).
+    """
+    points, has_depth = deproject(depth, intrinsics, cam_pos, cam_rot)
+    half = (jnp.minimum(grasp.width, cfg.grasp.stroke) + cfg.retrieval.grip_compliance) / 2
+    along = jnp.linspace(-1.0, 1.0, cfg.grasp.refine_samples) * half
+    direction = jnp.stack([jnp.cos(grasp.yaw), jnp.sin(grasp.yaw), jnp.zeros_like(grasp.yaw)])
+    pixel, seen = project_to_pixels(intrinsics, cam_pos, cam_rot,
+                                    grasp.centre + along[:, None] * direction)
+    z = jnp.where(seen & has_depth[pixel], points[pixel, 2], -jnp.inf)
+    top = jnp.argmax(z)
+    return pixel[top], z[top]
+
+
 def plan_grasp(network: GGCNN, params, cfg: Config, depth: jax.Array, cam_pos: jax.Array,
                cam_rot: jax.Array, estimate: jax.Array,
                object_extent: jax.Array | float | None = None,
@@ -487,6 +507,14 @@ def plan_grasp(network: GGCNN, params, cfg: Config, depth: jax.Array, cam_pos: j
     `grasp.retry_exclusion_radius` from it (and from `avoid`) is taken instead, up to
     `grasp.wide_replans` times.
 
+    A grasp under something higher is re-planned on top of it, up to `grasp.climbs` times: when
+    the highest surface seen between the open fingertips (`highest_between_fingertips`) lies
+    more than `grasp.climb_height` above the closing height, the descending fingers would stop
+    on it (an item resting on the one grasped, which never reaches down to the closing height:
+    `envs.retrieval.held_object` holds nothing), so the grasp at that surface's pixel (GG-CNN's
+    maps there, refined) replaces it when it is valid. The pixel may lie outside the mask: it
+    is what the fingers meet above the estimate.
+
     Returns a `GraspPose`; valid=False (and no NaN) when no pixel in the mask has depth, or
     when every peak tried crosses an item too wide to hold (its centre and yaw kept).
     """
@@ -500,15 +528,21 @@ def plan_grasp(network: GGCNN, params, cfg: Config, depth: jax.Array, cam_pos: j
                           attention_radius(cfg, object_extent), g.min_surface_height)
     first, found = select_peak(maps["quality"], mask)
 
+    def at_pixel(index):
+        """(GG-CNN's grasp at pixel `index`, that grasp refined when the config says so)."""
+        grasp = grasp_at_pixel(cfg, intr, maps, index, found, depth, cam_pos, cam_rot,
+                               estimate)
+        if g.refine:  # static: the config says whether to refine
+            return grasp, refine_grasp(cfg, intr, grasp, index, depth, cam_pos, cam_rot)
+        return grasp, grasp
+
     def at(excluded):
         """The grasp at the peak outside `excluded` (at the first peak if none is), and
         whether the peak lies outside."""
         other, elsewhere = select_peak(maps["quality"], mask & ~excluded)
         index = jnp.where(elsewhere, other, first)
-        grasp = grasp_at_pixel(cfg, intr, maps, index, found, depth, cam_pos, cam_rot,
-                               estimate)
+        grasp, refined = at_pixel(index)
         if g.refine:  # static: the config says whether to refine
-            refined = refine_grasp(cfg, intr, grasp, index, depth, cam_pos, cam_rot)
             if avoid is not None:
                 back = _near_any(refined.centre[:2], centres, valid, g.retry_exclusion_radius)
                 kept = grasp.replace(valid=grasp.valid & ~wider_than_reach(
@@ -530,4 +564,9 @@ def plan_grasp(network: GGCNN, params, cfg: Config, depth: jax.Array, cam_pos: j
                                            wide[None], g.retry_exclusion_radius)
         again, moved = at(excluded)
         grasp = jax.tree.map(lambda a, b: jnp.where(wide & moved, a, b), again, grasp)
+    for _ in range(g.climbs):  # static
+        index, top = highest_between_fingertips(cfg, intr, grasp, depth, cam_pos, cam_rot)
+        on_top = at_pixel(index)[1]
+        under = grasp.valid & (top > grasp.centre[2] + g.climb_height) & on_top.valid
+        grasp = jax.tree.map(lambda a, b: jnp.where(under, a, b), on_top, grasp)
     return grasp

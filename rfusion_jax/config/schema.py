@@ -237,6 +237,14 @@ class GraspConfig(_Section):
                                "wide to hold, the planner takes the next peak "
                                "retry_exclusion_radius from it, up to this many times (0: the "
                                "grasp is returned invalid)", lo=0)
+    climbs: int = _field(2, "a grasp whose closing line, between the open fingertips, passes "
+                         "under a surface more than climb_height above the closing height is "
+                         "re-planned at that surface (the fingers stop on it first), up to "
+                         "this many times (0: never)", lo=0)
+    climb_height: float = _field(0.025, "a surface seen this far above the closing height "
+                                 "between the open fingertips is something else on top (m): "
+                                 "grasp_depth plus 5 mm, under the 3 cm of the thinnest items",
+                                 lo=0.0)
 
     def check(self):
         if self.crop_size % 12:
