@@ -511,9 +511,11 @@ def plan_grasp(network: GGCNN, params, cfg: Config, depth: jax.Array, cam_pos: j
     the highest surface seen between the open fingertips (`highest_between_fingertips`) lies
     more than `grasp.climb_height` above the closing height, the descending fingers would stop
     on it (an item resting on the one grasped, which never reaches down to the closing height:
-    `envs.retrieval.held_object` holds nothing), so the grasp at that surface's pixel (GG-CNN's
-    maps there, refined) replaces it when it is valid. The pixel may lie outside the mask: it
-    is what the fingers meet above the estimate.
+    `envs.retrieval.held_object` holds nothing), so a grasp on that surface (GG-CNN's
+    maps there, refined) replaces it when it is valid: GG-CNN's peak among the pixels within
+    `grasp.attention_radius` of that surface in x-y and no more than `grasp.climb_height` below
+    it (the attention mask moved onto what is on top; they may lie outside the first mask) and
+    outside `avoid`'s exclusion, unless its refined centre returns into it.
 
     Returns a `GraspPose`; valid=False (and no NaN) when no pixel in the mask has depth, or
     when every peak tried crosses an item too wide to hold (its centre and yaw kept).
@@ -564,9 +566,16 @@ def plan_grasp(network: GGCNN, params, cfg: Config, depth: jax.Array, cam_pos: j
                                            wide[None], g.retry_exclusion_radius)
         again, moved = at(excluded)
         grasp = jax.tree.map(lambda a, b: jnp.where(wide & moved, a, b), again, grasp)
+    points, _ = deproject(depth, intr, cam_pos, cam_rot)
     for _ in range(g.climbs):  # static
         index, top = highest_between_fingertips(cfg, intr, grasp, depth, cam_pos, cam_rot)
-        on_top = at_pixel(index)[1]
-        under = grasp.valid & (top > grasp.centre[2] + g.climb_height) & on_top.valid
+        on = attention_mask(intr, cam_pos, cam_rot, depth, points[index], g.attention_radius,
+                            top - g.climb_height)
+        peak, seen = select_peak(maps["quality"], on & ~excluded)
+        on_top = at_pixel(peak)[1]
+        under = grasp.valid & (top > grasp.centre[2] + g.climb_height) & seen & on_top.valid
+        if avoid is not None:  # static
+            under = under & ~_near_any(on_top.centre[:2], centres, valid,
+                                       g.retry_exclusion_radius)
         grasp = jax.tree.map(lambda a, b: jnp.where(under, a, b), on_top, grasp)
     return grasp
