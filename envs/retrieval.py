@@ -14,8 +14,8 @@ fits the opening); a held item is lifted out and MuJoCo's C engine re-settles wh
 ranged while lifted: a held target reads a round trip close to the antenna-to-fingertip one
 (`rfusion_jax.verify.hold_verified`) and ends the episode; a wrong item is set aside outside the
 workspace. Before every retry the robot ranges again from the pre-grasp pose; a reading far
-from the estimate's round trip (`rfusion_jax.verify.target_moved`) triggers another
-localization round. Three consecutive grasps that lift nothing abort the episode (§9.5); until
+from the estimate's round trip (`rfusion_jax.verify.target_moved`), or a planner that found
+nothing to grasp at the estimate (`nothing_to_grasp`), triggers another localization round. Three consecutive grasps that lift nothing abort the episode (§9.5); until
 then each retry avoids the places that just failed: the planner gets the centres of the empty
 grasps since the last lift or localization round (`RetrievalState.avoid`).
 
@@ -432,6 +432,15 @@ def grasp_once(env: RetrievalEnv, key: jax.Array, state: RetrievalState, view: V
     return state, held, grasp, {"depth": depth, "cam_pos": cam_pos, "cam_rot": cam_rot}
 
 
+def nothing_to_grasp(grasp: GraspPose) -> bool:
+    """The planner returned no grasp (`GraspPose.valid` False): nothing it can hold lies in
+    the attention mask about the estimate, so the same estimate plans the same nothing again;
+    like a moved target (§5 Recovering from Errors), this calls for another localization round.
+    An estimate off the pile (the table bare under it) or one whose re-range reads nothing (a
+    tag unreadable from above the estimate gives no evidence of a move) is caught only so."""
+    return not bool(np.asarray(grasp.valid))
+
+
 def run_retrieval(env: RetrievalEnv, key: jax.Array, state: RetrievalState,
                   localize: Localize | None, view: View, plan: Plan
                   ) -> tuple[RetrievalState, list[dict]]:
@@ -440,9 +449,9 @@ def run_retrieval(env: RetrievalEnv, key: jax.Array, state: RetrievalState,
     Each round: grasp at the estimate; a lifted item is ranged (verification): the target ends
     the episode, a wrong item is set aside. Before the next grasp the robot ranges from the
     pre-grasp pose and, unless `localize` is None (§8.3 keeps its injected estimate), calls
-    `localize` on the scene as it is now when the target moved (at most
-    `retrieval.max_localizations` rounds in all), which also clears the failed grasps the
-    planner avoids. Returns the final state and one event dict per step (for printing and
+    `localize` on the scene as it is now when the target moved or the planner found nothing it
+    could grasp at the estimate (`nothing_to_grasp`; at most `retrieval.max_localizations`
+    rounds in all), which also clears the failed grasps the planner avoids. Returns the final state and one event dict per step (for printing and
     drawing).
 
     Args:
@@ -485,7 +494,8 @@ def run_retrieval(env: RetrievalEnv, key: jax.Array, state: RetrievalState,
         reading, moved = env.rerange(k_range, state)
         events.append({"kind": "rerange", "reading": reading, "moved": moved,
                        "estimate": state.estimate})
-        if moved and localize is not None and state.localizations < cfg.max_localizations:
+        if (moved or nothing_to_grasp(grasp)) and localize is not None and (
+                state.localizations < cfg.max_localizations):
             estimate = np.asarray(localize(k_loc, jax.tree.map(jnp.asarray, state.task)))
             state = state.replace(estimate=estimate.astype(np.float32),
                                   localizations=state.localizations + 1).forget_failures()

@@ -543,3 +543,26 @@ def test_end_to_end_retrieval_and_figures(tiny_banks, tmp_path):
     for cm, row in written["fig10"]["rfusion"].items():
         assert row["mean_efficiency"] == pytest.approx(
             float(np.mean(eps[f"injected_{cm}cm.efficiency"])))
+
+
+def test_relocalizes_when_the_planner_finds_nothing_at_the_estimate():
+    """An estimate 30 cm off the item, over the bare table, whose re-range reads nothing: the
+    planner finds nothing to grasp there, so a new localization round is called (before, the
+    same empty plan repeated until the abort), and the item is retrieved at the new estimate."""
+    env = quiet_env()
+    scene, items = make_scene([("chalk_box", (0.0, 0.0, 0.02), 0.0)])
+    tag = np.array([0.0, 0.0, 0.03], np.float32)
+    state = env_state(env, scene, items, 0, estimate=tag + [0.3, 0.0, 0.0], tag=tag)
+    unread = env.rerange(jax.random.PRNGKey(0), state)[0]
+    unread = jax.tree.map(lambda x: np.zeros_like(x), unread)
+    env_rerange = env.rerange
+    env.rerange = lambda key, st: (unread, False)      # the tag unreadable from above
+    try:
+        state, events = run_retrieval(env, jax.random.PRNGKey(0), state,
+                                      lambda key, task: np.asarray(task.tag), view,
+                                      depth_planner())
+    finally:
+        env.rerange = env_rerange
+    kinds = [e["kind"] for e in events]
+    assert kinds == ["grasp", "rerange", "localize", "grasp"]
+    assert state.success and state.localizations == 2 and state.attempts == 2
