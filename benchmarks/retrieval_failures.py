@@ -14,7 +14,11 @@ verification, the grasp events (held slot, verified, centre, width, valid) and a
   held_not_verified  the target was lifted but not verified (set aside)
   lost_off_table     the target left the workspace in a re-settle
   aborted_far        max_empty_grasps empty grasps in a row, the estimate > 5 cm off the tag
-  aborted            the same with the estimate within 5 cm
+  aborted:WHY        the same with the estimate within 5 cm; WHY is the commonest reason of its
+                     empty grasps (`empty_reason`): invalid (the planner returned none), blocked
+                     (the top-most item over the closing line does not reach down to the closing
+                     height: the fingers stop on it), no_fit (an open fingertip lands inside
+                     it), nothing (no item over the line)
   max_picks_far      the pick cap reached, estimate > 5 cm off
   max_picks          the pick cap reached, estimate within 5 cm
   other              anything else
@@ -28,6 +32,8 @@ import sys
 import time
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
@@ -39,10 +45,13 @@ from agents.grasping.planner import grasp_intrinsics  # noqa: E402
 from agents.search.dqn import greedy_policy, load_policy  # noqa: E402
 from agents.search.rollout import bank_episode_keys  # noqa: E402
 from envs.retrieval import (  # noqa: E402
+    NO_ITEM,
+    closing_line,
     RetrievalEnv,
     episode_metrics,
     run_mechanical_search,
     run_retrieval,
+    vertical_extent,
 )
 from envs.scenes import load_bank  # noqa: E402
 from envs.search import SearchEnv  # noqa: E402
@@ -51,8 +60,26 @@ from rfusion_jax.config import load_config, with_sections  # noqa: E402
 FAR = 0.05  # an estimate this far from the tag counts as a bad localization (m)
 
 
+def empty_reason(scene, grasp, cfg) -> str:
+    """Why a grasp lifted nothing, in `envs.retrieval.held_object`'s terms (module docstring)."""
+    if not bool(np.asarray(grasp.valid)):
+        return "invalid"
+    r = cfg.retrieval
+    g = jax.tree.map(jnp.asarray, grasp)
+    g = g.replace(width=jnp.minimum(g.width, cfg.grasp.stroke))
+    line = closing_line(g, r.closing_samples, r.grip_compliance)
+    top, bottom, hit = (np.asarray(a) for a in vertical_extent(scene, line[:, :2]))
+    z = float(g.centre[2])
+    height = np.max(np.where(hit & (top > z), top, -np.inf), axis=1)
+    if not np.isfinite(height).any():
+        return "nothing"
+    first = int(np.argmax(height))
+    inside = hit[first] & (top[first] >= z) & (bottom[first] <= z)
+    return "no_fit" if inside.any() else "blocked"
+
+
 def failure_mode(m: dict, ever_held: bool, held_unverified: bool, final_error: float,
-                 cap: int) -> str:
+                 cap: int, reasons: list[str]) -> str:
     """The failure mode of a failed episode (module docstring)."""
     if held_unverified:
         return "held_not_verified"
@@ -60,14 +87,16 @@ def failure_mode(m: dict, ever_held: bool, held_unverified: bool, final_error: f
         return "lost_off_table"
     far = "_far" if final_error > FAR else ""
     if m["aborted"]:
-        return "aborted" + far
+        return "aborted" + (far or ":" + max(sorted(set(reasons)), key=reasons.count))
     if m["attempts"] >= cap:
         return "max_picks" + far
     return "other"
 
 
-def grasp_rows(events: list[dict], target: int) -> list[dict]:
+def grasp_rows(events: list[dict], target: int, cfg) -> list[dict]:
     return [{"held": int(e["held"]), "is_target": int(e["held"]) == target,
+             "empty": (empty_reason(e["scene"], e["grasp"], cfg)   # unchanged when empty
+                       if int(e["held"]) == NO_ITEM else None),
              "verified": bool(e.get("verified", False)),
              "absent_check": "absent_reading" in e,
              "centre": [round(float(x), 4) for x in np.asarray(e["grasp"].centre)],
@@ -77,10 +106,10 @@ def grasp_rows(events: list[dict], target: int) -> list[dict]:
             for e in events if e["kind"] == "grasp"]
 
 
-def episode_row(state, events, tag0, estimate0, cap: int) -> dict:
+def episode_row(state, events, tag0, estimate0, cfg) -> dict:
     m = episode_metrics(state)
     t = state.target
-    grasps = grasp_rows(events, t)
+    grasps = grasp_rows(events, t, cfg)
     ever_held = any(g["is_target"] for g in grasps)
     held_unverified = any(g["is_target"] and not g["verified"] for g in grasps)
     final_error = float(np.linalg.norm(np.asarray(state.estimate) - np.asarray(state.task.tag)))
@@ -90,7 +119,9 @@ def episode_row(state, events, tag0, estimate0, cap: int) -> dict:
            "held_unverified": held_unverified,
            "grasps": grasps}
     if not m["success"]:
-        row["mode"] = failure_mode(m, ever_held, held_unverified, final_error, cap)
+        row["mode"] = failure_mode(m, ever_held, held_unverified, final_error,
+                                   cfg.retrieval.max_picks,
+                                   [g["empty"] for g in grasps if g["empty"]])
     return row
 
 
@@ -99,7 +130,6 @@ def diagnose(bank, path, args, renv, localize, view, plan) -> None:
     args.out/CATEGORY.json."""
     n = bank.num_scenes if args.scenes is None else min(args.scenes, bank.num_scenes)
     keys = list(bank_episode_keys(args.seed, 0, n))
-    cap = renv.cfg.retrieval.max_picks
     methods = [m for m in args.methods.split(",") if m]
     out = {"bank": str(path), "category": bank.category, "seed": args.seed, "scenes": n,
            **{m: [] for m in methods}}
@@ -115,7 +145,7 @@ def diagnose(bank, path, args, renv, localize, view, plan) -> None:
                 state, events = run_retrieval(renv, keys[i], state, localize, view, plan)
             else:
                 state, events = run_mechanical_search(renv, keys[i], state, view, plan)
-            row = episode_row(state, events, np.asarray(task.tag), estimate, cap)
+            row = episode_row(state, events, np.asarray(task.tag), estimate, renv.cfg)
             row.update(scene=i, distractors=active - 1)
             out[method].append(row)
             if not row["success"]:
