@@ -177,3 +177,24 @@ def test_a_grasp_under_an_item_resting_on_the_one_grasped_is_made_on_top_of_it(b
     g = _plan(scene, maps, estimate)
     assert bool(g.valid)
     assert int(held_object(scene, g, SAMPLES, COMPLIANCE)) == (1 if block_on else 0)
+
+
+_plan_no_climb = jax.jit(lambda scene, maps, estimate: plan_grasp(
+    _Maps(), maps, NO_CLIMB, render_depth(scene, *grasp_camera_pose(NO_CLIMB, estimate), INTR),
+    *grasp_camera_pose(NO_CLIMB, estimate), estimate))
+NO_CLIMB = config_from_dict({"grasp": {"climbs": 0}})
+
+
+def test_the_fingers_close_below_the_top_of_what_they_meet_first():
+    """Without the climb, the grasp across the paperback passes under the block resting on it:
+    closing grasp_depth below the block's top (the highest surface between the open
+    fingertips) rather than the paperback's, the fingers hold the block."""
+    scene = _scene(PAPERBACK, 0.0, True)
+    estimate = jnp.array([0.0, 0.0, 0.03])
+    maps = _two_peaks(*grasp_camera_pose(CFG, estimate), jnp.array([0.0, 0.0, 0.03]),
+                      jnp.array([-0.04, -0.03, 0.03]))
+    g = _plan_no_climb(scene, maps, estimate)
+    block_top = float(scene.pos[1, 2]) + BLOCK[2]
+    assert bool(g.valid)
+    assert float(g.centre[2]) == pytest.approx(block_top - CFG.grasp.grasp_depth, abs=0.004)
+    assert int(held_object(scene, g, SAMPLES, COMPLIANCE)) == 1

@@ -517,6 +517,11 @@ def plan_grasp(network: GGCNN, params, cfg: Config, depth: jax.Array, cam_pos: j
     it (the attention mask moved onto what is on top; they may lie outside the first mask) and
     outside `avoid`'s exclusion, unless its refined centre returns into it.
 
+    Last, the fingers close `grasp.grasp_depth` below the highest surface seen between the
+    open fingertips when that is higher than the closing height so far: below the top of what
+    they meet first, not of the pixel (a pixel on the flank of a lying marker or screwdriver,
+    3 cm across, puts the closing height under its bottom when it rests on another item).
+
     Returns a `GraspPose`; valid=False (and no NaN) when no pixel in the mask has depth, or
     when every peak tried crosses an item too wide to hold (its centre and yaw kept).
     """
@@ -578,4 +583,7 @@ def plan_grasp(network: GGCNN, params, cfg: Config, depth: jax.Array, cam_pos: j
             under = under & ~_near_any(on_top.centre[:2], centres, valid,
                                        g.retry_exclusion_radius)
         grasp = jax.tree.map(lambda a, b: jnp.where(under, a, b), on_top, grasp)
-    return grasp
+    _, top = highest_between_fingertips(cfg, intr, grasp, depth, cam_pos, cam_rot)
+    z = jnp.where(grasp.valid, jnp.maximum(grasp.centre[2], top - g.grasp_depth),
+                  grasp.centre[2])
+    return grasp.replace(centre=grasp.centre.at[2].set(z))
