@@ -85,7 +85,7 @@ def failure_mode(m: dict, ever_held: bool, held_unverified: bool, final_error: f
         return "held_not_verified"
     if m["target_lost"]:
         return "lost_off_table"
-    far = "_far" if final_error > FAR else ""
+    far = "_far" if final_error > FAR else ""   # NaN (vision-only, no estimate): never far
     if m["aborted"]:
         return "aborted" + (far or ":" + max(sorted(set(reasons)), key=reasons.count))
     if m["attempts"] >= cap:
@@ -106,13 +106,14 @@ def grasp_rows(events: list[dict], target: int, cfg) -> list[dict]:
             for e in events if e["kind"] == "grasp"]
 
 
-def episode_row(state, events, tag0, estimate0, cfg) -> dict:
+def episode_row(state, events, tag0, estimate0, cfg, uses_estimate: bool) -> dict:
     m = episode_metrics(state)
     t = state.target
     grasps = grasp_rows(events, t, cfg)
     ever_held = any(g["is_target"] for g in grasps)
     held_unverified = any(g["is_target"] and not g["verified"] for g in grasps)
-    final_error = float(np.linalg.norm(np.asarray(state.estimate) - np.asarray(state.task.tag)))
+    final_error = float(np.linalg.norm(np.asarray(state.estimate) - np.asarray(state.task.tag))
+                        ) if uses_estimate else float("nan")
     row = {**{k: (bool(v) if isinstance(v, (bool, np.bool_)) else v) for k, v in m.items()},
            "first_error": float(np.linalg.norm(np.asarray(estimate0) - np.asarray(tag0))),
            "final_error": final_error, "ever_held": ever_held,
@@ -145,7 +146,8 @@ def diagnose(bank, path, args, renv, localize, view, plan) -> None:
                 state, events = run_retrieval(renv, keys[i], state, localize, view, plan)
             else:
                 state, events = run_mechanical_search(renv, keys[i], state, view, plan)
-            row = episode_row(state, events, np.asarray(task.tag), estimate, renv.cfg)
+            row = episode_row(state, events, np.asarray(task.tag), estimate, renv.cfg,
+                              uses_estimate=method == "rfusion")
             row.update(scene=i, distractors=active - 1)
             out[method].append(row)
             if not row["success"]:
