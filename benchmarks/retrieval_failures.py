@@ -46,8 +46,8 @@ from agents.search.dqn import greedy_policy, load_policy  # noqa: E402
 from agents.search.rollout import bank_episode_keys  # noqa: E402
 from envs.retrieval import (  # noqa: E402
     NO_ITEM,
-    closing_line,
     RetrievalEnv,
+    closing_line,
     episode_metrics,
     run_mechanical_search,
     run_retrieval,
