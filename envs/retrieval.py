@@ -15,9 +15,10 @@ ranged while lifted: a held target reads a round trip close to the antenna-to-fi
 (`rfusion_jax.verify.hold_verified`) and ends the episode; a wrong item is set aside outside the
 workspace. Before every retry the robot ranges again from the pre-grasp pose; a reading far
 from the estimate's round trip (`rfusion_jax.verify.target_moved`), or a planner that found
-nothing to grasp at the estimate (`nothing_to_grasp`), triggers another localization round. Three consecutive grasps that lift nothing abort the episode (§9.5); until
-then each retry avoids the places that just failed: the planner gets the centres of the empty
-grasps since the last lift or localization round (`RetrievalState.avoid`).
+nothing to grasp at the estimate (`nothing_to_grasp`), triggers another localization round.
+Three consecutive grasps that lift nothing abort the episode (§9.5); until then each retry
+avoids the places that just failed: the planner gets the centres of the empty grasps since the
+last lift or localization round (`RetrievalState.avoid`).
 
 Physics choice: the re-settle runs host-side between jitted steps on MuJoCo's C engine
 (`envs.scenes.settle` with the 'rollout' backend), whatever the accelerator. It is one scene at
@@ -451,8 +452,8 @@ def run_retrieval(env: RetrievalEnv, key: jax.Array, state: RetrievalState,
     pre-grasp pose and, unless `localize` is None (§8.3 keeps its injected estimate), calls
     `localize` on the scene as it is now when the target moved or the planner found nothing it
     could grasp at the estimate (`nothing_to_grasp`; at most `retrieval.max_localizations`
-    rounds in all), which also clears the failed grasps the planner avoids. Returns the final state and one event dict per step (for printing and
-    drawing).
+    rounds in all), which also clears the failed grasps the planner avoids. Returns the final
+    state and one event dict per step (for printing and drawing).
 
     Args:
       env: the retrieval environment.

@@ -11,8 +11,8 @@ and is pure: callers jit and vmap.
 
 `plan_grasp` is the whole step; its parts are `attention_mask` (`attention_radius`),
 `grasp_at_pixel`, `refine_grasp` (`closing_chord`, `across_angle`, `near_shortest`, `fits`,
-`wider_than_reach`), `near_avoided` and `highest_between_fingertips`, with the view `grasp_camera_pose` and
-`grasp_intrinsics`.
+`wider_than_reach`), `near_avoided` and `highest_between_fingertips`, with the view
+`grasp_camera_pose` and `grasp_intrinsics`.
 """
 
 from __future__ import annotations
