@@ -459,15 +459,15 @@ def _near_any(xy: jax.Array, centres: jax.Array, valid: jax.Array, radius) -> ja
 
 
 def highest_between_fingertips(cfg: Config, intrinsics: Intrinsics, grasp: GraspPose,
-                               depth: jax.Array, cam_pos: jax.Array, cam_rot: jax.Array
-                               ) -> tuple[jax.Array, jax.Array]:
+                               points: jax.Array, has_depth: jax.Array, cam_pos: jax.Array,
+                               cam_rot: jax.Array) -> tuple[jax.Array, jax.Array]:
     """(index, height): the crop pixel (flat) of the highest surface seen on `grasp`'s closing
     line between its open fingertips, the opening plus `retrieval.grip_compliance` apart (as
     `envs.retrieval.held_object` closes them, `grasp.refine_samples` samples), and that
     surface's height (m, world z; -inf and index 0 where no sample has a return). Descending,
-    the fingers meet this surface first (§5: remove what is on top of the target).
+    the fingers meet this surface first (§5: remove what is on top of the target). `points`,
+    `has_depth`: the crop deprojected (`deproject`), once per plan.
     """
-    points, has_depth = deproject(depth, intrinsics, cam_pos, cam_rot)
     half = (jnp.minimum(grasp.width, cfg.grasp.stroke) + cfg.retrieval.grip_compliance) / 2
     along = jnp.linspace(-1.0, 1.0, cfg.grasp.refine_samples) * half
     direction = jnp.stack([jnp.cos(grasp.yaw), jnp.sin(grasp.yaw), jnp.zeros_like(grasp.yaw)])
@@ -571,9 +571,10 @@ def plan_grasp(network: GGCNN, params, cfg: Config, depth: jax.Array, cam_pos: j
                                            wide[None], g.retry_exclusion_radius)
         again, moved = at(excluded)
         grasp = jax.tree.map(lambda a, b: jnp.where(wide & moved, a, b), again, grasp)
-    points, _ = deproject(depth, intr, cam_pos, cam_rot)
+    points, has_depth = deproject(depth, intr, cam_pos, cam_rot)
     for _ in range(g.climbs):  # static
-        index, top = highest_between_fingertips(cfg, intr, grasp, depth, cam_pos, cam_rot)
+        index, top = highest_between_fingertips(cfg, intr, grasp, points, has_depth, cam_pos,
+                                                cam_rot)
         on = attention_mask(intr, cam_pos, cam_rot, depth, points[index], g.attention_radius,
                             top - g.climb_height)
         peak, seen = select_peak(maps["quality"], on & ~excluded)
@@ -583,7 +584,7 @@ def plan_grasp(network: GGCNN, params, cfg: Config, depth: jax.Array, cam_pos: j
             under = under & ~_near_any(on_top.centre[:2], centres, valid,
                                        g.retry_exclusion_radius)
         grasp = jax.tree.map(lambda a, b: jnp.where(under, a, b), on_top, grasp)
-    _, top = highest_between_fingertips(cfg, intr, grasp, depth, cam_pos, cam_rot)
+    _, top = highest_between_fingertips(cfg, intr, grasp, points, has_depth, cam_pos, cam_rot)
     z = jnp.where(grasp.valid, jnp.maximum(grasp.centre[2], top - g.grasp_depth),
                   grasp.centre[2])
     return grasp.replace(centre=grasp.centre.at[2].set(z))
