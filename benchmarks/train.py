@@ -28,8 +28,8 @@ from pathlib import Path
 
 import jax
 
-from agents.search.bar import BAR_KEY_SEED, array_medians, bar_point, bar_tasks
-from agents.search.dqn import greedy_policy, load_policy, make_train, save_policy
+from agents.search.bar import BAR_KEY_SEED, array_medians, bar_evaluator, bar_tasks
+from agents.search.dqn import load_policy, make_train, save_policy
 from envs.scenes import load_bank
 from envs.search import SearchEnv
 from rfusion_jax.config import config_hash, load_config
@@ -100,7 +100,7 @@ def check_policy(path: Path) -> dict:
             "policy": repo_relative(path), "policy_iteration": header.get("iteration"),
             "config_hash": config_hash(cfg), "array_median_error_m": array[0],
             "array_median_travel_m": array[1],
-            **bar_point(env, greedy_policy(network, params), tasks, k_eval, array)}
+            **bar_evaluator(env, network, tasks, k_eval, array)(params)}
 
 
 def to_bar(cfg, train, key, start: float, save_to: Path | None = None,
@@ -113,10 +113,11 @@ def to_bar(cfg, train, key, start: float, save_to: Path | None = None,
     array = array_medians(env, tasks, k_eval)
     chunk = cfg.train.checkpoint_interval
     run = jax.jit(train.run, static_argnums=1)
+    point_of = bar_evaluator(env, train.network, tasks, k_eval, array)
     carry, curve, met = jax.jit(train.init)(key), [], None
     for it in range(chunk, cfg.train.iterations + 1, chunk):
         carry, _ = jax.block_until_ready(run(carry, chunk))
-        point = bar_point(env, greedy_policy(train.network, carry.params), tasks, k_eval, array)
+        point = point_of(carry.params)
         curve.append({"iteration": it, "wall_s": round(time.perf_counter() - start, 1), **point})
         print(json.dumps(curve[-1]), file=sys.stderr, flush=True)  # survives a timeout
         if point["bar_met"] and met is None:

@@ -5,8 +5,11 @@
   compile of `SearchEnv.step`; running it is 2-3x slower, which only the soak notices, so the
   soak runs in a process of its own with XLA's defaults). Set before JAX starts its backend;
   subprocesses inherit it.
-- One persistent XLA compilation cache per test process, so that a program several tests (or a
-  run and its resume) build again is compiled once; removed at exit.
+- One persistent XLA compilation cache for the whole run, shared by both xdist workers and by
+  every subprocess a test starts (all inherit the environment variables set here, before the
+  workers start): a program that several tests, processes or a run and its resume build is
+  compiled once. Made by the first process (the xdist controller), removed when it exits. A
+  half-written entry read by another process fails zlib's check and is compiled again.
 """
 
 import atexit
@@ -16,14 +19,13 @@ import tempfile
 
 FAST_COMPILE = ("--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true "
                 "--xla_cpu_use_fusion_emitters=false")
-os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE}".strip()
+if FAST_COMPILE not in os.environ.get("XLA_FLAGS", ""):  # the workers inherit it
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE}".strip()
 
-import jax  # noqa: E402  (after XLA_FLAGS)
-
-_CACHE = tempfile.mkdtemp(prefix="rfusion-xla-cache-")
-atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
-jax.config.update("jax_compilation_cache_dir", _CACHE)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.25)
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="rfusion-xla-cache-")
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.25"
+    atexit.register(shutil.rmtree, os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
 
 
 # Test files by their measured time on 2 cores, the longest first. `--dist loadfile` hands files

@@ -207,8 +207,8 @@ sys.path.insert(0, root)
 import jax
 jax.config.update("jax_cpu_collectives_implementation", "gloo")
 jax.distributed.initialize(f"localhost:{port}", num_processes=num, process_id=pid)
-jax.config.update("jax_compilation_cache_dir", os.path.join(out, f"cache{pid}"))  # the resume
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)  # compiles nothing again
+jax.config.update("jax_compilation_cache_dir", os.path.join(out, "cache"))  # process 0 writes
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)  # it: the resumes hit
 from agents.search import trainer
 from agents.search.dqn import make_train
 from envs.scenes import load_bank

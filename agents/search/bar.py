@@ -8,11 +8,14 @@ and `rfusion sweep` check it with these functions.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any
+
 import jax
 import numpy as np
 
 from agents.search.baselines import array_scan
-from agents.search.rollout import concatenate, evaluate, greedy_episode
+from agents.search.rollout import concatenate, episode_keys, evaluate, greedy_infos
 from envs.scenes import load_bank
 from envs.search import SearchEnv, Task
 from rfusion_jax.files import REPO_ROOT
@@ -48,18 +51,25 @@ def bar_verdict(error: float, travel: float, array: tuple[float, float]) -> dict
             "bar_met": bool(ratio >= TRAVEL_RATIO_BAR and gap <= ERROR_GAP_BAR)}
 
 
-def bar_point(env: SearchEnv, policy, tasks: Task, key: jax.Array,
-              array: tuple[float, float]) -> dict:
-    """A greedy policy against the bar.
+def bar_evaluator(env: SearchEnv, network, tasks: Task, key: jax.Array,
+                  array: tuple[float, float]) -> Callable[[Any], dict]:
+    """params -> the greedy policy of `network` with `params` against the bar: one compiled
+    program for every call (the parameters, keys and episodes are its arguments, not
+    constants), so checking a policy after each chunk of training costs no compile.
 
     Args:
       env: the environment (the deployed stopping rule).
-      policy: obs -> action (`greedy_policy`).
+      network: the Q-network (`agents.search.dqn.QNetwork`).
       tasks, key: the bar's episodes (`bar_tasks`) and their keys' key (`BAR_KEY_SEED`).
       array: the array scan's (median error, median travel) on them (`array_medians`).
     Returns:
-      the policy's median error and travel (m) and its `bar_verdict`.
+      params -> the policy's median error and travel (m) and its `bar_verdict`.
     """
-    error, travel = medians(evaluate(env, greedy_episode(env, policy), tasks, key))
-    return {"median_error_m": error, "median_travel_m": travel,
-            **bar_verdict(error, travel, array)}
+    keys = episode_keys(key, jax.tree.leaves(tasks)[0].shape[0])
+    infos = jax.jit(lambda params, keys, tasks: greedy_infos(env, network, params, keys, tasks))
+
+    def point(params) -> dict:
+        error, travel = medians(jax.tree.map(np.asarray, infos(params, keys, tasks)))
+        return {"median_error_m": error, "median_travel_m": travel,
+                **bar_verdict(error, travel, array)}
+    return point

@@ -20,6 +20,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax.experimental import multihost_utils
 
@@ -139,10 +140,16 @@ def _on_host(tree):
 
 
 def _placed(tree, like):
-    """The host arrays `tree` placed with the shardings of the live arrays `like` (on one host
-    or, given the same file on every host, across hosts)."""
-    return jax.tree.map(lambda x, t: jax.make_array_from_callback(
-        t.shape, t.sharding, lambda index: np.asarray(x, t.dtype)[index]), tree, like)
+    """The host arrays `tree` placed as the live arrays `like` are: with their shardings (on one
+    host or, given the same file on every host, across hosts), and uncommitted where they are,
+    so that a resumed run traces the same programs as a fresh one (a committed argument adds
+    its sharding to the program, which then misses a compilation cache filled before)."""
+    def place(x, t):
+        x = np.asarray(x, t.dtype)
+        if not t.committed:
+            return jnp.asarray(x)
+        return jax.make_array_from_callback(t.shape, t.sharding, lambda index: x[index])
+    return jax.tree.map(place, tree, like)
 
 
 def _scalar(v) -> bool:
