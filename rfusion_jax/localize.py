@@ -159,13 +159,19 @@ def trilaterate(tx: jax.Array, rx: jax.Array, round_trip: jax.Array, valid: jax.
     def solve(start, mask, par=params):
         return _solve(start, tx, rx, round_trip, mask, lower, upper, par)
 
-    def reject_worst(carry, _):
+    def refit(carry, stage):
+        """Stage 0: fit the inliers as they are; 1..max_outliers: drop the worst residual if
+        it is beyond the threshold, then fit; the last: re-admit the dropped readings that
+        agree with the fit, then fit. One LM program for all, run max_outliers + 2 times."""
         p, inliers = carry
         r = jnp.abs(_residuals(p, tx, rx, round_trip, inliers))
         worst = jnp.argmax(r)
-        drop = ((r[worst] > params.outlier_threshold) & (jnp.sum(inliers) > params.min_inliers)
+        drop = ((stage >= 1) & (stage <= params.max_outliers)
+                & (r[worst] > params.outlier_threshold) & (jnp.sum(inliers) > params.min_inliers)
                 & (jnp.sum(valid) - jnp.sum(inliers) < params.max_outliers))
         inliers = inliers.at[worst].set(inliers[worst] & ~drop)
+        agree = jnp.abs(_residuals(p, tx, rx, round_trip, valid)) <= params.outlier_threshold
+        inliers = jnp.where(stage == params.max_outliers + 1, inliers | (valid & agree), inliers)
         return (solve(p, inliers), inliers), None
 
     # 1. Screen under a redescending loss from two starts; keep the lower screening cost.
@@ -176,13 +182,9 @@ def trilaterate(tx: jax.Array, rx: jax.Array, round_trip: jax.Array, valid: jax.
     p = ends[jnp.argmin(costs)]
     inliers = valid & ~_worst_beyond(jnp.abs(_residuals(p, tx, rx, round_trip, valid)), valid,
                                      params)
-    # 2. Refit under `loss`, then drop the worst residual while it is beyond the threshold.
-    p = solve(p, inliers)
-    (p, inliers), _ = jax.lax.scan(reject_worst, (p, inliers), None, length=params.max_outliers)
-    # 3. Re-admit rejected readings that agree with the fit, and refit once more.
-    agree = jnp.abs(_residuals(p, tx, rx, round_trip, valid)) <= params.outlier_threshold
-    inliers = inliers | (valid & agree)
-    p = solve(p, inliers)
+    # 2. Refit under `loss`, then drop the worst residual while it is beyond the threshold;
+    # 3. re-admit rejected readings that agree with the fit, and refit once more (`refit`).
+    (p, inliers), _ = jax.lax.scan(refit, (p, inliers), jnp.arange(params.max_outliers + 2))
 
     residuals = _residuals(p, tx, rx, round_trip, valid)
     jac = _jacobian(p, tx, rx, inliers)

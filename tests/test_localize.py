@@ -157,17 +157,23 @@ def test_trilaterate_jit_and_vmap_agree_with_one_trace():
     chex.clear_trace_counter()
     jitted = jax.jit(chex.assert_max_traces(fn, n=1))
     batched = jax.vmap(fn)(*stacked)
+    # Problem 3 has 2 readings for 3 unknowns: a line of minimisers, along which LM's
+    # accept/reject ties fall by float rounding (XLA's -O0 of tests/conftest.py rounds the
+    # jitted program differently), so there only the flag and a finite position must agree.
     for i in range(len(probs)):
         args = [a[i] for a in stacked]
         jit_out = jitted(*args)
-        np.testing.assert_allclose(np.asarray(jit_out.position),
-                                   np.asarray(batched.position[i]), atol=1e-5)
-        assert bool(jit_out.ok) == bool(batched.ok[i])
+        assert bool(jit_out.ok) == bool(batched.ok[i]) == (i != 3)
+        assert np.all(np.isfinite(np.asarray(jit_out.position)))
+        if i != 3:
+            np.testing.assert_allclose(np.asarray(jit_out.position),
+                                       np.asarray(batched.position[i]), atol=1e-5)
         if i in (0, 3):  # the un-jitted call is slow (op by op): one good, one degenerate
             plain = fn(*args)
-            np.testing.assert_allclose(np.asarray(plain.position),
-                                       np.asarray(jit_out.position), atol=1e-5)
             assert bool(plain.ok) == bool(jit_out.ok)
+            if i != 3:
+                np.testing.assert_allclose(np.asarray(plain.position),
+                                           np.asarray(jit_out.position), atol=1e-5)
 
 
 def stop_reference(estimates, valid, tol, consecutive):
