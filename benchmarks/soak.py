@@ -120,7 +120,8 @@ def soak(cfg, policy, banks: list[Path], steps: int, num_envs: int, chunk: int, 
     per_call = num_envs * chunk
     per_segment = segment_steps(steps, len(banks) * len(ACTIONS), per_call)
     result = {"benchmark": "soak", "backend": jax.default_backend(),
-              "device": str(jax.devices()[0]), "config_hash": config_hash(cfg),
+              "device": str(jax.devices()[0]), "card": jax.devices()[0].device_kind,
+              "config_hash": config_hash(cfg),
               "image": [cfg.camera.width, cfg.camera.height],
               "voxel_size_m": cfg.fusion.voxel_size, "num_envs": num_envs, "chunk": chunk,
               "seed": seed, "steps_requested": steps, "steps_run": 0, "segments": [],
