@@ -169,27 +169,40 @@ def _metrics(run_dir):
     return [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
 
 
-def test_resume_gives_the_same_result_as_an_uninterrupted_run(tmp_path, uninterrupted):
+def test_resume_gives_the_same_result_as_an_uninterrupted_run(tmp_path, uninterrupted,
+                                                              monkeypatch):
+    """Killed at the worst instant (the last chunk's metrics row written, its policy and
+    checkpoint not), --resume redoes that chunk from the checkpoint before and ends as the
+    uninterrupted run: the same parameters, one metrics row per chunk."""
     from agents.search import trainer
 
     cfg = load_config(ROOT / "configs/smoke.yaml", RESUME_SETTINGS)
 
-    class Stop(Exception):
+    class Killed(BaseException):  # nothing in the trainer catches it, as with SIGKILL
         pass
 
-    def interrupt(record):
-        raise Stop
+    real = trainer.save_policy
 
-    with pytest.raises(Stop):
-        trainer.run_training(cfg, tmp_path / "cut", on_chunk=interrupt)
+    def dies_at_the_last(path, network, params, cfg_, iteration, **kw):
+        if iteration == cfg.train.iterations:
+            raise Killed
+        return real(path, network, params, cfg_, iteration, **kw)
+
+    monkeypatch.setattr(trainer, "save_policy", dies_at_the_last)
+    with pytest.raises(Killed):
+        trainer.run_training(cfg, tmp_path / "cut")
+    monkeypatch.undo()
     header, _ = read_header(tmp_path / "cut" / trainer.CHECKPOINT)
     assert header["iteration"] == 10
+    assert [r["iteration"] for r in _metrics(tmp_path / "cut")] == [10.0, 20.0]
     with pytest.raises(FileExistsError):
         trainer.run_training(cfg, tmp_path / "cut")
     trainer.run_training(cfg, tmp_path / "cut", resume=True)
     for a, b in zip(_params(uninterrupted), _params(tmp_path / "cut")):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    assert [r["iteration"] for r in _metrics(tmp_path / "cut")] == [10.0, 20.0]
+    def timeless(rows):
+        return [{k: v for k, v in r.items() if k != "env_steps_per_second"} for r in rows]
+    assert timeless(_metrics(tmp_path / "cut")) == timeless(_metrics(uninterrupted))
     other = load_config(ROOT / "configs/smoke.yaml", [*RESUME_SETTINGS, "train.seed=5"])
     with pytest.raises(CheckpointError, match="config_hash"):
         trainer.run_training(other, tmp_path / "cut", resume=True)

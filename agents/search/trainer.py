@@ -30,7 +30,7 @@ from agents.search.rollout import episode_keys, greedy_infos, summary
 from envs.scenes import load_bank
 from envs.search import SearchEnv
 from rfusion_jax.config import Config, config_hash, to_dict
-from rfusion_jax.files import repo_path
+from rfusion_jax.files import repo_path, write_atomic
 
 CHECKPOINT = "checkpoint.msgpack"
 POLICY = "policy.msgpack"
@@ -91,6 +91,8 @@ def run_training(cfg: Config, out_dir: Path, resume: bool = False,
     if writes:
         out_dir.mkdir(parents=True, exist_ok=True)
         (out_dir / "config.json").write_text(json.dumps(to_dict(cfg), indent=2) + "\n")
+        if resume:
+            _drop_metrics_after(out_dir / "metrics.jsonl", int(carry.iteration))
     run = jax.jit(train.run, static_argnums=1)
     evaluation = eval_tasks(cfg)
     eval_keys = episode_keys(jax.random.PRNGKey(t.seed + 1), len(evaluation.tag))
@@ -129,6 +131,17 @@ def run_training(cfg: Config, out_dir: Path, resume: bool = False,
         if on_chunk is not None:
             on_chunk(record)
     return last_eval or {}
+
+
+def _drop_metrics_after(path: Path, iteration: int) -> None:
+    """Removes the rows of chunks after `iteration` from `path`: a run killed between a chunk's
+    metrics row and its checkpoint redoes that chunk on --resume, and writes its row again."""
+    if not path.exists():
+        return
+    lines = path.read_text().splitlines(keepends=True)
+    kept = [x for x in lines if json.loads(x)["iteration"] <= iteration]
+    if len(kept) < len(lines):
+        write_atomic(path, "".join(kept).encode())
 
 
 def _on_host(tree):
