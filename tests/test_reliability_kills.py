@@ -268,14 +268,13 @@ def _train(args, env):
                             stderr=subprocess.PIPE, text=True)
 
 
-@pytest.mark.slow
-@pytest.mark.skipif(not os.environ.get("RFUSION_SLOW_RELIABILITY"), reason="three smoke-sized "
-                    "`rfusion train` processes: 4 min on the shared 2-core CPU, beyond the "
-                    "suite's budget; set RFUSION_SLOW_RELIABILITY=1 to run it")
+@pytest.mark.slow  # three smoke-sized `rfusion train` processes
 def test_rfusion_train_killed_at_random_resumes_to_the_uninterrupted_result(tmp_path):
+    """A real `rfusion train`, SIGKILLed at a random moment after its first checkpoint, resumes
+    to the uninterrupted run's policy and checkpoint, bit for bit. The processes share the
+    suite's compilation cache (tests/conftest.py), so they compile nothing test_dqn built."""
     from agents.search.dqn import load_policy
-    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "xla"),
-           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
+    env = dict(os.environ)
     full, cut = tmp_path / "full", tmp_path / "cut"
     whole = _train([*TRAIN, "--out", str(full)], env)
     killed = _train([*TRAIN, "--out", str(cut)], env)
