@@ -10,9 +10,9 @@ it becomes a `GraspPose` for a Robotiq 2F-85 (85 mm stroke). Everything is writt
 and is pure: callers jit and vmap.
 
 `plan_grasp` is the whole step; its parts are `attention_mask` (`attention_radius`),
-`grasp_at_pixel`, `refine_grasp` (`closing_chord`, `across_angle`, `near_shortest`, `fits`,
-`wider_than_reach`), `near_avoided` and `highest_between_fingertips`, with the view
-`grasp_camera_pose` and `grasp_intrinsics`.
+`peaks`, `grasp_at_pixel`, `refine_grasp` (`closing_chord`, `across_angle`, `near_shortest`,
+`fits`), `near_avoided` and `highest_between_fingertips`, with the view `grasp_camera_pose` and
+`grasp_intrinsics`.
 """
 
 from __future__ import annotations
@@ -307,6 +307,13 @@ def near_shortest(angles: jax.Array, lengths: jax.Array, ok: jax.Array):
 
 def refine_grasp(cfg: Config, intrinsics: Intrinsics, grasp: GraspPose, index: jax.Array,
                  depth: jax.Array, cam_pos: jax.Array, cam_rot: jax.Array) -> GraspPose:
+    """GG-CNN's grasp refined on the depth crop (`refined`, without saying whether it hedged)."""
+    return refined(cfg, intrinsics, grasp, index, depth, cam_pos, cam_rot)[0]
+
+
+def refined(cfg: Config, intrinsics: Intrinsics, grasp: GraspPose, index: jax.Array,
+            depth: jax.Array, cam_pos: jax.Array, cam_rot: jax.Array
+            ) -> tuple[GraspPose, jax.Array]:
     """GG-CNN's grasp refined on the depth crop, as grasp pipelines do after the network's
     peak (§5: GG-CNN [44] picks the pixel; its quality label is 1 on the middle third of the
     grasp and its angle is coarse, so a cover wider than the stroke falls out of reach).
@@ -326,9 +333,10 @@ def refine_grasp(cfg: Config, intrinsics: Intrinsics, grasp: GraspPose, index: j
     the edge's distances along the candidate lines near the shortest (`across_angle` again:
     d(φ) = h / cos(φ - φ0)); along it, the chord if both ends show and it is ok, else the full
     stroke with the near fingertip `grasp.clearance` beyond the edge (`Chord.hedge`).
-    Otherwise, or when the grasp is invalid, it is returned unchanged. A chord is ok, and a
-    hedge taken, only when it fits the open fingertips with `grasp.clearance` to spare
-    (`fits`: the paperback, 14.0 cm across, fits the 14.5 cm reach only with at most 5 mm).
+    Otherwise, or when the grasp is invalid, it is returned unchanged and invalid. A chord is
+    ok, and a hedge taken, only when it fits the open fingertips with `grasp.clearance` to
+    spare (`fits`: the paperback, 14.0 cm across, fits the 14.5 cm reach only with at most
+    5 mm).
 
     Args:
       cfg: the whole config (static; grasp.refine_*, width_margin, stroke,
@@ -341,10 +349,13 @@ def refine_grasp(cfg: Config, intrinsics: Intrinsics, grasp: GraspPose, index: j
       cam_rot: (3, 3) world-from-optical rotation.
 
     Returns:
-      The `GraspPose` with centre, yaw and width refined where a chord was taken (else
-      `grasp` itself); quality as given; valid as given, except that a grasp kept along
-      GG-CNN's own line where that line's chord shows both ends and does not fit the reach
-      (`fits`, `grasp.clearance`) is invalid: the gripper cannot hold it at any centre.
+      (grasp, hedged): the `GraspPose` with centre, yaw and width refined where a chord (or a
+      hedge) was taken, and () bool whether it is a hedge (its far fingertip beyond what the
+      crop shows: a bet that the item is no wider than the reach); quality as given; valid
+      only where refined: a grasp whose hold no chord verified is
+      `grasp` itself, invalid (GG-CNN's own opening, unchecked against the item, held nothing
+      at any of 776 such pixels, every third of the masks of the five failed episodes of
+      issue 21 on the s191219 banks; the verified grasps there held an item 89% of the time).
     """
     g = cfg.grasp
     chord_at, surface = _chords(cfg, intrinsics, grasp, index, depth, cam_pos, cam_rot)
@@ -377,11 +388,10 @@ def refine_grasp(cfg: Config, intrinsics: Intrinsics, grasp: GraspPose, index: j
     centre = (surface + mid * jnp.stack([jnp.cos(yaw), jnp.sin(yaw), 0.0])).at[2].set(
         grasp.centre[2])
     use = grasp.valid & two_sided
-    own = jax.tree.map(lambda x: x[g.refine_angles], ch)           # GG-CNN's line (turn 0)
+    hedged = use & hedge if g.refine_one_sided else jnp.zeros((), bool)
     return grasp.replace(centre=jnp.where(use, centre, grasp.centre),
                          yaw=jnp.where(use, jnp.arctan2(jnp.sin(yaw), jnp.cos(yaw)), grasp.yaw),
-                         width=jnp.where(use, width, grasp.width),
-                         valid=grasp.valid & (use | ~_wider_than_reach(cfg, own)))
+                         width=jnp.where(use, width, grasp.width), valid=use), hedged
 
 
 def _width_for(cfg: Config):
@@ -410,21 +420,6 @@ def _chords(cfg: Config, intrinsics: Intrinsics, grasp: GraspPose, index: jax.Ar
                              grasp.centre[2], _width_for(cfg), cfg.retrieval.grip_compliance,
                              reach, g.clearance)
     return chord_at, surface
-
-
-def _wider_than_reach(cfg: Config, chord: Chord) -> jax.Array:
-    """Both ends of the chord show and it does not fit the reach (`fits`): no grasp along
-    this line holds the item."""
-    return chord.bounded & ~fits(chord.length, grasp_reach(cfg), cfg.grasp.clearance)
-
-
-def wider_than_reach(cfg: Config, intrinsics: Intrinsics, grasp: GraspPose, index: jax.Array,
-                     depth: jax.Array, cam_pos: jax.Array, cam_rot: jax.Array) -> jax.Array:
-    """() bool: the top item along `grasp`'s closing line through pixel `index` shows both
-    ends in the depth crop and is too wide for the gripper to hold (`fits` with
-    `grasp.clearance` against `grasp_reach`), whatever the grasp's centre and opening."""
-    chord_at, _ = _chords(cfg, intrinsics, grasp, index, depth, cam_pos, cam_rot)
-    return _wider_than_reach(cfg, chord_at(grasp.yaw))
 
 
 def near_avoided(intrinsics: Intrinsics, cam_pos: jax.Array, cam_rot: jax.Array,
@@ -478,11 +473,36 @@ def highest_between_fingertips(cfg: Config, intrinsics: Intrinsics, grasp: Grasp
     return pixel[top], z[top]
 
 
+def peaks(quality: jax.Array, mask: jax.Array, points: jax.Array, count: int,
+          radius) -> tuple[jax.Array, jax.Array]:
+    """The `count` best peaks of the quality map among `mask`ed pixels, best first, each at
+    least `radius` in x-y from the surface points of the ones before (greedy non-maximum
+    suppression of `select_peak`'s peak): (flat indices (count,), found (count,) bool; index 0
+    where not found).
+
+    Args:
+      quality: (H, W) GG-CNN's post-processed quality.
+      mask: (H, W) bool, the selectable pixels.
+      points: (H*W, 3) the crop's deprojected surface points (m, world; `deproject`).
+      count: how many peaks (static).
+      radius: suppression radius in x-y (m); 0 may repeat a peak.
+    """
+    xy = points[:, :2]
+
+    def step(free, _):
+        index, found = select_peak(quality, free)
+        near = jnp.sum((xy - xy[index]) ** 2, axis=-1) < radius ** 2
+        return free & ~(found & near.reshape(free.shape)), (index, found)
+    _, out = jax.lax.scan(step, mask, None, length=count)
+    return out
+
+
 def plan_grasp(network: GGCNN, params, cfg: Config, depth: jax.Array, cam_pos: jax.Array,
                cam_rot: jax.Array, estimate: jax.Array,
                object_extent: jax.Array | float | None = None,
                avoid: tuple[jax.Array, jax.Array] | None = None) -> GraspPose:
-    """The best grasp inside the RF attention mask (§5, Fig. 6), away from grasps that failed.
+    """The best grasp inside the RF attention mask (§5, Fig. 6) that the gripper can be seen to
+    hold, away from grasps that failed.
 
     Args:
       network, params: GG-CNN (agents/grasping/ggcnn.py `load_ggcnn`).
@@ -496,16 +516,22 @@ def plan_grasp(network: GGCNN, params, cfg: Config, depth: jax.Array, cam_pos: j
         nothing (fixed K; invalid slots are ignored). Pixels within
         `grasp.retry_exclusion_radius` of a valid one in x-y are not selectable; if that
         leaves none in the mask, the grasp is the one without `avoid` (a repeat beats giving
-        up: an invalid grasp would cost the attempt all the same). When the refinement
-        carries the new pixel's grasp back within the radius (it centres on the item's chord,
-        whichever of its pixels was picked), GG-CNN's own grasp at that pixel is kept. None,
-        or no valid slot, gives the grasp without `avoid`.
+        up: an invalid grasp would cost the attempt all the same). A refined grasp that the
+        refinement carries back within the radius (it centres on the item's chord, whichever
+        of its pixels was picked) is not taken. None, or no valid slot, gives the grasp
+        without `avoid`.
 
-    With `grasp.refine`, a grasp across an item too wide to hold (`refine_grasp` found no
-    closing line through its pixel that fits, and that pixel's own line shows both ends of a
-    chord wider than the reach: `wider_than_reach`) is never returned: the next peak at least
-    `grasp.retry_exclusion_radius` from it (and from `avoid`) is taken instead, up to
-    `grasp.wide_replans` times.
+    With `grasp.refine`, the candidates are GG-CNN's best 1 + `grasp.wide_replans` peaks in
+    the mask (outside `avoid`'s exclusion), each `grasp.retry_exclusion_radius` from the
+    better ones (`peaks`), all refined (`refined`); the grasp is the best one whose hold the
+    refinement verified: a chord that fits the open fingertips, or, where no candidate has
+    one, a hedge (it bets on the side the crop does not show: on the s191219 bank's
+    nlos_two_piles scene 44, two-sided grasps held the paperback at all 300 pixels tried,
+    hedges at 397 of 473). A grasp the
+    refinement could not verify (an item too wide to hold, or one whose chord runs into its
+    neighbours at the closing height) is never returned; when no candidate is verified, the
+    best one comes back invalid (a new localization round follows, `envs.retrieval`). Without
+    `grasp.refine` the grasp is GG-CNN's at its best peak.
 
     A grasp under something higher is re-planned on top of it, up to `grasp.climbs` times: when
     the highest surface seen between the open fingertips (`highest_between_fingertips`) lies
@@ -523,7 +549,7 @@ def plan_grasp(network: GGCNN, params, cfg: Config, depth: jax.Array, cam_pos: j
     3 cm across, puts the closing height under its bottom when it rests on another item).
 
     Returns a `GraspPose`; valid=False (and no NaN) when no pixel in the mask has depth, or
-    when every peak tried crosses an item too wide to hold (its centre and yaw kept).
+    when no candidate's hold was verified (the best candidate's centre and yaw kept).
     """
     g = cfg.grasp
     intr = grasp_intrinsics(cfg)
@@ -533,56 +559,46 @@ def plan_grasp(network: GGCNN, params, cfg: Config, depth: jax.Array, cam_pos: j
     maps = post_process({k: v[0] for k, v in maps.items()}, g.sigma)
     mask = attention_mask(intr, cam_pos, cam_rot, depth, estimate,
                           attention_radius(cfg, object_extent), g.min_surface_height)
+    points, has_depth = deproject(depth, intr, cam_pos, cam_rot)
     first, found = select_peak(maps["quality"], mask)
 
     def at_pixel(index):
-        """(GG-CNN's grasp at pixel `index`, that grasp refined when the config says so)."""
+        """GG-CNN's grasp at pixel `index`, refined when the config says so, and whether it
+        hedges (`refined`)."""
         grasp = grasp_at_pixel(cfg, intr, maps, index, found, depth, cam_pos, cam_rot,
                                estimate)
         if g.refine:  # static: the config says whether to refine
-            return grasp, refine_grasp(cfg, intr, grasp, index, depth, cam_pos, cam_rot)
-        return grasp, grasp
+            return refined(cfg, intr, grasp, index, depth, cam_pos, cam_rot)
+        return grasp, jnp.zeros((), bool)
 
-    def at(excluded):
-        """The grasp at the peak outside `excluded` (at the first peak if none is), and
-        whether the peak lies outside."""
-        other, elsewhere = select_peak(maps["quality"], mask & ~excluded)
-        index = jnp.where(elsewhere, other, first)
-        grasp, refined = at_pixel(index)
-        if g.refine:  # static: the config says whether to refine
-            if avoid is not None:
-                back = _near_any(refined.centre[:2], centres, valid, g.retry_exclusion_radius)
-                kept = grasp.replace(valid=grasp.valid & ~wider_than_reach(
-                    cfg, intr, grasp, index, depth, cam_pos, cam_rot))
-                refined = jax.tree.map(lambda a, b: jnp.where(elsewhere & back, a, b), kept,
-                                       refined)
-            grasp = refined
-        return grasp, elsewhere
+    def returns(grasp):
+        """Whether the grasp's centre lies within the exclusion radius of a failed one."""
+        if avoid is None:  # static
+            return jnp.zeros((), bool)
+        return _near_any(grasp.centre[:2], centres, valid, g.retry_exclusion_radius)
 
     excluded = jnp.zeros(mask.shape, bool)
     if avoid is not None:  # static: whether the caller keeps failed grasps
         centres, valid = avoid
         excluded = near_avoided(intr, cam_pos, cam_rot, depth, centres, valid,
                                 g.retry_exclusion_radius)
-    grasp, _ = at(excluded)
-    for _ in range(g.wide_replans if g.refine else 0):  # static
-        wide = found & ~grasp.valid                     # too wide to hold
-        excluded = excluded | near_avoided(intr, cam_pos, cam_rot, depth, grasp.centre[None],
-                                           wide[None], g.retry_exclusion_radius)
-        again, moved = at(excluded)
-        grasp = jax.tree.map(lambda a, b: jnp.where(wide & moved, a, b), again, grasp)
-    points, has_depth = deproject(depth, intr, cam_pos, cam_rot)
+    _, elsewhere = select_peak(maps["quality"], mask & ~excluded)
+    index, seen = peaks(maps["quality"], mask & ~(excluded & elsewhere), points,
+                        1 + (g.wide_replans if g.refine else 0), g.retry_exclusion_radius)
+    index = jnp.where(seen, index, first)
+    grasps, hedged = jax.vmap(at_pixel)(index)
+    ok = seen & grasps.valid & ~(elsewhere & jax.vmap(returns)(grasps))
+    best = jnp.argmax(jnp.where(ok, 2 - hedged, 0))   # two-sided, else a hedge, else the first
+    grasp = jax.tree.map(lambda x: x[best], grasps).replace(valid=ok[best])
     for _ in range(g.climbs):  # static
         index, top = highest_between_fingertips(cfg, intr, grasp, points, has_depth, cam_pos,
                                                 cam_rot)
         on = attention_mask(intr, cam_pos, cam_rot, depth, points[index], g.attention_radius,
                             top - g.climb_height)
         peak, seen = select_peak(maps["quality"], on & ~excluded)
-        on_top = at_pixel(peak)[1]
+        on_top = at_pixel(peak)[0]
         under = grasp.valid & (top > grasp.centre[2] + g.climb_height) & seen & on_top.valid
-        if avoid is not None:  # static
-            under = under & ~_near_any(on_top.centre[:2], centres, valid,
-                                       g.retry_exclusion_radius)
+        under = under & ~returns(on_top)
         grasp = jax.tree.map(lambda a, b: jnp.where(under, a, b), on_top, grasp)
     _, top = highest_between_fingertips(cfg, intr, grasp, points, has_depth, cam_pos, cam_rot)
     z = jnp.where(grasp.valid, jnp.maximum(grasp.centre[2], top - g.grasp_depth),
