@@ -115,7 +115,7 @@ grasp:  # grasping
   refine_one_sided: true  # refinement: an item running off the crop on one side is grasped across its seen edge, fully open
   refine_samples: 257  # refinement: depth samples along each closing line, which spans the reach either side of the pixel
   retry_exclusion_radius: 0.02  # after a grasp that lifted nothing, pixels this near its centre in x-y are not picked (m): about a fingertip's width, a third of a small item (4-7 cm across), so a retry closes elsewhere; 0 repeats the grasp
-  wide_replans: 7  # with refine: the planner refines this many peaks beyond GG-CNN's best (each retry_exclusion_radius from the better ones) and takes the best grasp whose hold it verified (0: the best peak alone, invalid when unverified)
+  wide_replans: 23  # with refine: the planner refines this many peaks beyond GG-CNN's best (each retry_exclusion_radius from the better ones) and takes the best grasp whose hold it verified (0: the best peak alone, invalid when unverified); 2 cm apart, about 20 peaks tile the 5 cm mask, so 24 try every part of it
   climbs: 2  # a grasp whose closing line, between the open fingertips, passes under a surface more than climb_height above the closing height is re-planned at that surface (the fingers stop on it first), up to this many times (0: never)
   climb_height: 0.025  # a surface seen this far above the closing height between the open fingertips is something else on top (m): grasp_depth plus 5 mm, under the 3 cm of the thinnest items
 

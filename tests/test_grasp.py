@@ -42,6 +42,9 @@ from rfusion_jax.types import GEOM_BOX, GEOM_CAPSULE, GEOM_SPHERE, GraspPose, Sc
 
 CFG = config_from_dict({})
 INTR = grasp_intrinsics(CFG)
+# GG-CNN's peaks unrefined: the table-wide slab under the synthetic peaks is wider than any
+# grasp, so the refinement (on by default) verifies none and the planner returns none.
+PEAKS = config_from_dict({}, ["grasp.refine=false"])
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -291,7 +294,7 @@ def test_plan_grasp_takes_the_peak_inside_the_mask_and_maps_it_to_the_world():
     cam_pos, cam_rot = grasp_camera_pose(CFG, estimate)
     depth = render_depth(_flat(), cam_pos, cam_rot, INTR)
     maps = _synthetic(theta=0.4, width=0.35)   # an opening within the stroke
-    g = plan_grasp(_Maps(), maps, CFG, depth, cam_pos, cam_rot, estimate)
+    g = plan_grasp(_Maps(), maps, PEAKS, depth, cam_pos, cam_rot, estimate)
     # Reference: scipy-smoothed quality, argmax inside a float64 5 cm circle.
     q = ndimage.gaussian_filter(np.asarray(maps["quality"], np.float64), CFG.grasp.sigma,
                                 mode="nearest").reshape(-1)
@@ -451,7 +454,8 @@ def test_refinement_hedges_across_the_seen_edge_of_a_cover_wider_than_the_view(y
     plain = config_from_dict({}, ["grasp.refine_one_sided=false", "grasp.view_height=0.3"])
     cam_pos, cam_rot = grasp_camera_pose(low, f(estimate))
     kept = refine_grasp(plain, INTR, before, index, depth, cam_pos, cam_rot)
-    for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(kept)):
+    assert not bool(kept.valid)
+    for a, b in zip(jax.tree.leaves(before.replace(valid=kept.valid)), jax.tree.leaves(kept)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
@@ -473,13 +477,14 @@ def test_refinement_narrows_the_opening_to_a_small_item():
                            CFG.retrieval.grip_compliance)) == 0
 
 
-def test_refinement_keeps_the_grasp_when_no_chord_is_bounded_and_never_nans():
+def test_refinement_refuses_the_grasp_when_no_chord_is_bounded_and_never_nans():
+    """A slab wider than the crop: every closing line runs off it, so no chord verifies that
+    the gripper holds it; GG-CNN's grasp comes back unchanged but invalid."""
     estimate = jnp.array([0.0, 0.0, 0.05])
     f = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
-    # A slab wider than the crop: every closing line runs off it.
     before, after, depth, index = _refine_case(_flat(), estimate, f([0.01, 0.0, 0.05]), f(0.3))
-    assert bool(before.valid)
-    for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(after)):
+    assert bool(before.valid) and not bool(after.valid)
+    for a, b in zip(jax.tree.leaves(before.replace(valid=after.valid)), jax.tree.leaves(after)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     cam_pos, cam_rot = grasp_camera_pose(CFG, estimate)
     for name, d in {"no depth": jnp.zeros_like(depth), "NaN depth": jnp.full_like(depth, jnp.nan),
@@ -488,7 +493,7 @@ def test_refinement_keeps_the_grasp_when_no_chord_is_bounded_and_never_nans():
         g = _gg_grasp(d, index, f(0.3), cam_pos, cam_rot, estimate)
         r = _refine(g, index, d, cam_pos, cam_rot)
         assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(r)), name
-        assert bool(r.valid) == bool(g.valid), name
+        assert not bool(r.valid), name
 
 
 def test_refinement_jit_equals_no_jit_and_vmaps():
@@ -556,10 +561,10 @@ def _same(a, b):
 def test_no_valid_failed_grasp_plans_exactly_as_without_avoid():
     depth, cam_pos, cam_rot, estimate = _flat_view()
     maps = _synthetic()
-    g = plan_grasp(_Maps(), maps, CFG, depth, cam_pos, cam_rot, estimate)
+    g = plan_grasp(_Maps(), maps, PEAKS, depth, cam_pos, cam_rot, estimate)
     stale = (jnp.asarray(np.tile(np.asarray(g.centre), (3, 1))), jnp.zeros(3, bool))
-    _same(plan_grasp(_Maps(), maps, CFG, depth, cam_pos, cam_rot, estimate, avoid=stale), g)
-    _same(plan_grasp(_Maps(), maps, CFG, depth, cam_pos, cam_rot, estimate, avoid=_avoid()), g)
+    _same(plan_grasp(_Maps(), maps, PEAKS, depth, cam_pos, cam_rot, estimate, avoid=stale), g)
+    _same(plan_grasp(_Maps(), maps, PEAKS, depth, cam_pos, cam_rot, estimate, avoid=_avoid()), g)
 
 
 @pytest.mark.parametrize("failed", [1, 2, 3])
@@ -575,10 +580,10 @@ def test_a_retry_takes_the_peak_outside_the_failed_grasps(failed):
     ok = np.hypot(p[:, 0] - 0.05, p[:, 1] + 0.04) <= 0.05
     centres = []
     for _ in range(failed):
-        g = plan_grasp(_Maps(), maps, CFG, depth, cam_pos, cam_rot, estimate,
+        g = plan_grasp(_Maps(), maps, PEAKS, depth, cam_pos, cam_rot, estimate,
                        avoid=_avoid(*centres))
         centres.append(np.asarray(g.centre))
-    g = plan_grasp(_Maps(), maps, CFG, depth, cam_pos, cam_rot, estimate, avoid=_avoid(*centres))
+    g = plan_grasp(_Maps(), maps, PEAKS, depth, cam_pos, cam_rot, estimate, avoid=_avoid(*centres))
     for c in centres:
         ok &= np.hypot(p[:, 0] - c[0], p[:, 1] - c[1]) >= R_EX
     best = np.max(np.where(ok, q, -np.inf))
@@ -592,11 +597,11 @@ def test_a_retry_takes_the_peak_outside_the_failed_grasps(failed):
 def test_a_retry_with_the_whole_mask_excluded_repeats_the_grasp():
     depth, cam_pos, cam_rot, estimate = _flat_view()
     maps = _synthetic()
-    g = plan_grasp(_Maps(), maps, CFG, depth, cam_pos, cam_rot, estimate)
-    wide = config_from_dict({}, ["grasp.retry_exclusion_radius=0.2"])
+    g = plan_grasp(_Maps(), maps, PEAKS, depth, cam_pos, cam_rot, estimate)
+    wide = config_from_dict({}, ["grasp.retry_exclusion_radius=0.2", "grasp.refine=false"])
     _same(plan_grasp(_Maps(), maps, wide, depth, cam_pos, cam_rot, estimate,
                      avoid=_avoid(np.asarray(estimate))), g)
-    off = config_from_dict({}, ["grasp.retry_exclusion_radius=0.0"])
+    off = config_from_dict({}, ["grasp.retry_exclusion_radius=0.0", "grasp.refine=false"])
     _same(plan_grasp(_Maps(), maps, off, depth, cam_pos, cam_rot, estimate,
                      avoid=_avoid(np.asarray(g.centre))), g)
 

@@ -121,15 +121,20 @@ class _Maps:
         return {k: v[None] for k, v in params.items()}
 
 
-def _two_peaks(cam_pos, cam_rot, first, second):
-    """Quality maps with a high peak at world point `first` and a lower one at `second`."""
-    (a, b), _ = project_to_pixels(INTR, cam_pos, cam_rot, jnp.stack([first, second]))
+def _peaks_at(cam_pos, cam_rot, points, heights):
+    """Quality maps with a sharp bump of each height at each world point (K, 3)."""
+    index, _ = project_to_pixels(INTR, cam_pos, cam_rot, jnp.asarray(points, jnp.float32))
     v, u = np.mgrid[0:INTR.height, 0:INTR.width]
     bump = lambda k, h: h * np.exp(-((u - k % INTR.width) ** 2 +  # noqa: E731
                                      (v - k // INTR.width) ** 2) / 8.0)
-    q = bump(int(a), 0.9) + bump(int(b), 0.6)
+    q = sum(bump(int(k), h) for k, h in zip(index, heights))
     return {"quality": jnp.asarray(q, jnp.float32), "cos": jnp.ones(q.shape, jnp.float32),
             "sin": jnp.zeros(q.shape, jnp.float32), "width": jnp.full(q.shape, 2.0, jnp.float32)}
+
+
+def _two_peaks(cam_pos, cam_rot, first, second):
+    """Quality maps with a high peak at world point `first` and a lower one at `second`."""
+    return _peaks_at(cam_pos, cam_rot, jnp.stack([first, second]), (0.9, 0.6))
 
 
 @jax.jit
@@ -155,6 +160,69 @@ def test_the_planner_takes_another_peak_or_none_after_one_too_wide_to_hold(block
     else:
         assert not bool(g.valid)
         assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(g))
+
+
+SLAB = (0.3, 0.3, 0.015)          # 60 x 60 cm: runs off the crop on every side
+
+
+@pytest.mark.parametrize("block_on", [False, True])
+def test_a_grasp_whose_hold_no_chord_verifies_is_never_returned(block_on):
+    """GG-CNN's best peak lies on a slab wider than the crop: no closing line through it ends
+    in the crop, so nothing shows that the fingertips clear it (issue 21: such grasps held
+    nothing). The planner grasps the block resting on the slab, a lower peak, or returns none;
+    it used to return GG-CNN's own grasp on the slab, which holds nothing."""
+    scene = _scene(SLAB, 0.3, block_on)
+    estimate = jnp.array([0.0, 0.0, 0.03])
+    maps = _two_peaks(*grasp_camera_pose(CFG, estimate), jnp.array([0.01, -0.01, 0.03]),
+                      scene.pos[1] + jnp.array([0.0, 0.0, BLOCK[2]]))
+    g = _plan(scene, maps, estimate)
+    if block_on:
+        assert bool(g.valid) and int(held_object(scene, g, SAMPLES, COMPLIANCE)) == 1
+    else:
+        assert not bool(g.valid)
+        assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(g))
+
+
+def test_the_planner_looks_past_every_unverified_peak_in_the_mask():
+    """Five peaks on the slab, 3 cm apart, all better than the block's (issue 21, nlos_one_pile
+    scene 4 of a 3-item list: the best peaks crowd onto a cover too wide to hold): the
+    candidates tile the mask, so the block is still found; three (wide_replans 2) were not."""
+    scene = _scene(SLAB, 0.3, True)
+    estimate = jnp.array([0.0, 0.0, 0.03])
+    slab = [[0.0, 0.0, 0.03], [-0.03, 0.0, 0.03], [0.03, 0.0, 0.03], [0.0, -0.03, 0.03],
+            [-0.03, -0.03, 0.03]]
+    block = np.asarray(scene.pos[1]) + [0.0, 0.0, BLOCK[2]]
+    maps = _peaks_at(*grasp_camera_pose(CFG, estimate), [*slab, block],
+                     (0.9, 0.85, 0.8, 0.75, 0.7, 0.5))
+    g = _plan(scene, maps, estimate)
+    assert CFG.grasp.wide_replans >= 5
+    assert bool(g.valid) and int(held_object(scene, g, SAMPLES, COMPLIANCE)) == 1
+
+
+LOW = config_from_dict({}, ["grasp.view_height=0.3"])
+TISSUE_BOX = (0.12, 0.06, 0.05)   # 24 x 12 x 10 cm
+
+
+def test_a_two_sided_grasp_is_taken_before_a_hedge():
+    """A tissue box 20 cm under the camera runs off the crop past three sides; the planner
+    could hedge across its seen side, betting on the side it cannot see (issue 21: such bets
+    lost on the paperback, 14.0 cm across, nlos_two_piles scene 44), or close on both seen
+    sides of the block beside it, a lower peak. It takes the block."""
+    box = np.array([0.0, 0.035, TISSUE_BOX[2]])               # seen side at y = -2.5 cm
+    block = np.array([0.0, -0.052, BLOCK[2]])                 # 0.7 cm beyond it, on the table
+    scene = Scene(geom_type=jnp.full(2, GEOM_BOX, jnp.int32),
+                  size=jnp.asarray([TISSUE_BOX, BLOCK], jnp.float32),
+                  pos=jnp.asarray([box, block], jnp.float32),
+                  rot=jnp.asarray(np.stack([_yaw(0.0), _yaw(0.0)])),
+                  active=jnp.asarray([True, True]), table_active=jnp.asarray(True),
+                  table_half=jnp.zeros(2, jnp.float32))
+    estimate = jnp.zeros(3)
+    cam_pos, cam_rot = grasp_camera_pose(LOW, estimate)
+    depth = render_depth(scene, cam_pos, cam_rot, INTR)
+    maps = _peaks_at(cam_pos, cam_rot, [[0.01, 0.0, 2 * TISSUE_BOX[2]],
+                                        block + [0.0, 0.0, BLOCK[2]]], (0.9, 0.6))
+    g = plan_grasp(_Maps(), maps, LOW, depth, cam_pos, cam_rot, estimate)
+    assert bool(g.valid) and int(held_object(scene, g, SAMPLES, COMPLIANCE)) == 1
 
 
 def test_training_refuses_target_banks_that_hold_validation_scenes():

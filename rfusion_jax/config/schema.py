@@ -233,10 +233,11 @@ class GraspConfig(_Section):
                                            "(4-7 cm across), so a retry closes elsewhere; 0 "
                                            "repeats the grasp",
                                            lo=0.0)
-    wide_replans: int = _field(7, "with refine: the planner refines this many peaks beyond "
+    wide_replans: int = _field(23, "with refine: the planner refines this many peaks beyond "
                                "GG-CNN's best (each retry_exclusion_radius from the better "
                                "ones) and takes the best grasp whose hold it verified (0: the "
-                               "best peak alone, invalid when unverified)", lo=0)
+                               "best peak alone, invalid when unverified); 2 cm apart, about "
+                               "20 peaks tile the 5 cm mask, so 24 try every part of it", lo=0)
     climbs: int = _field(2, "a grasp whose closing line, between the open fingertips, passes "
                          "under a surface more than climb_height above the closing height is "
                          "re-planned at that surface (the fingers stop on it first), up to "
