@@ -22,7 +22,8 @@ round starting from a random pose with nothing carved or read: the from-scratch 
   newest `retrieval.carry_readings` valid readings (`envs.search.SearchEnv.resume`).
 - Set-aside items stay out of the workspace (inactive). A later item of the list lifted while
   an earlier one is retrieved is recognised by ranging its tag in the gripper
-  (`RetrievalEnv.verify`) and put aside where the robot knows it: its turn costs one pick and
+  (`RetrievalEnv.check_hold`, the target's own check: from beside the pile when the tag does
+  not read in the gripper) and put aside where the robot knows it: its turn costs one pick and
   no search. One not recognised is lost (its item fails).
 
 Re-localizations inside one item's loop start from scratch, as in `run_retrieval`. The
@@ -258,13 +259,13 @@ def run_ordered(oenv: OrderedEnv, key: jax.Array, task: Task, slots: np.ndarray,
             tags[j], tag_axes[j] = carry_tag(tag0, axis0, start_pos[j], start_rot[j],
                                              scene.pos[j], scene.rot[j])
         lifts = [e for e in events if e["kind"] == "grasp" and e["held"] != NO_ITEM]
-        for e in lifts:  # a later item in the gripper: is its tag at the fingertips?
+        for e in lifts:  # a later item in the gripper: the target's own hold check, for it
             j = int(e["held"])
             if j in start_tags:
                 k_id, k_one = jax.random.split(k_id)
-                held = rstate.replace(task=Task(scene=scene, tag=tags[j] + np.array(
+                held = rstate.replace(target=j, task=Task(scene=scene, tag=tags[j] + np.array(
                     [0.0, 0.0, cfg.retrieval.lift_height], np.float32), tag_axis=tag_axes[j]))
-                if renv.verify(k_one, held, e["grasp"])[1]:
+                if renv.check_hold(k_one, held, e["grasp"], j)[1]:
                     known.add(j)
         if reuse and later:
             still = [i for i, j in enumerate(later_slots) if scene.active[j] and j not in known]

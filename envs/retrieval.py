@@ -377,6 +377,19 @@ class RetrievalEnv:
                                    jax.tree.map(jnp.asarray, grasp))
         return jax.tree.map(np.asarray, reading), bool(ok)
 
+    def check_hold(self, key: jax.Array, state: RetrievalState, grasp: GraspPose, held: int
+                   ) -> tuple[RangeReading, bool, RangeReading | None]:
+        """Whether `state`'s target is in the gripper, which holds slot `held` after `grasp`
+        (§5 Grasping Verification): the lifted readings (`verify`), and when the held tag is
+        unreadable there, the check from beside the pile (`absent`, with key's split).
+        Returns (the lifted reading, held, the beside reading or None)."""
+        reading, verified = self.verify(key, state, grasp)
+        if reading.valid:
+            return reading, verified, None
+        _, k_absent = jax.random.split(key)
+        beside, verified = self.absent(k_absent, state, grasp, held)
+        return reading, verified, beside
+
     def rerange(self, key: jax.Array, state: RetrievalState) -> tuple[RangeReading, bool]:
         """A reading from the pre-grasp pose before a retry (rotating while it is invalid,
         §4.3), and whether it says the target moved away from the estimate (§5 Recovering
@@ -475,11 +488,9 @@ def run_retrieval(env: RetrievalEnv, key: jax.Array, state: RetrievalState,
         event = {"kind": "grasp", "grasp": grasp, "held": held, "estimate": state.estimate,
                  "scene": state.task.scene, **seen}
         if held != NO_ITEM:
-            reading, verified = env.verify(k_verify, state, grasp)
-            if not reading.valid:  # the held tag is unreadable: is the target still there?
-                k_verify, k_absent = jax.random.split(k_verify)
-                absent_reading, verified = env.absent(k_absent, state, grasp, held)
-                event["absent_reading"] = absent_reading
+            reading, verified, beside = env.check_hold(k_verify, state, grasp, held)
+            if beside is not None:  # the held tag was unreadable: is the target still there?
+                event["absent_reading"] = beside
             event.update(reading=reading, verified=verified, is_target=held == state.target)
             if verified:
                 state = state.replace(done=True, success=held == state.target)

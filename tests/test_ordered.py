@@ -150,6 +150,26 @@ def test_two_items_come_out_in_order_and_the_second_starts_from_valid_readings(e
     assert out[1]["missed_moves"] == 0
 
 
+def test_a_later_item_lifted_with_its_tag_unreadable_is_recognised_from_beside(envs, rounds):
+    """The sponge on the chalk box is the list's second item; lifted off the box, its tag (its
+    dipole along x, across the antennas of the gripper closing along y: unreadable there) is
+    checked from beside the pile as the target's would be, so it is put aside known and its
+    turn costs one pick (issue 21: nlos_one_pile scenes 0 and 5 of the s191219 bank lost such
+    items)."""
+    senv, oenv = envs
+    scene, items = make_scene([("chalk_box", (0.0, 0.0, 0.02), 0.0),
+                               ("sponge", (0.0, 0.0, 0.06), 0.0)])
+    tags = np.asarray(scene.pos, np.float32).copy()
+    tags[0, 2] = 0.03
+    axes = np.tile(np.array([1.0, 0.0, 0.0], np.float32), (8, 1))
+    task = Task(scene=scene, tag=tags[0], tag_axis=axes[0])
+    out, events = run_ordered(oenv, jax.random.PRNGKey(1), task, items, tags, axes, [0, 1],
+                              oracle_search(senv, rounds), view, depth_planner())
+    assert [e["held"] for e in events[0] if e["kind"] == "grasp"] == [1, 0]
+    assert [r["success"] for r in out] == [True, True]
+    assert out[1]["set_aside_known"] and out[1]["picks"] == 1
+
+
 def test_targets_are_the_designated_one_then_seeded_others():
     bank = load_bank(REPO_ROOT / "data/eval_nlos_one_pile.npz")
     got = choose_targets(bank, 3, 3, 0)
