@@ -22,6 +22,16 @@ verification, the grasp events (held slot, verified, centre, width, valid) and a
   max_picks_far      the pick cap reached, estimate > 5 cm off
   max_picks          the pick cap reached, estimate within 5 cm
   other              anything else
+
+Per scene also `uncover_picks` (`uncover_picks`): 1 + the items resting on the target directly
+or transitively in the bank's settled scene (MuJoCo contacts within `CONTACT_GAP`, the normal
+within 60° of vertical, `resting_on`). It is the fewest picks of any method that clears what
+lies on the target before lifting it, as the vision-only baseline must (it grasps the target
+only once it is visible); RFusion need not (a closing line can miss an item lying on part of the
+target, which then slides off as the target rises), so it is a lower bound for uncovering, not
+for every grasp: the summary counts the scenes each method solved in fewer picks. Its median per
+category says whether "RFusion needs at most half the vision-only baseline's median picks"
+(issue 21, §9.3) can be met by uncovering at all.
 """
 
 from __future__ import annotations
@@ -34,6 +44,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
@@ -53,11 +64,60 @@ from envs.retrieval import (  # noqa: E402
     run_retrieval,
     vertical_extent,
 )
-from envs.scenes import load_bank  # noqa: E402
+from envs.scenes import build_model, load_bank  # noqa: E402
 from envs.search import SearchEnv  # noqa: E402
 from rfusion_jax.config import load_config, with_sections  # noqa: E402
 
 FAR = 0.05  # an estimate this far from the tag counts as a bad localization (m)
+# Two items closer than this (m) touch, for `resting_on`: the settled banks' contacts penetrate
+# by well under it (MuJoCo's soft contacts), items merely near one another stand further off.
+CONTACT_GAP = 0.002
+RESTING_COS = 0.5  # a contact whose normal lies within 60° of vertical carries the item above
+
+
+def resting_on(scene, items, cfg, gap: float = CONTACT_GAP) -> np.ndarray:
+    """(M, M) bool: [a, b] is True when active slot a rests on slot b in the settled scene:
+    they touch (MuJoCo contacts with every geom's margin `gap`) with the contact normal from b
+    to a within acos(`RESTING_COS`) of straight up."""
+    active = np.flatnonzero(np.asarray(scene.active))
+    m = len(np.asarray(scene.active))
+    on = np.zeros((m, m), bool)
+    if len(active) == 0:
+        return on
+    model = build_model([int(items[j]) for j in active], cfg)
+    model.geom_margin[:] = gap
+    data = mujoco.MjData(model)
+    pos, rot = np.asarray(scene.pos, float), np.asarray(scene.rot, float)
+    for k, j in enumerate(active):
+        q = np.zeros(4)
+        mujoco.mju_mat2Quat(q, rot[j].reshape(-1))
+        data.qpos[7 * k:7 * k + 7] = np.concatenate([pos[j], q])
+    mujoco.mj_forward(model, data)
+    for c in data.contact[:data.ncon]:
+        g1, g2 = int(c.geom1) - 1, int(c.geom2) - 1          # geom 0 is the table
+        if g1 < 0 or g2 < 0 or c.dist > gap:
+            continue
+        up = float(c.frame[2])                              # normal from geom1 to geom2
+        a, b = active[g1], active[g2]
+        if up >= RESTING_COS:
+            on[b, a] = True
+        elif up <= -RESTING_COS:
+            on[a, b] = True
+    return on
+
+
+def uncover_picks(scene, items, target: int, cfg) -> int:
+    """1 + the slots resting on `target` directly or transitively (`resting_on`): the picks
+    of a method that clears the target before lifting it (module docstring)."""
+    on = resting_on(scene, items, cfg)
+    above, frontier = set(), [target]
+    while frontier:
+        b = frontier.pop()
+        for a in np.flatnonzero(on[:, b]):
+            if int(a) != target and int(a) not in above:
+                above.add(int(a))
+                frontier.append(int(a))
+    return 1 + len(above)
 
 
 def empty_reason(scene, grasp, cfg) -> str:
@@ -140,6 +200,7 @@ def diagnose(bank, path, args, renv, localize, view, plan) -> None:
         target = int(bank.target[i])
         estimate = localize(keys[i], task)
         active = int(np.asarray(task.scene.active).sum())
+        bound = uncover_picks(task.scene, bank.item[i], target, renv.cfg)
         for method in methods:
             state = renv.reset(task, bank.item[i], target, estimate)
             if method == "rfusion":
@@ -148,7 +209,7 @@ def diagnose(bank, path, args, renv, localize, view, plan) -> None:
                 state, events = run_mechanical_search(renv, keys[i], state, view, plan)
             row = episode_row(state, events, np.asarray(task.tag), estimate, renv.cfg,
                               uses_estimate=method == "rfusion")
-            row.update(scene=i, distractors=active - 1)
+            row.update(scene=i, distractors=active - 1, uncover_picks=bound)
             out[method].append(row)
             if not row["success"]:
                 print(f"scene {i:2d} {method}: FAIL {row['mode']} picks {row['picks']} "
@@ -166,6 +227,9 @@ def diagnose(bank, path, args, renv, localize, view, plan) -> None:
             "n": len(rows), "successes": int(sum(r["success"] for r in rows)),
             "median_picks": float(np.median(picks)) if picks.size else None,
             "p90_picks": float(np.percentile(picks, 90)) if picks.size else None,
+            "median_uncover_picks": float(np.median([r["uncover_picks"] for r in rows])),
+            "below_uncover_picks": int(sum(r["success"] and r["picks"] < r["uncover_picks"]
+                                           for r in rows)),
             "failure_modes": modes}
         print(method, json.dumps(out[f"{method}_summary"]))
     args.out.mkdir(parents=True, exist_ok=True)
