@@ -379,10 +379,8 @@ class RetrievalEnv:
 
     def check_hold(self, key: jax.Array, state: RetrievalState, grasp: GraspPose, held: int
                    ) -> tuple[RangeReading, bool, RangeReading | None]:
-        """Whether `state`'s target is in the gripper, which holds slot `held` after `grasp`
-        (§5 Grasping Verification): the lifted readings (`verify`), and when the held tag is
-        unreadable there, the check from beside the pile (`absent`, with key's split).
-        Returns (the lifted reading, held, the beside reading or None)."""
+        """(lifted reading, held, beside reading or None): is `state`'s target in the gripper,
+        which holds slot `held` (§5)? `verify`, then `absent` where the lifted tag is unread."""
         reading, verified = self.verify(key, state, grasp)
         if reading.valid:
             return reading, verified, None

@@ -307,7 +307,7 @@ def near_shortest(angles: jax.Array, lengths: jax.Array, ok: jax.Array):
 
 def refine_grasp(cfg: Config, intrinsics: Intrinsics, grasp: GraspPose, index: jax.Array,
                  depth: jax.Array, cam_pos: jax.Array, cam_rot: jax.Array) -> GraspPose:
-    """GG-CNN's grasp refined on the depth crop (`refined`, without saying whether it hedged)."""
+    """GG-CNN's grasp refined on the depth crop (`refined`, without saying if it hedged)."""
     return refined(cfg, intrinsics, grasp, index, depth, cam_pos, cam_rot)[0]
 
 
@@ -349,13 +349,10 @@ def refined(cfg: Config, intrinsics: Intrinsics, grasp: GraspPose, index: jax.Ar
       cam_rot: (3, 3) world-from-optical rotation.
 
     Returns:
-      (grasp, hedged): the `GraspPose` with centre, yaw and width refined where a chord (or a
-      hedge) was taken, and () bool whether it is a hedge (its far fingertip beyond what the
-      crop shows: a bet that the item is no wider than the reach); quality as given; valid
-      only where refined: a grasp whose hold no chord verified is
-      `grasp` itself, invalid (GG-CNN's own opening, unchecked against the item, held nothing
-      at any of 776 such pixels, every third of the masks of the five failed episodes of
-      issue 21 on the s191219 banks; the verified grasps there held an item 89% of the time).
+      (grasp, hedged): the `GraspPose` refined where a chord or a hedge was taken, else
+      `grasp` itself but invalid (GG-CNN's own opening held nothing at 776 such pixels of the
+      five failed episodes of issue 21, s191219 banks, the verified grasps 89%); and () bool
+      whether it hedges (a bet on the side the crop does not show).
     """
     g = cfg.grasp
     chord_at, surface = _chords(cfg, intrinsics, grasp, index, depth, cam_pos, cam_rot)
@@ -477,8 +474,7 @@ def peaks(quality: jax.Array, mask: jax.Array, points: jax.Array, count: int,
           radius) -> tuple[jax.Array, jax.Array]:
     """The `count` best peaks of the quality map among `mask`ed pixels, best first, each at
     least `radius` in x-y from the surface points of the ones before (greedy non-maximum
-    suppression of `select_peak`'s peak): (flat indices (count,), found (count,) bool; index 0
-    where not found).
+    suppression): (flat indices (count,), found (count,) bool; index 0 where not found).
 
     Args:
       quality: (H, W) GG-CNN's post-processed quality.
@@ -524,14 +520,12 @@ def plan_grasp(network: GGCNN, params, cfg: Config, depth: jax.Array, cam_pos: j
     With `grasp.refine`, the candidates are GG-CNN's best 1 + `grasp.wide_replans` peaks in
     the mask (outside `avoid`'s exclusion), each `grasp.retry_exclusion_radius` from the
     better ones (`peaks`), all refined (`refined`); the grasp is the best one whose hold the
-    refinement verified: a chord that fits the open fingertips, or, where no candidate has
-    one, a hedge (it bets on the side the crop does not show: on the s191219 bank's
-    nlos_two_piles scene 44, two-sided grasps held the paperback at all 300 pixels tried,
-    hedges at 397 of 473). A grasp the
-    refinement could not verify (an item too wide to hold, or one whose chord runs into its
-    neighbours at the closing height) is never returned; when no candidate is verified, the
-    best one comes back invalid (a new localization round follows, `envs.retrieval`). Without
-    `grasp.refine` the grasp is GG-CNN's at its best peak.
+    refinement verified: a chord that fits the open fingertips, else a hedge (on s191219's
+    nlos_two_piles scene 44, two-sided grasps held the paperback at 300 of 300 pixels, hedges
+    at 397 of 473). A grasp it could not verify (an item too wide to hold, or one whose chord
+    runs into its neighbours at the closing height) is never returned; with none verified,
+    the best comes back invalid (a new localization round follows, `envs.retrieval`).
+    Without `grasp.refine` the grasp is GG-CNN's at its best peak.
 
     A grasp under something higher is re-planned on top of it, up to `grasp.climbs` times: when
     the highest surface seen between the open fingertips (`highest_between_fingertips`) lies
