@@ -25,13 +25,13 @@ verification, the grasp events (held slot, verified, centre, width, valid) and a
 
 Per scene also `uncover_picks` (`uncover_picks`): 1 + the items resting on the target directly
 or transitively in the bank's settled scene (MuJoCo contacts within `CONTACT_GAP`, the normal
-within 60° of vertical, `resting_on`). It is the fewest picks of any method that clears what
-lies on the target before lifting it, as the vision-only baseline must (it grasps the target
-only once it is visible); RFusion need not (a closing line can miss an item lying on part of the
-target, which then slides off as the target rises), so it is a lower bound for uncovering, not
-for every grasp: the summary counts the scenes each method solved in fewer picks. Its median per
-category says whether "RFusion needs at most half the vision-only baseline's median picks"
-(issue 21, §9.3) can be met by uncovering at all.
+within 60° of vertical, `resting_on`): the picks of a method that lifts each of them off before
+the target. It bounds the picks from below only as far as every such item must be picked, which
+the simulation does not enforce: an item resting on one that is lifted out may slide off in the
+re-settle, the vision-only baseline grasps the target once most of it shows, and RFusion's
+closing line can miss an item lying on part of the target. The summary counts the scenes each
+method solved in fewer picks. Its median per category says whether "RFusion needs at most half
+the vision-only baseline's median picks" (issue 21, §9.3) can be met by uncovering at all.
 """
 
 from __future__ import annotations
@@ -108,7 +108,7 @@ def resting_on(scene, items, cfg, gap: float = CONTACT_GAP) -> np.ndarray:
 
 def uncover_picks(scene, items, target: int, cfg) -> int:
     """1 + the slots resting on `target` directly or transitively (`resting_on`): the picks
-    of a method that clears the target before lifting it (module docstring)."""
+    of a method that lifts each of them off before the target (module docstring)."""
     on = resting_on(scene, items, cfg)
     above, frontier = set(), [target]
     while frontier:
