@@ -201,6 +201,9 @@ def test_the_planner_looks_past_every_unverified_peak_in_the_mask():
 
 LOW = config_from_dict({}, ["grasp.view_height=0.3"])
 TISSUE_BOX = (0.12, 0.06, 0.05)   # 24 x 12 x 10 cm
+_plan_low = jax.jit(lambda scene, maps, estimate: plan_grasp(
+    _Maps(), maps, LOW, render_depth(scene, *grasp_camera_pose(LOW, estimate), INTR),
+    *grasp_camera_pose(LOW, estimate), estimate))
 
 
 def test_a_two_sided_grasp_is_taken_before_a_hedge():
@@ -217,11 +220,10 @@ def test_a_two_sided_grasp_is_taken_before_a_hedge():
                   active=jnp.asarray([True, True]), table_active=jnp.asarray(True),
                   table_half=jnp.zeros(2, jnp.float32))
     estimate = jnp.zeros(3)
-    cam_pos, cam_rot = grasp_camera_pose(LOW, estimate)
-    depth = render_depth(scene, cam_pos, cam_rot, INTR)
-    maps = _peaks_at(cam_pos, cam_rot, [[0.01, 0.0, 2 * TISSUE_BOX[2]],
-                                        block + [0.0, 0.0, BLOCK[2]]], (0.9, 0.6))
-    g = plan_grasp(_Maps(), maps, LOW, depth, cam_pos, cam_rot, estimate)
+    maps = _peaks_at(*grasp_camera_pose(LOW, estimate), [[0.01, 0.0, 2 * TISSUE_BOX[2]],
+                                                         block + [0.0, 0.0, BLOCK[2]]],
+                     (0.9, 0.6))
+    g = _plan_low(scene, maps, estimate)
     assert bool(g.valid) and int(held_object(scene, g, SAMPLES, COMPLIANCE)) == 1
 
 
