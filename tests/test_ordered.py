@@ -127,6 +127,15 @@ def oracle_search(senv, resume):
     return search
 
 
+def _tags_along_x(scene):
+    """Every item's tag at its centre (the first item's 3 cm up), dipoles along x, and the task
+    of the first item."""
+    tags = np.asarray(scene.pos, np.float32).copy()
+    tags[0, 2] = 0.03
+    axes = np.tile(np.array([1.0, 0.0, 0.0], np.float32), (len(tags), 1))
+    return tags, axes, Task(scene=scene, tag=tags[0], tag_axis=axes[0])
+
+
 def test_two_items_come_out_in_order_and_the_second_starts_from_valid_readings(envs, rounds):
     """A chalk box under a sponge, then a tennis ball away from the pile: the box comes out
     after the sponge is set aside, then the ball; the ball's round starts from its reading
@@ -135,10 +144,7 @@ def test_two_items_come_out_in_order_and_the_second_starts_from_valid_readings(e
     scene, items = make_scene([("chalk_box", (0.0, 0.0, 0.02), 0.0),
                                ("sponge", (0.0, 0.0, 0.06), 0.0),
                                ("tennis_ball", (0.2, -0.25, 0.033), 0.0)])
-    tags = np.asarray(scene.pos, np.float32).copy()
-    tags[0, 2] = 0.03
-    axes = np.tile(np.array([1.0, 0.0, 0.0], np.float32), (8, 1))
-    task = Task(scene=scene, tag=tags[0], tag_axis=axes[0])
+    tags, axes, task = _tags_along_x(scene)
     out, events = run_ordered(oenv, jax.random.PRNGKey(1), task, items, tags, axes, [0, 2],
                               oracle_search(senv, rounds), view, depth_planner())
     held = [[e["held"] for e in ev if e["kind"] == "grasp"] for ev in events]
@@ -159,10 +165,7 @@ def test_a_later_item_lifted_with_its_tag_unreadable_is_recognised_from_beside(e
     senv, oenv = envs
     scene, items = make_scene([("chalk_box", (0.0, 0.0, 0.02), 0.0),
                                ("sponge", (0.0, 0.0, 0.06), 0.0)])
-    tags = np.asarray(scene.pos, np.float32).copy()
-    tags[0, 2] = 0.03
-    axes = np.tile(np.array([1.0, 0.0, 0.0], np.float32), (8, 1))
-    task = Task(scene=scene, tag=tags[0], tag_axis=axes[0])
+    tags, axes, task = _tags_along_x(scene)
     out, events = run_ordered(oenv, jax.random.PRNGKey(1), task, items, tags, axes, [0, 1],
                               oracle_search(senv, rounds), view, depth_planner())
     assert [e["held"] for e in events[0] if e["kind"] == "grasp"] == [1, 0]
