@@ -109,7 +109,13 @@ def load(path: str | Path, template: Any, expect: dict | None = None) -> tuple[A
     Returns:
       (tree, header). Raises `CheckpointError` naming the first mismatch.
     """
-    header, state = read_header(path)
+    return restore(path, *read_header(path), template, expect)
+
+
+def restore(path: str | Path, header: dict, state: dict, template: Any,
+            expect: dict | None = None) -> tuple[Any, dict]:
+    """`load` of a checkpoint already read (`read_header(path)` gave `header`, `state`), for
+    callers that look at its header first: the file is read and checked once."""
     check_header(path, header, expect)
     flat, treedef = jax.tree_util.tree_flatten_with_path(template)  # shapes only: no fetch
     want = {jax.tree_util.keystr(p): x for p, x in flat}

@@ -190,8 +190,8 @@ def load_ggcnn(path=SHIPPED, cfg: Config | None = None):
     """(network, params, header) of a GG-CNN weights file. Refuses a file that is corrupt, not a
     GG-CNN, of another architecture or, when `cfg` is given, made for another crop size, field
     of view or width scale than `cfg.grasp`'s, naming the field."""
-    from agents.checkpoint import CheckpointError, load, read_header
-    header, _ = read_header(path)
+    from agents.checkpoint import CheckpointError, read_header, restore
+    header, state = read_header(path)
     if header.get("kind") != GGCNN_KIND:
         raise CheckpointError(f"{path}: header field 'kind' is {header.get('kind')!r}, "
                               f"expected {GGCNN_KIND!r}")
@@ -207,5 +207,5 @@ def load_ggcnn(path=SHIPPED, cfg: Config | None = None):
     shapes = jax.eval_shape(network.init, jax.random.PRNGKey(0),
                             jnp.zeros((1, crop, crop, 1)))
     template = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), shapes)
-    tree, header = load(path, {"params": template}, expect=expect)
+    tree, header = restore(path, header, state, {"params": template}, expect=expect)
     return network, tree["params"], header

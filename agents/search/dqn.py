@@ -366,12 +366,12 @@ def _header_config(header: dict, path) -> Config:
 def load_policy(path, obs_size: int = OBS_SIZE):
     """(cfg, network, params, header) of a saved policy (`policy_config`); refuses one trained
     for another observation size or action set, naming the field."""
-    from agents.checkpoint import load, read_header
-    header, _ = read_header(path)
+    from agents.checkpoint import read_header, restore
+    header, state = read_header(path)
     cfg = _header_config(header, path)
     env_actions = int(jnp.prod(jnp.array(cfg.env.grid_shape)))
     network = QNetwork(env_actions, tuple(header.get("hidden", ())))
     template = {"params": network.init(jax.random.PRNGKey(0), jnp.zeros((1, obs_size)))}
-    tree, header = load(path, template, expect={"obs_size": obs_size,
-                                                "num_actions": env_actions})
+    tree, header = restore(path, header, state, template,
+                           expect={"obs_size": obs_size, "num_actions": env_actions})
     return cfg, network, tree["params"], header

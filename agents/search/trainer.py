@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental import multihost_utils
 
-from agents.checkpoint import CheckpointError, check_header, load, read_header, save
+from agents.checkpoint import CheckpointError, check_header, read_header, restore, save
 from agents.search.dqn import load_policy, make_train, save_policy
 from agents.search.rollout import episode_keys, greedy_infos, summary
 from envs.scenes import load_bank
@@ -64,7 +64,7 @@ def run_training(cfg: Config, out_dir: Path, resume: bool = False,
     expect = {"kind": "train-state", "config_hash": config_hash(cfg)}
     # Refused before the compile, not after it: a wrong --resume or --out fails at once.
     if resume:
-        got = read_header(ckpt)[0]
+        got, saved = read_header(ckpt)  # read and checked once, restored after the init
         check_header(ckpt, got, expect)
         if got.get("iteration", 0) > t.iterations:
             raise CheckpointError(f"{ckpt}: at iteration {got['iteration']}, beyond "
@@ -86,7 +86,7 @@ def run_training(cfg: Config, out_dir: Path, resume: bool = False,
         header["init_policy"] = {"path": str(init_policy),
                                  "iteration": policy_header.get("iteration")}
     if resume:
-        carry = _placed(load(ckpt, carry, expect=expect)[0], carry)
+        carry = _placed(restore(ckpt, got, saved, carry, expect=expect)[0], carry)
     writes = jax.process_index() == 0
     if writes:
         out_dir.mkdir(parents=True, exist_ok=True)
