@@ -62,9 +62,10 @@ from envs.retrieval import (  # noqa: E402
     episode_metrics,
     run_mechanical_search,
     run_retrieval,
+    scene_model,
     vertical_extent,
 )
-from envs.scenes import build_model, load_bank  # noqa: E402
+from envs.scenes import load_bank  # noqa: E402
 from envs.search import SearchEnv  # noqa: E402
 from rfusion_jax.config import load_config, with_sections  # noqa: E402
 
@@ -79,19 +80,14 @@ def resting_on(scene, items, cfg, gap: float = CONTACT_GAP) -> np.ndarray:
     """(M, M) bool: [a, b] is True when active slot a rests on slot b in the settled scene:
     they touch (MuJoCo contacts with every geom's margin `gap`) with the contact normal from b
     to a within acos(`RESTING_COS`) of straight up."""
-    active = np.flatnonzero(np.asarray(scene.active))
     m = len(np.asarray(scene.active))
     on = np.zeros((m, m), bool)
-    if len(active) == 0:
+    if not np.any(np.asarray(scene.active)):
         return on
-    model = build_model([int(items[j]) for j in active], cfg)
+    model, qpos, active = scene_model(scene, items, cfg)
     model.geom_margin[:] = gap
     data = mujoco.MjData(model)
-    pos, rot = np.asarray(scene.pos, float), np.asarray(scene.rot, float)
-    for k, j in enumerate(active):
-        q = np.zeros(4)
-        mujoco.mju_mat2Quat(q, rot[j].reshape(-1))
-        data.qpos[7 * k:7 * k + 7] = np.concatenate([pos[j], q])
+    data.qpos[:] = qpos
     mujoco.mj_forward(model, data)
     for c in data.contact[:data.ncon]:
         g1, g2 = int(c.geom1) - 1, int(c.geom2) - 1          # geom 0 is the table

@@ -118,6 +118,18 @@ def _quat(rot: np.ndarray) -> np.ndarray:
     return q
 
 
+def scene_model(scene: Scene, items: np.ndarray, cfg: Config
+                ) -> tuple[mujoco.MjModel, np.ndarray, np.ndarray]:
+    """(model, qpos, active): the MuJoCo model of the scene's active slots (`items` (M,): each
+    slot's LIBRARY index), the free-joint qpos of their poses, and the active slot indices
+    (geom k + 1 is slot active[k]; geom 0 is the table)."""
+    active = np.flatnonzero(np.asarray(scene.active))
+    pos, rot = np.asarray(scene.pos, np.float32), np.asarray(scene.rot, np.float32)
+    model = build_model([int(items[j]) for j in active], cfg)
+    qpos = np.concatenate([np.concatenate([pos[j], _quat(rot[j])]) for j in active])
+    return model, qpos, active
+
+
 def resettle(scene: Scene, items: np.ndarray, cfg: Config, steps: int) -> Scene:
     """The scene after its active items, released at rest from their poses, settle for
     `steps` physics steps (MuJoCo's C engine); items that leave the workspace turn inactive.
@@ -134,8 +146,7 @@ def resettle(scene: Scene, items: np.ndarray, cfg: Config, steps: int) -> Scene:
         if int(scene.geom_type[j]) != want.geom_type:
             raise ValueError(f"slot {j}: geom type {int(scene.geom_type[j])} is not item "
                              f"{want.name!r}'s {want.geom_type}")
-    model = build_model([int(items[j]) for j in active], cfg)
-    qpos = np.concatenate([np.concatenate([pos[j], _quat(rot[j])]) for j in active])
+    model, qpos, _ = scene_model(scene, items, cfg)
     q, _ = settle([model], qpos[None], steps, backend="rollout")
     data = mujoco.MjData(model)
     data.qpos[:] = q[0]
