@@ -62,10 +62,9 @@ from envs.retrieval import (  # noqa: E402
     episode_metrics,
     run_mechanical_search,
     run_retrieval,
-    scene_model,
     vertical_extent,
 )
-from envs.scenes import load_bank  # noqa: E402
+from envs.scenes import load_bank, scene_model  # noqa: E402
 from envs.search import SearchEnv  # noqa: E402
 from rfusion_jax.config import load_config, with_sections  # noqa: E402
 

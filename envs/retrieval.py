@@ -43,7 +43,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from envs.scenes import LIBRARY, build_model, in_workspace, settle, target_visibility, top_height
+from envs.scenes import LIBRARY, in_workspace, scene_model, settle, target_visibility, top_height
 from envs.search import Task, antennas, fingertips, range_with_rotation, yaw_matrix
 from rfusion_jax.camera import intrinsics_from_config, ray_geom, render_depth
 from rfusion_jax.config import Config, ConfigError
@@ -111,24 +111,6 @@ def held_object(scene: Scene, grasp: GraspPose, samples: int,
 
 
 # --- Physics: lift an item out, re-settle the rest (host-side, MuJoCo C) -----------------------
-
-def _quat(rot: np.ndarray) -> np.ndarray:
-    q = np.zeros(4)
-    mujoco.mju_mat2Quat(q, np.asarray(rot, np.float64).reshape(-1))
-    return q
-
-
-def scene_model(scene: Scene, items: np.ndarray, cfg: Config
-                ) -> tuple[mujoco.MjModel, np.ndarray, np.ndarray]:
-    """(model, qpos, active): the MuJoCo model of the scene's active slots (`items` (M,): each
-    slot's LIBRARY index), the free-joint qpos of their poses, and the active slot indices
-    (geom k + 1 is slot active[k]; geom 0 is the table)."""
-    active = np.flatnonzero(np.asarray(scene.active))
-    pos, rot = np.asarray(scene.pos, np.float32), np.asarray(scene.rot, np.float32)
-    model = build_model([int(items[j]) for j in active], cfg)
-    qpos = np.concatenate([np.concatenate([pos[j], _quat(rot[j])]) for j in active])
-    return model, qpos, active
-
 
 def resettle(scene: Scene, items: np.ndarray, cfg: Config, steps: int) -> Scene:
     """The scene after its active items, released at rest from their poses, settle for

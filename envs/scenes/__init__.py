@@ -51,12 +51,12 @@ from envs.scenes.drops import (
     top_height,
 )
 from envs.scenes.library import LIBRARY, slot_layout
-from envs.scenes.physics import build_model, check_settled, in_workspace, settle
+from envs.scenes.physics import build_model, check_settled, in_workspace, scene_model, settle
 from envs.scenes.visibility import target_visibility
 
 __all__ = [
     "BANK_ARRAYS", "BURIED_CATEGORIES", "Bank", "BankError", "CATEGORIES", "EVAL_CATEGORIES",
     "LIBRARY", "TRAIN", "build_model", "check_settled", "generate_bank", "generator_version",
     "in_workspace", "load_bank", "sample_drop", "save_bank", "scenario", "scene_from_mujoco",
-    "settle", "slot_layout", "target_visibility", "top_height",
+    "scene_model", "settle", "slot_layout", "target_visibility", "top_height",
 ]

@@ -53,6 +53,24 @@ def build_model(items: Sequence[int], cfg) -> mujoco.MjModel:
     return model
 
 
+def _quat(rot: np.ndarray) -> np.ndarray:
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.asarray(rot, np.float64).reshape(-1))
+    return q
+
+
+def scene_model(scene, items: np.ndarray, cfg
+                ) -> tuple[mujoco.MjModel, np.ndarray, np.ndarray]:
+    """(model, qpos, active): the MuJoCo model of the scene's active slots (`items` (M,): each
+    slot's LIBRARY index), the free-joint qpos of their poses, and the active slot indices
+    (geom k + 1 is slot active[k]; geom 0 is the table)."""
+    active = np.flatnonzero(np.asarray(scene.active))
+    pos, rot = np.asarray(scene.pos, np.float32), np.asarray(scene.rot, np.float32)
+    model = build_model([int(items[j]) for j in active], cfg)
+    qpos = np.concatenate([np.concatenate([pos[j], _quat(rot[j])]) for j in active])
+    return model, qpos, active
+
+
 def default_backend() -> str:
     """'mjx' on an accelerator, 'rollout' (MuJoCo's C engine) on CPU (docs/architecture.md §5)."""
     import jax
