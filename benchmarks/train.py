@@ -1,34 +1,50 @@
 """Training throughput and time to the quality bar of issue 5.
 
     python benchmarks/train.py [--config configs/train.yaml] [--set KEY=VALUE ...]
-                               [--iterations 200] [--to-bar [--stop-at-bar]] [--out FILE]
+                               [--iterations 200] [--out FILE]
+    python benchmarks/train.py --to-bar [--check-interval 500] [--stop-at-bar]
+                               [--save-policy FILE] [--save-last FILE] [--out FILE]
     python benchmarks/train.py --policy checkpoints/policy.msgpack [--out FILE]
 
 Throughput: compile time of `init` and of one chunk of `--iterations` training iterations
 (jit of the whole scan: acting, auto-resetting environments, replay, updates), then the
 environment steps per second of a second, compiled chunk (warm, blocked on the result).
 
-With `--to-bar` it then trains the config's `train.iterations` in chunks of
-`train.checkpoint_interval` and, after each chunk, evaluates the greedy policy and the 9-point
-array scan on every `data/eval_*.npz` episode (paired keys): the bar is met when the array's
-median travel is at least 1.9x the policy's and the policy's median error is within 0.5 cm of
-the array's. It reports the first iteration and the wall time (compilation included) at which
-the bar was met, or null. With `--policy FILE` it only checks a saved policy against the bar on
-the same episodes and keys (no training, no timing). Prints one JSON object (and writes it to
-`--out`).
+With `--to-bar` it instead trains from scratch the config's `train.iterations` in chunks of
+`--check-interval` and, after each chunk, evaluates the greedy policy against the 9-point array
+scan on every `data/eval_*.npz` episode (paired keys): the bar is met when the array's median
+travel is at least 1.9x the policy's and the policy's median error is within 0.5 cm of the
+array's. Its four programs (init, a chunk, the greedy check, the array scan) compile side by
+side in threads, and training starts as soon as the first two are ready. It reports the first
+iteration and the wall time at which the bar was met, or null; wall times count from this
+script's start, imports and compilation included.
+
+With `--policy FILE` it only checks a saved policy against the bar on the same episodes and
+keys (no training, no timing). Prints one JSON object (and writes it to `--out`).
 """
 
-from __future__ import annotations
+# ruff: noqa: E402 (the clock starts before the imports)
+import time
+
+START = time.perf_counter()  # --to-bar's wall times count from here: imports, compiles, all
 
 import argparse
 import json
 import sys
-import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import jax
 
-from agents.search.bar import BAR_KEY_SEED, array_medians, bar_evaluator, bar_tasks
+from agents.search.bar import (
+    BAR_KEY_SEED,
+    array_medians,
+    bar_evaluator,
+    bar_point,
+    bar_tasks,
+    greedy_medians,
+)
+from agents.search.baselines import require_array_scan
 from agents.search.dqn import load_policy, make_train, save_policy
 from envs.scenes import load_bank
 from envs.search import SearchEnv
@@ -44,11 +60,15 @@ def main(argv=None) -> dict:
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     ap.add_argument("--iterations", type=int, default=200, help="iterations per timed chunk")
     ap.add_argument("--to-bar", action="store_true", help="train to the issue-5 bar")
+    ap.add_argument("--check-interval", type=int, default=500,
+                    help="with --to-bar: iterations between checks against the bar")
     ap.add_argument("--policy", type=Path, help="only check this saved policy against the bar")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path)
     ap.add_argument("--save-policy", type=Path,
                     help="with --to-bar: write the first policy that meets the bar here")
+    ap.add_argument("--save-last", type=Path,
+                    help="with --to-bar: write the policy of the last chunk trained here")
     ap.add_argument("--stop-at-bar", action="store_true",
                     help="with --to-bar: stop at the first chunk that meets the bar")
     args = ap.parse_args(argv)
@@ -58,6 +78,17 @@ def main(argv=None) -> dict:
     bank = load_bank(ROOT / "data/train.npz")
     train = make_train(cfg, bank.tasks(*bank.episodes()))
     key = jax.random.PRNGKey(args.seed)
+    head = {"device": jax.devices()[0].device_kind, "backend": jax.default_backend(),
+            "jax": jax.__version__, "config": repo_relative(args.config),
+            "overrides": args.overrides, "config_hash": config_hash(cfg),
+            "num_envs": cfg.train.num_envs,
+            "updates_per_iteration": cfg.train.updates_per_iteration}
+    if args.to_bar:
+        if args.check_interval < 1 or cfg.train.iterations % args.check_interval:
+            raise SystemExit(f"--check-interval {args.check_interval}: must be at least 1 and "
+                             f"divide train.iterations = {cfg.train.iterations}")
+        return _emit({**head, **to_bar(cfg, train, key, args.check_interval, args.save_policy,
+                                       args.stop_at_bar, args.save_last)}, args.out)
     start = time.perf_counter()
     init = jax.jit(train.init).lower(key).compile()
     init_compile = time.perf_counter() - start
@@ -70,17 +101,10 @@ def main(argv=None) -> dict:
     t0 = time.perf_counter()
     carry, _ = jax.block_until_ready(run(carry))
     seconds = time.perf_counter() - t0
-    result = {"device": jax.devices()[0].device_kind, "backend": jax.default_backend(),
-              "config": repo_relative(args.config), "overrides": args.overrides,
-              "config_hash": config_hash(cfg), "num_envs": cfg.train.num_envs,
-              "updates_per_iteration": cfg.train.updates_per_iteration,
-              "init_compile_s": round(init_compile, 2),
+    return _emit({**head, "init_compile_s": round(init_compile, 2),
               "chunk_compile_s": round(chunk_compile, 2), "chunk_iterations": n,
               "env_steps_per_s": round(n * cfg.train.num_envs / seconds, 1),
-              "iterations_per_s": round(n / seconds, 2)}
-    if args.to_bar:
-        result.update(to_bar(cfg, train, key, start, args.save_policy, args.stop_at_bar))
-    return _emit(result, args.out)
+              "iterations_per_s": round(n / seconds, 2)}, args.out)
 
 
 def _emit(result: dict, out: Path | None) -> dict:
@@ -103,32 +127,50 @@ def check_policy(path: Path) -> dict:
             **bar_evaluator(env, network, tasks, k_eval, array)(params)}
 
 
-def to_bar(cfg, train, key, start: float, save_to: Path | None = None,
-           stop_at_bar: bool = False) -> dict:
-    """Train from scratch in chunks; evaluate against the array scan after each; the first
-    policy that meets the bar is written to `save_to` (if given), and training ends there if
-    `stop_at_bar`."""
+def to_bar(cfg, train, key, check_interval: int, save_to: Path | None = None,
+           stop_at_bar: bool = False, save_last: Path | None = None) -> dict:
+    """Train from scratch in chunks of `check_interval` iterations; check the greedy policy
+    against the array scan after each; the first policy that meets the bar is written to
+    `save_to` (if given), and training ends there if `stop_at_bar`; the last chunk's policy is
+    written to `save_last` (if given)."""
+    require_array_scan(cfg)  # refused before the compiles, not after them
     tasks, k_eval = bar_tasks(), jax.random.PRNGKey(BAR_KEY_SEED)
     env = SearchEnv(cfg)  # the deployed stopping rule, `localize.stop_*`
-    array = array_medians(env, tasks, k_eval)
-    chunk = cfg.train.checkpoint_interval
-    run = jax.jit(train.run, static_argnums=1)
-    point_of = bar_evaluator(env, train.network, tasks, k_eval, array)
-    carry, curve, met = jax.jit(train.init)(key), [], None
-    for it in range(chunk, cfg.train.iterations + 1, chunk):
-        carry, _ = jax.block_until_ready(run(carry, chunk))
-        point = point_of(carry.params)
-        curve.append({"iteration": it, "wall_s": round(time.perf_counter() - start, 1), **point})
+    like = jax.eval_shape(train.init, key)
+    pool = ThreadPoolExecutor(4)
+    ready = {}  # program -> seconds since START at which it was compiled (and run, for "array")
+
+    def job(name, fn, *args):
+        def done():
+            out = fn(*args)
+            ready[name] = round(time.perf_counter() - START, 1)
+            return out
+        return pool.submit(done)
+    init = job("init", lambda: jax.jit(train.init).lower(key).compile())
+    run = job("chunk", lambda: jax.jit(train.run, static_argnums=1).lower(like, check_interval)
+              .compile())
+    medians_of = job("check", greedy_medians, env, train.network, tasks, k_eval, like.params)
+    array = job("array", array_medians, env, tasks, k_eval)
+    carry, run = init.result()(key), run.result()
+    curve, met = [], None
+    for it in range(check_interval, cfg.train.iterations + 1, check_interval):
+        carry, _ = jax.block_until_ready(run(carry))
+        point = bar_point(*medians_of.result()(carry.params), array.result())
+        curve.append({"iteration": it, "wall_s": round(time.perf_counter() - START, 1), **point})
         print(json.dumps(curve[-1]), file=sys.stderr, flush=True)  # survives a timeout
+        extra = {"trained_by": "benchmarks/train.py --to-bar", "bar": curve[-1]}
         if point["bar_met"] and met is None:
             met = curve[-1]
             if save_to:
-                save_policy(save_to, train.network, carry.params, cfg, it,
-                            {"trained_by": "benchmarks/train.py --to-bar", "bar": met})
+                save_policy(save_to, train.network, carry.params, cfg, it, extra)
             if stop_at_bar:
                 break
-    return {"array_median_error_m": array[0], "array_median_travel_m": array[1],
-            "curve": curve, "bar_met_at": met}
+    if save_last:
+        save_policy(save_last, train.network, carry.params, cfg, it, extra)
+    pool.shutdown()
+    return {"check_interval": check_interval, "ready_at_s": ready,
+            "array_median_error_m": array.result()[0],
+            "array_median_travel_m": array.result()[1], "curve": curve, "bar_met_at": met}
 
 
 if __name__ == "__main__":

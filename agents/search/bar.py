@@ -51,11 +51,30 @@ def bar_verdict(error: float, travel: float, array: tuple[float, float]) -> dict
             "bar_met": bool(ratio >= TRAVEL_RATIO_BAR and gap <= ERROR_GAP_BAR)}
 
 
+def greedy_medians(env: SearchEnv, network, tasks: Task, key: jax.Array,
+                   params_like=None) -> Callable[[Any], tuple[float, float]]:
+    """params -> (median error, median travel) (m) of the greedy policy of `network` with
+    `params` on `tasks`: one compiled program for every call (the parameters, keys and episodes
+    are its arguments, not constants), so checking a policy after each chunk of training costs
+    no compile. Given `params_like` (the parameters or their shapes), it is compiled here, ahead
+    of the first call (in a thread beside other compiles, say)."""
+    keys = episode_keys(key, jax.tree.leaves(tasks)[0].shape[0])
+    infos = jax.jit(lambda params, keys, tasks: greedy_infos(env, network, params, keys, tasks))
+    if params_like is not None:
+        infos = infos.lower(params_like, keys, tasks).compile()
+    return lambda params: medians(jax.tree.map(np.asarray, infos(params, keys, tasks)))
+
+
+def bar_point(error: float, travel: float, array: tuple[float, float]) -> dict:
+    """A policy's median `error` and `travel` (m) with its `bar_verdict` against `array`."""
+    return {"median_error_m": error, "median_travel_m": travel,
+            **bar_verdict(error, travel, array)}
+
+
 def bar_evaluator(env: SearchEnv, network, tasks: Task, key: jax.Array,
                   array: tuple[float, float]) -> Callable[[Any], dict]:
-    """params -> the greedy policy of `network` with `params` against the bar: one compiled
-    program for every call (the parameters, keys and episodes are its arguments, not
-    constants), so checking a policy after each chunk of training costs no compile.
+    """params -> the greedy policy of `network` with `params` against the bar, one compile for
+    every call (`greedy_medians`).
 
     Args:
       env: the environment (the deployed stopping rule).
@@ -65,11 +84,5 @@ def bar_evaluator(env: SearchEnv, network, tasks: Task, key: jax.Array,
     Returns:
       params -> the policy's median error and travel (m) and its `bar_verdict`.
     """
-    keys = episode_keys(key, jax.tree.leaves(tasks)[0].shape[0])
-    infos = jax.jit(lambda params, keys, tasks: greedy_infos(env, network, params, keys, tasks))
-
-    def point(params) -> dict:
-        error, travel = medians(jax.tree.map(np.asarray, infos(params, keys, tasks)))
-        return {"median_error_m": error, "median_travel_m": travel,
-                **bar_verdict(error, travel, array)}
-    return point
+    of = greedy_medians(env, network, tasks, key)
+    return lambda params: bar_point(*of(params), array)
