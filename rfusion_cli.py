@@ -13,7 +13,7 @@
                    [--seed S] --out DIR
     rfusion scenes --category CATEGORY|train --count N --seed S --out PATH.npz [--backend B]
     rfusion run    --robot sim|ur5e [--config PATH] [--set hardware.host=ADDRESS] [--dry-run]
-    rfusion replay SESSION
+    rfusion replay SESSION [--set KEY=VALUE ...]
     rfusion calibrate --poses POSES.json --out WRIST.yaml
 
 Errors print one line; `--debug` shows the traceback.

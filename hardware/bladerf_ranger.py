@@ -33,7 +33,7 @@ import math
 import numpy as np
 
 from hardware.interfaces import TagReading
-from hardware.ranging import channel_round_trip, plausible
+from hardware.ranging import channel_reading
 
 HOP_START_HZ, HOP_STOP_HZ, HOP_STEP_HZ = 950e6, 1200e6, 27e6  # §6.1
 KMEANS_ITERS = 10
@@ -73,12 +73,9 @@ def tag_channel(samples: np.ndarray) -> tuple[complex, float]:
 def sweep_reading(cfg, epc: str, freqs: np.ndarray, channels: np.ndarray, snrs: np.ndarray,
                   snr_threshold_db: float, stamp: float) -> TagReading:
     """A TagReading from one sweep's per-hop channels (a delay τ turns the channel by
-    exp(-j 2π f τ)): `ranging.channel_round_trip`, the simulator's estimator, over the hops
-    whose SNR reaches the threshold, the channel known up to its sign."""
-    hw = cfg.hardware
+    exp(-j 2π f τ)): `ranging.channel_reading`, the simulator's estimator, over the hops
+    whose SNR reaches the threshold, the channel known up to its sign; the reading keeps every
+    hop's channel and which were kept."""
     good = snrs >= snr_threshold_db
-    round_trip, used = channel_round_trip(cfg, freqs, channels, good, pi_ambiguous=True)
-    valid = used >= cfg.channel.min_hops and plausible(round_trip, hw)
     snr = float(np.median(snrs[good])) if np.any(good) else float(np.max(snrs))
-    return TagReading(epc, round_trip if valid else 0.0, snr, bool(valid), stamp, freqs,
-                      channels)
+    return channel_reading(cfg, "bladerf", epc, freqs, channels, good, snr, stamp)

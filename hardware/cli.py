@@ -43,6 +43,10 @@ def add_commands(sub, root: Path) -> None:
     rep = sub.add_parser("replay", help="re-run a recorded session offline and check that it "
                          "reproduces the same decisions")
     rep.add_argument("session", type=Path, help="a session .jsonl written by 'rfusion run'")
+    rep.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                     help="override one value of the recorded config, e.g. --set "
+                          "channel.refine_rounds=0: every radio reading is estimated again from "
+                          "its recorded channel under it (repeatable)")
     rep.set_defaults(func=cmd_replay)
 
     cal = sub.add_parser("calibrate", help="hand-eye calibration of the wrist camera (OpenCV)")
@@ -101,7 +105,8 @@ def cmd_run(args) -> int:
 def cmd_replay(args) -> int:
     from hardware.session import replay_session
     use_compilation_cache()
-    r = replay_session(args.session, log=lambda m: None)
+    r = replay_session(args.session, log=lambda m: None, overrides=args.overrides)
+    print(reestimate_text(r["reestimated"]))
     if r["identical"]:
         upto = f" up to where the session stopped ({r['stopped']})" if r["stopped"] else ""
         print(f"replay of {r['session']}: all {r['decisions']} decisions and commands "
@@ -113,6 +118,18 @@ def cmd_replay(args) -> int:
     print(f"replay of {r['session']}: decision {i + 1} differs: recorded "
           f"{(rec or {}).get('kind')}, replayed {(got or {}).get('kind')}")
     return 1
+
+
+def reestimate_text(summary: dict) -> str:
+    """One line on the readings re-estimated from their recorded channels
+    (`hardware.session.reestimate_session`)."""
+    if not summary["count"]:
+        return "no reading carries a radio's channel: nothing re-estimated"
+    diff = summary["max_abs_diff_m"]
+    most = "no reading valid both times" if diff is None else \
+        f"max |recorded - re-estimated| round trip {1000 * diff:.2f} mm"
+    return (f"{summary['count']} readings re-estimated from their recorded channels: {most}, "
+            f"{summary['validity_changed']} changed validity")
 
 
 def cmd_calibrate(args) -> int:

@@ -94,9 +94,11 @@ class TagReading:
 
     `round_trip` is ‖tag − tx‖ + ‖tag − rx‖ (m) with the system delay removed, meaningful
     only when `valid` (the device produced a range); `snr_db` is the reading's SNR.
-    `frequencies` (F,) Hz and `channel` (F,) complex hold the per-frequency channel where the
-    device measures one (empty otherwise), ∝ exp(−j 2π f d / c) up to its sign, as
-    `hardware.ranging.channel_round_trip` takes it.
+    A radio's reading (`hardware.ranging.channel_reading`) keeps what its round trip was
+    estimated from: `frequencies` (F,) Hz and `channel` (F,) complex, the measured channel
+    ∝ exp(−j 2π f d / c) up to its sign (repeats allowed), `hops` (F,) bool, the entries that
+    counted, and `source`, the radio ('llrp', 'bladerf'), so that a replay re-estimates it; a
+    device that measures no channel leaves them empty and `source` ''.
     """
 
     epc: str
@@ -106,6 +108,8 @@ class TagReading:
     stamp: float
     frequencies: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
     channel: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, complex))
+    hops: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, bool))
+    source: str = ""
 
 
 @runtime_checkable

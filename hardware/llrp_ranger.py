@@ -24,10 +24,11 @@ that `rfusion calibrate-llrp` writes from reads of a tag at a measured round tri
 phase is corrected by its channel's offset before the fit (`calibrate_offsets`,
 `apply_offsets`); a channel missing from the table is refused, naming it.
 
-A read collects reports for the dwell and turns them into a round trip with
-`ranging.channel_round_trip` (the simulator's estimator, on π-ambiguous phases), the SNR as
-the median RSSI above `hardware.noise_floor_dbm`, and the per-channel channel estimate; a
-round trip outside (0, `hardware.max_round_trip`] is refused (`ranging.plausible`). The
+A read collects reports for the dwell and turns them into a reading with
+`ranging.channel_reading` (the simulator's estimator, on π-ambiguous phases), the SNR as
+the median RSSI above `hardware.noise_floor_dbm`; the reading keeps every read's channel, so
+that a replay re-estimates it. A round trip outside (0, `hardware.max_round_trip`] is refused
+(`ranging.plausible`). The
 reading's stamp is the newest report's reader timestamp on this host's `time.monotonic()`
 (`DeviceClock`: a report the reader delivers late shows its age); with nothing read, the end
 of the dwell. The connection fails if inventory has not started within
@@ -47,7 +48,7 @@ from pathlib import Path
 import numpy as np
 
 from hardware.interfaces import DeviceClock, HardwareError, TagReading, probe
-from hardware.ranging import C, channel_round_trip, plausible
+from hardware.ranging import C, channel_reading, channel_round_trip
 from rfusion_jax.config import Config, HardwareConfig
 from rfusion_jax.files import REPO_ROOT
 
@@ -249,16 +250,12 @@ def reading_from_reports(cfg: Config, epc: str, freqs: np.ndarray, phases: np.nd
                          rssi: np.ndarray, stamp: float) -> TagReading:
     """A TagReading from the reads of one dwell: frequency (Hz), phase (rad, growing with the
     path: the channel is exp(−jφ)), RSSI (dBm); the round trip from
-    `ranging.channel_round_trip`, the estimator the simulator uses."""
-    hw = cfg.hardware
-    round_trip, used = channel_round_trip(cfg, freqs, np.exp(-1j * np.asarray(phases)),
-                                          np.ones(np.shape(freqs), bool), pi_ambiguous=True)
-    unique = np.unique(freqs)
-    channel = np.array([np.mean(10 ** (rssi[freqs == f] / 20) * np.exp(
-        -1j * phases[freqs == f])) for f in unique])
-    snr = float(np.median(rssi) - hw.noise_floor_dbm)
-    valid = used >= hw.llrp_min_channels and plausible(round_trip, hw)
-    return TagReading(epc, round_trip if valid else 0.0, snr, bool(valid), stamp, unique, channel)
+    `ranging.channel_reading`, the estimator the simulator uses, over every read. The reading
+    keeps each read's channel exp(−jφ) (phases calibrated; reads weigh equally, the RSSI goes
+    into the SNR only), so that a replay re-estimates it."""
+    snr = float(np.median(rssi) - cfg.hardware.noise_floor_dbm)
+    return channel_reading(cfg, "llrp", epc, freqs, np.exp(-1j * np.asarray(phases)),
+                           np.ones(np.shape(freqs), bool), snr, stamp)
 
 
 def calibrate_reader(cfg: Config, round_trip: float, out_path, dwells: int) -> tuple[Path, int]:

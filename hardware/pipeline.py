@@ -24,7 +24,7 @@ import numpy as np
 
 from envs.search import SearchEnv
 from hardware.interfaces import TagReading
-from rfusion_jax.config import Config, HardwareConfig
+from rfusion_jax.config import ChannelConfig, Config, HardwareConfig
 from rfusion_jax.files import REPO_ROOT
 from rfusion_jax.types import GraspPose, Intrinsics, RangeReading
 
@@ -102,10 +102,11 @@ def _pipeline(cfg: Config, policy: str, sha256: str) -> Pipeline:
 
 def load_pipeline(cfg: Config, policy) -> Pipeline:
     """The pipeline of `cfg` with the policy file `policy`, compiled once per process (replays
-    and repeated runs reuse it; the `hardware` section, which it never reads, is left out of
-    the key)."""
-    return _pipeline(dataclasses.replace(cfg, hardware=HardwareConfig()), str(policy),
-                     file_hash(policy))
+    and repeated runs reuse it; the `hardware` and `channel` sections, which it never reads, are
+    left out of the key: the robot's readings come from its ranger, so a replay that changes
+    an estimator setting, `rfusion replay --set channel.*`, compiles nothing new)."""
+    return _pipeline(dataclasses.replace(cfg, hardware=HardwareConfig(), channel=ChannelConfig()),
+                     str(policy), file_hash(policy))
 
 
 @functools.lru_cache(maxsize=4)

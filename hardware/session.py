@@ -1,6 +1,7 @@
 """Robot sessions: the checks and connections before a run, `rfusion run` (`run_robot`: connect
 every device, compile, run the loop once and record it) and `rfusion replay` (`replay_session`:
-the same loop on the recorded readings, every decision compared)."""
+the same loop on the recorded readings, every decision compared, and every radio reading's
+round trip estimated again from its recorded channel, `reestimate_session`)."""
 
 from __future__ import annotations
 
@@ -13,9 +14,10 @@ import jax
 import numpy as np
 
 from agents.search.dqn import policy_config
-from hardware.backends import Live, Replay, ReplayMismatch
+from hardware.backends import RECORDED_TYPES, Live, Replay, ReplayMismatch
 from hardware.pipeline import file_hash, load_pipeline, load_planner
-from hardware.recording import MemoryRecorder, Recorder, read_session
+from hardware.ranging import reestimate
+from hardware.recording import MemoryRecorder, Recorder, SessionError, decode, read_session
 from hardware.runner import Outcome, RunAborted, Runner, xyz_text
 from hardware.safety import wrist_box
 from rfusion_jax.config import Config
@@ -130,16 +132,55 @@ def run_robot(robot: str, config_path, overrides, policy_path, seed: int, out_di
         recorder.close()
 
 
-def replay_session(path, planner=None, log: Callable[[str], None] = print) -> dict:
+def reestimate_session(cfg: Config, events: list[dict], path="session") -> dict:
+    """Every ranger reading of a recording that keeps a radio's channel
+    (`TagReading.source`), estimated again under `cfg` by `hardware.ranging.reestimate`, the
+    function the radio ran: {"readings": per reading {"call", "recorded", "reestimated" (round
+    trips, m, 0 where invalid), "recorded_valid", "reestimated_valid"}, "count", "max_abs_diff_m"
+    (over the readings valid both times, None if none), "validity_changed"}. A recorded channel
+    that cannot be re-estimated raises SessionError naming the file, the call and the field."""
+    rows = []
+    calls = [e for e in events if e["kind"] == "call"]
+    for i, e in enumerate(calls):
+        if (e["device"], e["method"]) != ("ranger", "read") or "result" not in e:
+            continue
+        try:
+            recorded = decode(e["result"], RECORDED_TYPES)
+            again = reestimate(cfg, recorded)
+        except (TypeError, ValueError) as err:  # a field missing, unknown or wrong
+            raise SessionError(f"{path}: call {i + 1} (ranger.read): the recorded channel "
+                               f"cannot be re-estimated: {err}") from None
+        if again is None:
+            continue
+        rows.append({"call": i + 1, "recorded": float(recorded.round_trip),
+                     "reestimated": float(again.round_trip),
+                     "recorded_valid": bool(recorded.valid),
+                     "reestimated_valid": bool(again.valid)})
+    both = [abs(r["reestimated"] - r["recorded"]) for r in rows
+            if r["recorded_valid"] and r["reestimated_valid"]]
+    return {"readings": rows, "count": len(rows), "max_abs_diff_m": max(both) if both else None,
+            "validity_changed": sum(r["recorded_valid"] != r["reestimated_valid"] for r in rows)}
+
+
+def replay_session(path, planner=None, log: Callable[[str], None] = print,
+                   overrides=()) -> dict:
     """`rfusion replay`: re-runs the recorded session offline through the same loop and
-    compares every decision (actions, estimates, grasp, outcome) with the recorded ones.
+    compares every decision (actions, estimates, grasp, outcome) with the recorded ones, under
+    the recorded config with `overrides` (dotted `KEY=VALUE`).
 
     A session that stopped on an error is replayed up to where it stopped (`stopped` says
     why); where that was outside the devices (the pipeline, Ctrl-C) the replay makes the
-    decision the session could not, and sends nothing after it (`backends.RecordingEnds`)."""
+    decision the session could not, and sends nothing after it (`backends.RecordingEnds`).
+
+    Before the loop runs, every radio reading is estimated again from its recorded channel
+    under the replay's config (`reestimate_session`, its summary under `reestimated`): the
+    same config gives the recorded round trips; a changed `channel.*` setting shows what it
+    changes. The loop itself is fed the recorded readings, so that its decisions are compared
+    with the recorded ones; readings without a channel (the simulated ranger) are only fed."""
     from rfusion_jax.config import config_from_dict
     header, events = read_session(path)
-    cfg = config_from_dict(header["config"])
+    cfg = config_from_dict(header["config"], tuple(overrides))
+    reestimated = reestimate_session(cfg, events, path)
     policy = Path(header["policy"])
     if not policy.exists() or file_hash(policy) != header["policy_sha256"]:
         raise ReplayMismatch(f"{path}: the recorded policy {policy} is missing or has changed "
@@ -166,4 +207,4 @@ def replay_session(path, planner=None, log: Callable[[str], None] = print) -> di
         first = min(len(recorded), len(compared))
     return {"session": str(path), "decisions": len(recorded), "identical": first is None,
             "first_difference": first, "recorded": recorded, "replayed": replayed,
-            "stopped": backend.stopped}
+            "stopped": backend.stopped, "reestimated": reestimated}

@@ -743,6 +743,11 @@ def test_llrp_refuses_a_negative_or_implausible_round_trip(d, valid):
     r = reading_from_reports(cfg, "e2", freqs, phases, np.full(freqs.shape, -50.0), 0.0)
     assert r.valid == valid and (r.round_trip == pytest.approx(d, abs=1e-4) if valid else
                                  r.round_trip == 0.0)
+    # the reading keeps every read's channel: a replay re-estimates the same round trip
+    from hardware.ranging import reestimate
+    again = reestimate(cfg, r)
+    assert r.source == "llrp" and r.channel.shape == freqs.shape and r.hops.all()
+    assert again.valid == r.valid and again.round_trip == r.round_trip
 
 
 def test_bladerf_hops_and_two_state_channel_estimate():
@@ -764,6 +769,8 @@ def test_bladerf_hops_and_two_state_channel_estimate():
         snrs.append(snr)
     r = sweep_reading(_cfg(), "e2", hops, np.array(channels), np.array(snrs), 3.0, 0.0)
     assert r.valid and r.round_trip == pytest.approx(d, abs=0.01)
+    from hardware.ranging import reestimate
+    assert r.source == "bladerf" and reestimate(_cfg(), r).round_trip == r.round_trip
 
 
 # --- RealSense: a software-device recording played back through the driver ----------------------

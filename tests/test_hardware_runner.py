@@ -358,6 +358,80 @@ def test_a_grasp_beyond_the_reach_box_is_not_attempted(cfg, pipeline):
     assert opened == [[None]]  # only the opening at the start; the grasp sent nothing
 
 
+
+def channel_ranger(world, seed):
+    """A BladeRF-like ranger on the sim world: each read sweeps the §6.1 hops over the true
+    round trip from the wrist antennas, with a reflection 1.5 m later at 0.4 of the direct
+    amplitude, noise, a random sign per hop (the two states not told apart) and one hop below
+    the SNR threshold, turned into a reading by the radio's own `sweep_reading`."""
+    from envs.search import antennas
+    from hardware.bladerf_ranger import hop_frequencies, sweep_reading
+    from hardware.ranging import channel_round_trip
+    from rfusion_jax.tof import C
+    rng, freqs = np.random.default_rng(seed), hop_frequencies()
+    # compiled now, as a radio's connection does, not inside the first read's freshness window
+    channel_round_trip(world.cfg, freqs[:2], np.ones(2, complex), np.ones(2, bool), True)
+
+    def read(epc):
+        tx, rx, _ = (np.asarray(x, np.float64) for x in antennas(
+            world.cfg, jnp.asarray(world.position, jnp.float32), world.yaw))
+        d = np.linalg.norm(world.tag - tx) + np.linalg.norm(world.tag - rx)
+        h = np.exp(-2j * np.pi * freqs * d / C) + 0.4 * np.exp(-2j * np.pi * freqs * (d + 1.5) / C)
+        h = rng.choice([-1.0, 1.0], freqs.size) * (h + 0.03 * (rng.normal(size=freqs.size) + 1j
+                                                                * rng.normal(size=freqs.size)))
+        snrs = np.full(freqs.size, 20.0)
+        snrs[rng.integers(freqs.size)] = 0.0
+        return sweep_reading(world.cfg, epc, freqs, h, snrs, world.cfg.rf.snr_threshold_db,
+                             time.monotonic())
+
+    return read
+
+
+def test_replay_re_estimates_every_radio_reading_from_its_recorded_channel(cfg, pipeline,
+                                                                            tmp_path, capsys):
+    """A session whose readings carry a radio's channel: the replay estimates each one again
+    through the radio's function under the replay's config; the same config gives the recorded
+    round trips (0.1 mm), a changed `channel.*` setting changes them, a corrupted channel is
+    refused naming the call and the field."""
+    from hardware.session import reestimate_session
+    from rfusion_cli import main
+    devices = make_devices(cfg, "sim", seed=3)
+    devices["ranger"].read = channel_ranger(devices["arm"].world, 3)
+    path = tmp_path / "session.jsonl"
+    rec = Recorder(path, _header(cfg, 3, grasp=False))
+    out = Runner(cfg, Live(cfg, devices, rec), pipeline, rec, 3, log=lambda m: None).run()
+    rec.close()
+    _, events = read_session(path)
+    reads = [e for e in events if e.get("method") == "read"]
+    assert out.vantage_points >= 2 and all(len(e["result"]["hops"]["shape"]) == 1 for e in reads)
+    r = replay_session(path, log=lambda m: None)
+    again = r["reestimated"]
+    assert r["identical"] and again["count"] == len(reads) and again["validity_changed"] == 0
+    assert again["max_abs_diff_m"] <= 1e-4
+    assert all(row["recorded_valid"] for row in again["readings"])
+    coarse = reestimate_session(robot_config(cfg, cfg, ["channel.refine_rounds=0"]), events)
+    assert coarse["count"] == len(reads) and coarse["max_abs_diff_m"] > 1e-3
+    strict = reestimate_session(robot_config(cfg, cfg, ["channel.min_hops=10"]), events)
+    assert strict["validity_changed"] == len(reads)  # one hop of each sweep is below threshold
+    assert main(["replay", str(path), "--set", "channel.min_hops=10"]) == 0
+    printed = capsys.readouterr().out
+    assert f"{len(reads)} readings re-estimated from their recorded channels" in printed
+    assert f"{len(reads)} changed validity" in printed and "reproduced exactly" in printed
+    lines = path.read_text().splitlines()
+    k = next(i for i, line in enumerate(lines) if '"method": "read"' in line)
+    call = sum('"kind": "call"' in line for line in lines[:k + 1])
+    for field, value, message in [
+            ("channel", np.full(10, np.nan, complex), r"field 'channel' holds \(?nan"),
+            ("hops", np.ones(9, bool), r"field 'hops' has shape \(9,\), expected \(10,\)"),
+            ("source", "usrp", r"field 'source' is 'usrp'")]:
+        e = json.loads(lines[k])
+        e["result"][field] = encode(value)
+        path.write_text("\n".join(lines[:k] + [json.dumps(e)] + lines[k + 1:]) + "\n")
+        with pytest.raises(ValueError, match=rf"call {call} \(ranger\.read\): the recorded "
+                           rf"channel cannot be re-estimated: {message}"):
+            replay_session(path, log=lambda m: None)
+
+
 @pytest.mark.parametrize("turns,error", [(True, None), (False, r"stopped 0\.0 cm and 45\.0° "
                                                               r"from the target of 'rotate")])
 def test_a_turn_in_place_at_a_box_face_is_checked_against_the_commanded_pose(cfg, pipeline,
