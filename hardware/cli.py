@@ -107,6 +107,9 @@ def cmd_replay(args) -> int:
     use_compilation_cache()
     r = replay_session(args.session, log=lambda m: None, overrides=args.overrides)
     print(reestimate_text(r["reestimated"]))
+    if not args.overrides and not r["reestimated"]["reproduced"]:
+        print("warning: under the recorded config the re-estimates are not the recorded round "
+              "trips: the estimator has changed since the session was recorded")
     if r["identical"]:
         upto = f" up to where the session stopped ({r['stopped']})" if r["stopped"] else ""
         print(f"replay of {r['session']}: all {r['decisions']} decisions and commands "

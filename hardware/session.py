@@ -22,6 +22,7 @@ from hardware.runner import Outcome, RunAborted, Runner, xyz_text
 from hardware.safety import wrist_box
 from rfusion_jax.config import Config
 
+REPRODUCED_M = 1e-4  # a re-estimate this close to the recorded round trip reproduces it
 DECISION_KINDS = ("decision", "command", "grasp", "verify", "set_aside", "rerange", "localize",
                   "outcome")
 
@@ -137,8 +138,9 @@ def reestimate_session(cfg: Config, events: list[dict], path="session") -> dict:
     (`TagReading.source`), estimated again under `cfg` by `hardware.ranging.reestimate`, the
     function the radio ran: {"readings": per reading {"call", "recorded", "reestimated" (round
     trips, m, 0 where invalid), "recorded_valid", "reestimated_valid"}, "count", "max_abs_diff_m"
-    (over the readings valid both times, None if none), "validity_changed"}. A recorded channel
-    that cannot be re-estimated raises SessionError naming the file, the call and the field."""
+    (over the readings valid both times, None if none), "validity_changed", "reproduced" (no
+    validity changed, none further than `REPRODUCED_M`)}. A recorded channel that cannot be
+    re-estimated raises SessionError naming the file, the call and the field."""
     rows = []
     calls = [e for e in events if e["kind"] == "call"]
     for i, e in enumerate(calls):
@@ -158,8 +160,10 @@ def reestimate_session(cfg: Config, events: list[dict], path="session") -> dict:
                      "reestimated_valid": bool(again.valid)})
     both = [abs(r["reestimated"] - r["recorded"]) for r in rows
             if r["recorded_valid"] and r["reestimated_valid"]]
+    changed = sum(r["recorded_valid"] != r["reestimated_valid"] for r in rows)
     return {"readings": rows, "count": len(rows), "max_abs_diff_m": max(both) if both else None,
-            "validity_changed": sum(r["recorded_valid"] != r["reestimated_valid"] for r in rows)}
+            "validity_changed": changed,
+            "reproduced": changed == 0 and max(both, default=0.0) <= REPRODUCED_M}
 
 
 def replay_session(path, planner=None, log: Callable[[str], None] = print,

@@ -407,10 +407,11 @@ def test_replay_re_estimates_every_radio_reading_from_its_recorded_channel(cfg, 
     r = replay_session(path, log=lambda m: None)
     again = r["reestimated"]
     assert r["identical"] and again["count"] == len(reads) and again["validity_changed"] == 0
-    assert again["max_abs_diff_m"] <= 1e-4
+    assert again["max_abs_diff_m"] <= 1e-4 and again["reproduced"]
     assert all(row["recorded_valid"] for row in again["readings"])
     coarse = reestimate_session(robot_config(cfg, cfg, ["channel.refine_rounds=0"]), events)
     assert coarse["count"] == len(reads) and coarse["max_abs_diff_m"] > 1e-3
+    assert not coarse["reproduced"]
     strict = reestimate_session(robot_config(cfg, cfg, ["channel.min_hops=10"]), events)
     assert strict["validity_changed"] == len(reads)  # one hop of each sweep is below threshold
     assert main(["replay", str(path), "--set", "channel.min_hops=10"]) == 0
