@@ -190,6 +190,34 @@ def test_errors_belong_to_the_geometry_and_decorrelate_with_displacement(poses):
     assert rhos[0] > rhos[1]
 
 
+def test_the_correlation_benchmark_on_a_shipped_bank_pairs_poses_and_centres_per_scene():
+    """benchmarks/rf_correlation.py's case on 6 scenes of the shipped NLOS one-pile bank: the
+    same pose with a fresh key gives ρ ≥ 0.98, 60 cm away less, the bias is positive; its
+    per-scene centring matches a loop over the scenes."""
+    import importlib.util
+    from pathlib import Path
+
+    from envs.scenes.banks import load_bank
+    from rfusion_jax.config import load_config
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("rf_correlation",
+                                                  root / "benchmarks" / "rf_correlation.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    rng = np.random.default_rng(0)
+    err, scene = rng.normal(size=40), rng.integers(0, 5, 40)
+    ref = err.copy()
+    for j in np.unique(scene):
+        ref[scene == j] -= err[scene == j].mean()
+    np.testing.assert_allclose(bench._centred(err, scene), ref, atol=1e-12)
+    cfg = load_config(root / "configs" / "default.yaml", bench.OVERRIDES)
+    case, errors = bench.category_case(cfg, load_bank(root / "data/eval_nlos_one_pile.npz"), 6,
+                                       40, [0.0, 0.6], seed=0)
+    same, far = case["correlation"]
+    assert same["pairs"] > 60 and far["pairs"] > 30 and errors.size == case["errors"]["readings"]
+    assert same["rho"] >= 0.98 and far["rho"] < same["rho"] and case["errors"]["median_cm"] > 0
+
+
 def test_nlos_readings_are_longer_than_los(poses):
     """Under two items the direct path is delayed by their chords: a positive bias. (The tails
     are compared on the shipped banks by benchmarks/fit_multipath.py, not on one pile.)"""
