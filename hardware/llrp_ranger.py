@@ -98,7 +98,7 @@ def calibrate_offsets(freqs: np.ndarray, phases: np.ndarray, round_trip: float
                       ) -> dict[float, float]:
     """{frequency Hz: offset rad} of the doubled phase 2φ on each channel, from reads of a tag
     at a measured `round_trip` (m): the circular mean of 2φ − 4π f d / c (π-ambiguous reads,
-    `ranging.phase_slope_round_trip`)."""
+    `ranging.channel_round_trip`)."""
     f, phi = np.asarray(freqs, np.float64), np.asarray(phases, np.float64)
     out = {}
     for u in np.unique(f):
