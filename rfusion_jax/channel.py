@@ -43,7 +43,7 @@ from rfusion_jax.tof import C, estimate_round_trip, hop_frequencies
 from rfusion_jax.types import RangeReading, Scene
 
 _EPS = 1e-12
-_MIRROR = jnp.array([1.0, 1.0, -1.0])  # the image in the table plane z = 0
+_MIRROR = (1.0, 1.0, -1.0)  # the image in the table plane z = 0 (no device array at import)
 _SEED = 17  # of the per-scene hashes (issue 17)
 
 
@@ -131,14 +131,15 @@ def one_way_channel(freqs: jax.Array, a: jax.Array, antenna_axis: jax.Array, p: 
 
     direct_len = safe_norm(p - a)
     h = path(pol(p, tag_axis), direct_len) * fresnel_transmission(freqs, a, p, scene, material)
-    image = p * _MIRROR
+    mirror = jnp.asarray(_MIRROR)
+    image = p * mirror
     spec = a + a[2] / jnp.maximum(a[2] - image[2], _EPS) * (image - a)   # where it meets z = 0
     half = scene.table_half
     on_table = (scene.table_active & (a[2] > 0) & (p[2] >= 0)
                 & ((half[0] <= 0) | (jnp.abs(spec[0]) <= half[0]))
                 & ((half[1] <= 0) | (jnp.abs(spec[1]) <= half[1])))
     gamma = slab_reflection(freqs, ch.table_index, ch.table_thickness)
-    h = h + jnp.where(on_table, ch.multipath_scale * gamma * path(pol(image, tag_axis * _MIRROR),
+    h = h + jnp.where(on_table, ch.multipath_scale * gamma * path(pol(image, tag_axis * mirror),
                                              safe_norm(image - a)), 0.0)
     s_pos, s_gain, s_ok = scatter
     s_len = safe_norm(s_pos - a) + safe_norm(p - s_pos)                       # (J,)

@@ -466,9 +466,13 @@ def test_a_turn_in_place_at_a_box_face_is_checked_against_the_commanded_pose(cfg
             runner.run()
 
 
-def test_rfusion_run_against_an_unreachable_robot_exits_within_10_s_in_one_line(tmp_path):
+def test_rfusion_run_against_an_unreachable_robot_fails_before_any_compile_in_one_line(
+        tmp_path):
     """Config checks and connections come before the compile: a closed port on loopback (and,
-    alongside, a missing EPC) end `rfusion run --robot ur5e` within seconds, in one line."""
+    alongside, a missing EPC) end `rfusion run --robot ur5e` in one line, with nothing compiled
+    first. JAX logs every compilation to stderr here (JAX_LOG_COMPILES), so the one-line
+    stderr is the proof, not a wall-clock bound."""
+    import os
     import socket
     import subprocess
     import sys
@@ -477,20 +481,18 @@ def test_rfusion_run_against_an_unreachable_robot_exits_within_10_s_in_one_line(
         port = s.getsockname()[1]
     base = [sys.executable, str(ROOT / "rfusion_cli.py"), "run", "--robot", "ur5e", "--out",
             str(tmp_path), "--set", "hardware.host=127.0.0.1"]
-    t0 = time.monotonic()
+    env = {**os.environ, "JAX_LOG_COMPILES": "1"}
     runs = [subprocess.Popen(base + extra, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                             text=True, cwd=ROOT)
+                             text=True, cwd=ROOT, env=env)
             for extra in (["--set", f"hardware.rtde_port={port}", "--set", "hardware.epc=E280"],
                           [])]
-    unreachable, no_epc = [(p.wait(timeout=30), time.monotonic() - t0, p.stderr.read())
-                           for p in runs]
-    print(f"unreachable robot: exit {unreachable[0]} after {unreachable[1]:.2f} s")
-    assert unreachable[0] != 0 and unreachable[1] < 10.0
-    assert unreachable[2].strip().splitlines() == [
+    unreachable, no_epc = [(p.wait(timeout=60), p.stderr.read()) for p in runs]
+    assert unreachable[0] != 0
+    assert unreachable[1].strip().splitlines() == [
         f"rfusion run: error: UR5e arm at 127.0.0.1:{port}: unreachable (Connection refused); "
         "check the cable, power and address"]
-    assert no_epc[0] != 0 and no_epc[1] < 10.0
-    assert [line for line in no_epc[2].strip().splitlines()] == [
+    assert no_epc[0] != 0
+    assert no_epc[1].strip().splitlines() == [
         "rfusion run: error: hardware.epc is empty: give the target tag's EPC, e.g. --set "
         "hardware.epc=E2801160600002084A3F1A2B"]
 
