@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import functools
 import json
-import subprocess
 import time
 from pathlib import Path
 
@@ -38,7 +37,7 @@ from envs.scenes.banks import load_bank
 from envs.search import antennas
 from rfusion_jax.channel import round_trip_error, sample_reading
 from rfusion_jax.config import load_config
-from rfusion_jax.files import repo_relative, write_atomic
+from rfusion_jax.files import git_commit, repo_relative, write_atomic
 
 ROOT = Path(__file__).resolve().parents[1]
 LOS = ("los_scattered", "los_one_pile")
@@ -152,19 +151,11 @@ def plot(result: dict, errors: dict[str, np.ndarray], path: Path) -> None:
     bx.set_xlim(-10, 30)
     bx.grid(alpha=0.3)
     bx.legend(fontsize=8)
-    fig.suptitle(f"channel model (rf.model: channel): {result['commit']}", fontsize=9)
+    fig.suptitle(f"channel model (rf.model: channel): {result['commit'][:7]}", fontsize=9)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
-
-
-def _commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True, cwd=ROOT).stdout.strip()
-    except OSError:
-        return ""
 
 
 def main(argv=None) -> dict:
@@ -186,7 +177,7 @@ def main(argv=None) -> dict:
                + (f" --out {repo_relative(args.out)}" if args.out else "")
                + (f" --png {repo_relative(args.png)}" if args.png else ""))
     result = {"benchmark": "rf_correlation", "device": str(jax.devices()[0]),
-              "command": command, "commit": _commit(), "config": "configs/default.yaml",
+              "command": command, "commit": git_commit(), "config": "configs/default.yaml",
               "overrides": OVERRIDES, "banks": {}, "categories": {}}
     errors = {}
     for name in LOS + NLOS:

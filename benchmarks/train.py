@@ -49,9 +49,10 @@ from agents.search.dqn import load_policy, make_train, save_policy
 from envs.scenes import load_bank
 from envs.search import SearchEnv
 from rfusion_jax.config import config_hash, load_config
-from rfusion_jax.files import repo_relative
+from rfusion_jax.files import git_commit, repo_relative
 
 ROOT = Path(__file__).resolve().parents[1]
+OUTPUT_FLAGS = ("--out", "--save-policy", "--save-last")
 
 
 def main(argv=None) -> dict:
@@ -78,7 +79,8 @@ def main(argv=None) -> dict:
     bank = load_bank(ROOT / "data/train.npz")
     train = make_train(cfg, bank.tasks(*bank.episodes()))
     key = jax.random.PRNGKey(args.seed)
-    head = {"device": jax.devices()[0].device_kind, "backend": jax.default_backend(),
+    head = {"command": _command(argv or sys.argv[1:]), "commit": git_commit(),
+            "device": jax.devices()[0].device_kind, "backend": jax.default_backend(),
             "jax": jax.__version__, "config": repo_relative(args.config),
             "overrides": args.overrides, "config_hash": config_hash(cfg),
             "num_envs": cfg.train.num_envs,
@@ -105,6 +107,12 @@ def main(argv=None) -> dict:
               "chunk_compile_s": round(chunk_compile, 2), "chunk_iterations": n,
               "env_steps_per_s": round(n * cfg.train.num_envs / seconds, 1),
               "iterations_per_s": round(n / seconds, 2)}, args.out)
+
+
+def _command(argv) -> str:
+    """This run's command line, with its output files written as FILE (no machine's paths)."""
+    out = [a if i == 0 or argv[i - 1] not in OUTPUT_FLAGS else "FILE" for i, a in enumerate(argv)]
+    return " ".join(["python", "benchmarks/train.py", *out])
 
 
 def _emit(result: dict, out: Path | None) -> dict:

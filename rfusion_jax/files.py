@@ -49,6 +49,18 @@ def repo_relative(path: str | Path) -> str:
     return str(path.relative_to(REPO_ROOT)) if path.is_relative_to(REPO_ROOT) else str(path)
 
 
+def git_commit() -> str:
+    """The repository's HEAD commit (hex), or '' outside a git checkout (a copy of the tree,
+    say): what committed outputs record beside their command."""
+    import subprocess
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                             cwd=REPO_ROOT)
+    except OSError:
+        return ""
+    return out.stdout.strip() if out.returncode == 0 else ""
+
+
 def read_npz(path: str | Path) -> dict[str, np.ndarray]:
     """Every array of an `.npz`, without pickle. Raises FileNotFoundError, or ValueError with
     one line saying why for anything else the archive, zlib or numpy's reader refuses."""

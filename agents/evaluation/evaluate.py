@@ -27,7 +27,7 @@ from agents.search.rollout import (
     summary,
 )
 from envs.search import SearchEnv, SearchState, Task
-from rfusion_jax.files import REPO_ROOT, repo_relative
+from rfusion_jax.files import git_commit, repo_relative
 from rfusion_jax.localize import should_stop
 
 
@@ -107,15 +107,6 @@ def build_methods(names, cfg, policy: Callable[[jax.Array], jax.Array] | None,
             out[m] = Method(env, lambda k, t: run_policy(
                 env, lambda key, obs: jax.random.randint(key, (), 0, env.num_actions), k, t))
     return out
-
-
-def _git_commit() -> str:
-    import subprocess
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                              cwd=REPO_ROOT).stdout.strip()
-    except OSError:
-        return ""
 
 
 def run_eval(policy_path, bank_paths, methods, seed: int, out_dir,
@@ -215,7 +206,7 @@ def run_eval(policy_path, bank_paths, methods, seed: int, out_dir,
                         "seed": bk.header["seed"],
                         "generator_version": bk.header["generator_version"]}
                        for p, bk in zip(bank_paths, banks)],
-              "commit": _git_commit(), "config_hash": config_hash(cfg), "seed": seed,
+              "commit": git_commit(), "config_hash": config_hash(cfg), "seed": seed,
               "policy": repo_relative(policy_path),
               "policy_iteration": header.get("iteration"),
               "no_vision_policy": (None if no_vision_policy is None
