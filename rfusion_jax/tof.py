@@ -173,7 +173,9 @@ def crlb_position(tag: jax.Array, tx: jax.Array, rx: jax.Array, sigma: jax.Array
     wgt = valid.astype(jnp.float32) / jnp.maximum(sigma, _EPS) ** 2
     fisher = jnp.einsum("ni,n,nj->ij", jac, wgt, jac)
     evals, evecs = jnp.linalg.eigh(fisher)
-    ok = evals > 1e-9 * jnp.maximum(evals[-1], _EPS)
+    # float32 eigenvalues are good to ~1e-7 of the largest: below 1e-6 of it an axis is
+    # unconstrained (its bound > 1000x the best axis'), not merely weak
+    ok = evals > 1e-6 * jnp.maximum(evals[-1], _EPS)
     share = evecs**2                                      # (axis, eigenvector)
     terms = jnp.where(ok, share / jnp.where(ok, evals, 1.0), jnp.where(share > 1e-6, jnp.inf, 0.0))
     return jnp.sqrt(jnp.sum(terms, axis=1))
