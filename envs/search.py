@@ -53,6 +53,7 @@ from rfusion_jax.fusion import add_reading, masked_kmeans, reading_tolerance
 from rfusion_jax.localize import best_estimate, should_stop, trilaterate
 from rfusion_jax.reward import episode_reward
 from rfusion_jax.rf import safe_norm
+from rfusion_jax.tof import crlb_position, crlb_round_trip, hop_frequencies
 from rfusion_jax.types import RangeReading, Scene, pytree_dataclass
 
 OBS_SIZE = 16
@@ -89,6 +90,7 @@ class SearchState:
     tx: jax.Array            # (T, 3) antennas of each reading
     rx: jax.Array            # (T, 3)
     round_trip: jax.Array    # (T,) 0 where invalid
+    snr_db: jax.Array        # (T,) dB: each reading's SNR (`RangeReading.snr_db`), 0 unread
     valid: jax.Array         # (T,) bool
     plane: jax.Array         # (4,) table plane fitted on the first view
     possible: jax.Array      # (V,) bool: the carved dense cloud
@@ -297,6 +299,7 @@ class SearchEnv:
                       violations=violations,
                       tx=s.tx.at[slot].set(tx), rx=s.rx.at[slot].set(rx),
                       round_trip=s.round_trip.at[slot].set(reading.round_trip),
+                      snr_db=s.snr_db.at[slot].set(reading.snr_db),
                       valid=s.valid.at[slot].set(reading.valid))
         centres, centre_valid, est = self._fuse(k_fuse, s)
         fresh = est.ok & reading.valid  # only a new reading makes a new estimate (§8.2)
@@ -337,16 +340,45 @@ class SearchEnv:
     def _grasp_point(self, s: SearchState):
         return s.estimate.at[2].add(self.cfg.env.pregrasp_height)
 
+    def range_sigma(self, s: SearchState) -> jax.Array:
+        """(T,) m: the ranging σ of each reading under `rf.model`, for the Cramér-Rao bound of
+        `info`: gaussian, `rf.sigma` (δ / 1.645; the 5% outliers left out); channel, the
+        thermal bound `tof.crlb_round_trip` over every hop at the reading's SNR plus the hop
+        estimate's integration gain (`channel.integration_db`), the noise the sweep adds."""
+        cfg = self.cfg
+        if cfg.rf.model == "gaussian":
+            return jnp.full(s.snr_db.shape, cfg.rf.sigma)
+        freqs = jnp.asarray(hop_frequencies(cfg.channel), jnp.float32)
+        snr = 10.0 ** ((s.snr_db + cfg.channel.integration_db) / 10.0)
+        return jax.vmap(lambda x: crlb_round_trip(freqs, jnp.ones(freqs.shape, bool), x))(snr)
+
     def info(self, s: SearchState) -> dict:
         """Ground truth for evaluation: error to the tag (x, y, z, norm), travel to the grasp
-        point, vantage points used, success (§7, §9)."""
+        point, vantage points used, success (§7, §9); the Cramér-Rao bound of the vantage
+        points' geometry (`tof.crlb_position` at the true tag from the valid readings' antennas,
+        per axis and its norm, the bound on the RMS error): "crlb" with the model's σ
+        (`range_sigma`), "crlb_delta" with δ / 1.645 whatever the model (the channel model's
+        multipath is fitted to that δ, `channel.multipath_scale`); and the moves after the
+        start points ("moves") and those that left the wrist where it was ("rereads": the
+        grid's centre action, or a move clipped to nothing at the reach box)."""
+        cfg = self.cfg
         err = s.estimate - s.task.tag
         error = safe_norm(err)
         total = s.travelled + safe_norm(self._grasp_point(s) - s.wrist)
+        slots = jnp.arange(s.valid.shape[0])
+        read = s.valid & (slots < s.t)
+        bound = crlb_position(s.task.tag, s.tx, s.rx, self.range_sigma(s), read)
+        bound_delta = crlb_position(s.task.tag, s.tx, s.rx, jnp.full(read.shape, cfg.rf.sigma),
+                                    read)
+        moved = jnp.concatenate([jnp.ones(1, bool),
+                                 safe_norm(s.wrists[1:] - s.wrists[:-1]) > 1e-6])
+        is_move = (slots >= cfg.env.start_points) & (slots < s.t)
         return {"error_xyz": jnp.abs(err), "error": error, "travelled": total,
                 "vantage_points": s.t, "success": s.estimate_ok & (error
                                                                   <= self.cfg.env.success_radius),
                 "estimate_ok": s.estimate_ok,
+                "crlb_xyz": bound, "crlb": safe_norm(bound), "crlb_delta": safe_norm(bound_delta),
+                "moves": jnp.sum(is_move), "rereads": jnp.sum(is_move & ~moved),
                 # the trial's initial conditions, which paired methods share (§9.2a)
                 "start_wrist": s.wrists[0], "first_round_trip": s.round_trip[0]}
 
@@ -364,7 +396,7 @@ class SearchEnv:
             done=jnp.zeros((), bool), travelled=jnp.zeros(()),
             wrists=jnp.zeros((t_max, 3)), yaws=jnp.zeros(t_max),
             tx=jnp.zeros((t_max, 3)), rx=jnp.zeros((t_max, 3)), round_trip=jnp.zeros(t_max),
-            valid=jnp.zeros(t_max, bool), plane=jnp.asarray(TABLE_PRIOR),
+            snr_db=jnp.zeros(t_max), valid=jnp.zeros(t_max, bool), plane=jnp.asarray(TABLE_PRIOR),
             possible=jnp.ones(v, bool),
             violations=jnp.zeros(v, jnp.uint8), centres=jnp.zeros((k, 3)),
             centre_valid=jnp.zeros(k, bool), estimate=0.5 * (lower + upper),
@@ -424,7 +456,7 @@ class SearchEnv:
         s = s.replace(t=prior.t, plane=prior.plane, possible=prior.possible,
                       violations=violations, wrists=prior.wrists, yaws=prior.yaws,
                       tx=prior.tx, rx=prior.rx, round_trip=jnp.where(kept, prior.round_trip, 0.0),
-                      valid=kept)
+                      snr_db=jnp.where(kept, prior.snr_db, 0.0), valid=kept)
         s = self._measure(key, s, prior.wrist, prior.yaw)
         return s, self.observation(s)
 
