@@ -10,7 +10,7 @@
     rfusion eval   [--policy PATH] [--no-vision-policy PATH] [--bank PATH ...]
                    [--methods rfusion,array,no_rl_vision,rl_no_vision,no_rotation,random]
                    [--orientation-scenes N] [--retrieval [--targets N] [--retrieval-scenes N]]
-                   [--seed S] --out DIR
+                   [--compare-model gaussian|channel [--compare-policy PATH]] [--seed S] --out DIR
     rfusion scenes --category CATEGORY|train --count N --seed S --out PATH.npz [--backend B]
     rfusion run    --robot sim|ur5e [--config PATH] [--set hardware.host=ADDRESS] [--dry-run]
     rfusion replay SESSION [--set KEY=VALUE ...]
@@ -290,7 +290,8 @@ def cmd_eval(args) -> int:
         result = run_eval(args.policy, banks, methods, args.seed, args.out,
                           tuple(args.overrides), no_vision_policy=args.no_vision_policy,
                           orientation_scenes=args.orientation_scenes, episodes=args.episodes,
-                          progress=lambda msg: bar.update(task, description=msg))
+                          progress=lambda msg: bar.update(task, description=msg),
+                          compare_model=args.compare_model, compare_policy=args.compare_policy)
         if args.retrieval and targets > 1:
             from agents.evaluation.ordered import add_ordered, run_ordered_eval
             from rfusion_jax.config import load_config
@@ -312,12 +313,23 @@ def cmd_eval(args) -> int:
             add_retrieval(args.out, retrieval)
             result["retrieval"] = json.loads((Path(args.out) / "summary.json").read_text())[
                 "retrieval"]
+    def rate(r):
+        f = r.get("reread_fraction")
+        return "–" if f is None else f"{100 * f:.1f}%"
     print(f"{'method':<13} {'n':>5} {'median err':>11} {'p90 err':>8} {'median travel':>14} "
-          f"{'vantage':>8} {'success':>8}")
-    for name, r in result["methods"].items():
-        print(f"{name:<13} {r['n']:>5} {100 * r['median_error_m']:>9.2f}cm "
-              f"{100 * r['p90_error_m']:>6.1f}cm {r['median_travel_m']:>12.2f} m "
-              f"{r['median_vantage_points']:>8.0f} {100 * r['success_rate']:>7.0f}%")
+          f"{'vantage':>8} {'success':>8} {'re-reads':>9}")
+    runs = [(result.get("rf_model", ""), result)]
+    if result.get("compare"):
+        runs.append((result["compare"]["model"], json.loads(
+            (Path(args.out) / result["compare"]["dir"] / "summary.json").read_text())))
+    for model, res in runs:
+        if len(runs) > 1:
+            print(f"rf.model = {model}")
+        for name, r in res["methods"].items():
+            print(f"{name:<13} {r['n']:>5} {100 * r['median_error_m']:>9.2f}cm "
+                  f"{100 * r['p90_error_m']:>6.1f}cm {r['median_travel_m']:>12.2f} m "
+                  f"{r['median_vantage_points']:>8.0f} {100 * r['success_rate']:>7.0f}% "
+                  f"{rate(r):>9}")
     print("banks: " + ", ".join(f"{b['path']} ({b['category']}, {b['scenes']} scenes, bank "
                                 f"seed {b['seed']}, generator v{b['generator_version']})"
                                 for b in result["bank"]) + f"; seed {args.seed}")
@@ -443,6 +455,13 @@ def build_parser() -> argparse.ArgumentParser:
                     help="evaluate this many episodes of each bank, drawn with the seed "
                          "(default: all), e.g. 500 of data/train.npz to choose a stopping "
                          "rule away from the evaluation banks")
+    ev.add_argument("--compare-model", choices=("gaussian", "channel"), default=None,
+                    help="evaluate the same episodes, keys and methods again with rf.model "
+                         "switched to this one, into OUT/MODEL, and set both models side by "
+                         "side in OUT/report.md (issue 17; default: one model)")
+    ev.add_argument("--compare-policy", type=Path, default=None,
+                    help="with --compare-model: the policy trained on that model (default: "
+                         "--policy again)")
     ev.add_argument("--seed", type=int, default=0, help="PRNG seed (default: %(default)s)")
     ev.add_argument("--out", type=Path, required=True, help="output directory")
     ev.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",

@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from agents.evaluation.models import model_summary
 from agents.evaluation.paper import STOPPING_CRITERIA, TAG_ORIENTATIONS_DEG
 from agents.search.rollout import (
     bank_episode_keys,
@@ -121,7 +122,8 @@ def _git_commit() -> str:
 def run_eval(policy_path, bank_paths, methods, seed: int, out_dir,
              overrides: tuple[str, ...] = (), no_vision_policy=None,
              orientation_scenes: int = 20, episodes: int | None = None,
-             progress: Callable[[str], None] | None = None) -> dict:
+             progress: Callable[[str], None] | None = None,
+             compare_model: str | None = None, compare_policy=None) -> dict:
     """Every method on every episode of the banks (or on `episodes` of each, drawn with
     `sample_episodes`), paired; the figures and the report.
 
@@ -144,12 +146,59 @@ def run_eval(policy_path, bank_paths, methods, seed: int, out_dir,
       orientation_scenes: scenes per bank for Table 1 (0: none).
       episodes: episodes drawn per bank; None: every scene.
       progress: called with one-line progress messages, or None.
+      compare_model: a second `rf.model` (issue 17): the same banks, episodes, keys and
+        methods evaluated again with rf.model switched to it, into `out_dir/<model>/` (its own
+        files and report), and `report.md` sets the two models side by side; None: one model.
+      compare_policy: the search policy file of the compared model (the policy trained on
+        it); None: `policy_path` again. Only with `compare_model`.
 
     Returns:
-      summary.json's dict: "methods" (per-method `summary`: errors and travel in m, success
-      rate), "bank", "commit", "config_hash", "seed", "policy", "policy_iteration",
-      "no_vision_policy", "episodes_per_bank", "overrides".
+      summary.json's dict: "methods" (per-method `summary` and `models.model_summary`: errors
+      and travel in m, success rate, re-reads, the Cramér-Rao bound and efficiency), "bank",
+      "commit", "config_hash", "rf_model", "seed", "policy", "policy_iteration",
+      "no_vision_policy", "episodes_per_bank", "overrides", and with `compare_model`
+      "compare" ({"model", "dir", "policy"}).
     """
+    from pathlib import Path
+
+    from agents.evaluation.report import render_report
+    from agents.search.dqn import load_policy
+    from rfusion_jax.config import config_from_dict, to_dict
+    from rfusion_jax.files import write_atomic
+
+    if compare_model is None:
+        if compare_policy is not None:
+            raise ValueError("--compare-policy needs --compare-model (the model it was trained "
+                             "on)")
+        return _run_one(policy_path, bank_paths, methods, seed, out_dir, overrides,
+                        no_vision_policy, orientation_scenes, episodes, progress)
+    if policy_path is None:
+        raise ValueError("give --policy: the environment is built from its config")
+    model = config_from_dict(to_dict(load_policy(policy_path)[0]), overrides).rf.model
+    if compare_model == model:
+        raise ValueError(f"--compare-model {compare_model}: the policy's config with the "
+                         f"overrides already has rf.model = {model}; compare another model")
+    switched = tuple(overrides) + (f"rf.model={compare_model}",)
+    config_from_dict(to_dict(load_policy(compare_policy or policy_path)[0]), switched)
+    say = progress or (lambda msg: None)
+    result = _run_one(policy_path, bank_paths, methods, seed, out_dir, overrides,
+                      no_vision_policy, orientation_scenes, episodes,
+                      lambda msg: say(f"[{model}] {msg}"))
+    _run_one(compare_policy or policy_path, bank_paths, methods, seed,
+             Path(out_dir) / compare_model, switched, no_vision_policy, orientation_scenes,
+             episodes, lambda msg: say(f"[{compare_model}] {msg}"))
+    result["compare"] = {"model": compare_model, "dir": compare_model,
+                         "policy": repo_relative(compare_policy or policy_path)}
+    out = Path(out_dir)
+    write_atomic(out / "summary.json", (json.dumps(result, indent=2) + "\n").encode())
+    write_atomic(out / "report.md", render_report(out).encode())
+    return result
+
+
+def _run_one(policy_path, bank_paths, methods, seed: int, out_dir, overrides, no_vision_policy,
+             orientation_scenes: int, episodes: int | None,
+             progress: Callable[[str], None] | None) -> dict:
+    """`run_eval` under one model: every file under `out_dir`; summary.json's dict."""
     from pathlib import Path
 
     from agents.evaluation.report import write_report
@@ -182,6 +231,9 @@ def run_eval(policy_path, bank_paths, methods, seed: int, out_dir,
     bank_keys = [bank_episode_keys(seed, b, len(t.tag))
                  for b, t in enumerate(per_bank)]
     tasks, keys = concatenate(per_bank), jnp.concatenate(bank_keys)
+    categories = np.concatenate([np.full(len(t.tag), bank.category, dtype=object)
+                                 for bank, t in zip(banks, per_bank)])
+    bank_index = np.concatenate([np.full(len(t.tag), b) for b, t in enumerate(per_bank)])
     infos = {}
     for m, method in built.items():
         say(f"{m} on {len(keys)} episodes")
@@ -210,12 +262,14 @@ def run_eval(policy_path, bank_paths, methods, seed: int, out_dir,
                           all_deg, jnp.tile(few_keys, (len(TAG_ORIENTATIONS_DEG), 1)))
             oriented[m] = {d: jax.tree.map(lambda x, i=i: x[i * n:(i + 1) * n], info)
                            for i, d in enumerate(TAG_ORIENTATIONS_DEG)}
-    result = {"methods": {m: summary(info) for m, info in infos.items()},
+    result = {"methods": {m: {**summary(info), **model_summary(info)}
+                          for m, info in infos.items()},
               "bank": [{"path": repo_relative(p), "category": bk.category, "scenes": bk.num_scenes,
                         "seed": bk.header["seed"],
                         "generator_version": bk.header["generator_version"]}
                        for p, bk in zip(bank_paths, banks)],
-              "commit": _git_commit(), "config_hash": config_hash(cfg), "seed": seed,
+              "commit": _git_commit(), "config_hash": config_hash(cfg),
+              "rf_model": cfg.rf.model, "seed": seed,
               "policy": repo_relative(policy_path),
               "policy_iteration": header.get("iteration"),
               "no_vision_policy": (None if no_vision_policy is None
@@ -225,9 +279,10 @@ def run_eval(policy_path, bank_paths, methods, seed: int, out_dir,
     out.mkdir(parents=True, exist_ok=True)
     write_atomic(out / "summary.json", (json.dumps(result, indent=2) + "\n").encode())
     arrays = {f"{m}.{k}": v for m, info in infos.items() for k, v in info.items()}
+    arrays["bank_index"] = bank_index  # episode i's bank: summary.json's "bank"[bank_index[i]]
     if steps is not None:
         arrays.update({f"rfusion_steps.{k}": v for k, v in steps.items()})
     write_npz_atomic(out / "episodes.npz", arrays)
     say("figures and report")
-    write_report(out, infos, steps, stopped, oriented)
+    write_report(out, infos, steps, stopped, oriented, categories.astype(str))
     return result

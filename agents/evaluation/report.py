@@ -14,11 +14,11 @@ checked.
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
+from agents.evaluation.models import bar_by_category, model_lines
 from agents.evaluation.paper import (
     FIG10_ERRORS,
     RETRIEVAL,
@@ -26,6 +26,8 @@ from agents.evaluation.paper import (
     STOPPING_CRITERIA,
     TAG_ORIENTATIONS_DEG,
 )
+from agents.evaluation.stats import BOOTSTRAP_RESAMPLES, LABELS, bootstrap_ci
+from agents.evaluation.stats import fmt as _fmt
 from rfusion_jax.files import one_line, read_npz, write_atomic
 
 
@@ -119,24 +121,10 @@ def read_episodes(path: str | Path) -> dict[str, np.ndarray]:
 
 
 QUANTILES = np.linspace(0.0, 1.0, 101)
-BOOTSTRAP_RESAMPLES = 2000
 ABLATIONS = ("rfusion", "no_rl_vision", "rl_no_vision", "array")
-LABELS = {"rfusion": "RFusion", "array": "9-point array scan", "no_rl_vision":
-          "RFusion (No RL, Vision)", "rl_no_vision": "RFusion (RL, No Vision)",
-          "no_rotation": "RFusion w/o rotation", "random": "random moves"}
 
 
 
-def bootstrap_ci(stat: Callable[..., float], *samples: np.ndarray, seed: int = 0,
-                 resamples: int = BOOTSTRAP_RESAMPLES) -> tuple[float, float]:
-    """Percentile-bootstrap 95% interval of `stat(*samples)`, resampling episodes (the same
-    indices for every sample: paired trials stay paired)."""
-    n = len(samples[0])
-    rng = np.random.default_rng(seed)
-    idx = rng.integers(0, n, size=(resamples, n))
-    values = np.array([stat(*(s[i] for s in samples)) for i in idx])
-    lo, hi = np.percentile(values, [2.5, 97.5])
-    return float(lo), float(hi)
 
 
 def _quantiles(x: np.ndarray) -> list[float]:
@@ -305,18 +293,14 @@ def report_rows(infos: dict, steps: dict | None, stopped: dict | None) -> list[d
 
 # --- rendering -----------------------------------------------------------------------------------
 
-def _fmt(v, unit):
-    if v is None or (isinstance(v, float) and not np.isfinite(v)):
-        return "failed" if unit == "cm" else "–"
-    return {"cm": f"{100 * v:.2f} cm", "m": f"{v:.2f} m", "%": f"{100 * v:.0f}%",
-            "picks": f"{v:.1f}"}.get(unit, f"{v:.2f}×")
 
 
 def render_report(out_dir) -> str:
     """`report.md` from the JSON files in `out_dir` (summary, report rows, Table 1)."""
     out = Path(out_dir)
     summary = read_json(out / "summary.json", SUMMARY_SCHEMA)
-    rows = read_json(out / "report.json", REPORT_SCHEMA)["rows"]
+    report = read_json(out / "report.json", REPORT_SCHEMA)
+    rows = report["rows"]
     lines = ["# RFusion in simulation: our numbers beside the paper's", "",
              f"Commit `{summary['commit'] or 'unknown'}`, config hash `{summary['config_hash']}`, "
              f"seed {summary['seed']}; banks: "
@@ -361,6 +345,11 @@ def render_report(out_dir) -> str:
             if paper:
                 lines.append(f"| paper: {LABELS.get(m, m)} | "
                              + " | ".join(_fmt(p, "cm") for p in paper) + " |")
+    compare = summary.get("compare")
+    compared = None if not compare else (
+        read_json(out / compare["dir"] / "summary.json", SUMMARY_SCHEMA),
+        read_json(out / compare["dir"] / "report.json", REPORT_SCHEMA))
+    lines += model_lines(summary, report, compared)
     figures = sorted(str(p.relative_to(out)) for p in [*out.glob("*.png"),
                                                         *out.glob("retrieval/*.png")])
     if figures:
@@ -457,7 +446,7 @@ def plot_all(out_dir) -> list[Path]:
 
 
 def write_report(out_dir, infos: dict, steps: dict | None, stopped: dict | None,
-                 oriented: dict | None) -> dict:
+                 oriented: dict | None, categories: np.ndarray | None = None) -> dict:
     """Every figure's JSON and PNG, `report.json` and `report.md` under `out_dir`; returns
     the figures' JSON by name.
 
@@ -468,6 +457,8 @@ def write_report(out_dir, infos: dict, steps: dict | None, stopped: dict | None,
       stopped: {(tol m, consecutive): per-episode record where that §8.2 rule stops} (Fig. 9),
         or None.
       oriented: {method: {degrees: per-episode info}} of Table 1, or None.
+      categories: (N,) str, each episode's scene category, for the bar per category
+        (`models.bar_by_category`, report.json's "bar"), or None (no such rows).
 
     Returns:
       {figure name: its JSON dict} ("fig8", "fig9", "fig11", "fig12", "fig13", "table1" where
@@ -488,8 +479,9 @@ def write_report(out_dir, infos: dict, steps: dict | None, stopped: dict | None,
         figures["table1"] = table1(oriented)
     for name, d in figures.items():
         write_atomic(out / f"{name}.json", (json.dumps(d, indent=1) + "\n").encode())
+    bar = [] if categories is None else bar_by_category(infos, categories)
     write_atomic(out / "report.json", (json.dumps(
-        {"rows": report_rows(infos, steps, stopped)}, indent=1) + "\n").encode())
+        {"rows": report_rows(infos, steps, stopped), "bar": bar}, indent=1) + "\n").encode())
     plot_all(out)
     write_atomic(out / "report.md", render_report(out).encode())
     return figures
