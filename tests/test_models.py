@@ -15,6 +15,7 @@ from agents.evaluation.evaluate import run_eval
 from agents.evaluation.models import (
     CATEGORY_GAP_BAR,
     bar_by_category,
+    bound_by_vantage,
     efficiency,
     model_summary,
 )
@@ -171,6 +172,22 @@ def test_bar_per_category_is_numpy_medians_with_the_issues_thresholds():
     assert bar_by_category({"array": infos["array"]}, cats) == []
 
 
+def test_bound_by_vantage_points_is_numpy_medians_at_fig8s_columns():
+    rng = np.random.default_rng(1)
+    n, t = 20, 8
+    steps = {"vantage_points": np.tile(np.arange(1, t + 1), (n, 1)),
+             "error": rng.uniform(0.0, 0.3, (n, t)), "crlb": rng.uniform(0.0, 0.3, (n, t)),
+             "crlb_delta": rng.uniform(0.0, 0.3, (n, t))}
+    steps["crlb"][:, 2] = np.inf  # three vantage points that leave an axis free
+    got = bound_by_vantage(steps)
+    assert got["vantage_points"] == list(range(3, t + 1)) and got["n"] == n
+    np.testing.assert_allclose(got["median_error_m"], np.median(steps["error"][:, 2:], 0))
+    np.testing.assert_allclose(got["median_crlb_delta_m"],
+                               np.median(steps["crlb_delta"][:, 2:], 0))
+    assert got["median_crlb_m"][0] is None
+    np.testing.assert_allclose(got["median_crlb_m"][1:], np.median(steps["crlb"][:, 3:], 0))
+
+
 # --- end to end: both models in one report --------------------------------------------------
 
 SMOKE = ["env.max_vantage_points=10", "train.hidden=[16, 16]"]
@@ -206,6 +223,9 @@ def test_compare_model_puts_both_models_and_every_category_in_one_report(two_mod
     assert "## Two ranging models: gaussian beside channel" in md
     for cat in ("pooled", "los_scattered", "nlos_one_pile"):
         assert sum(line.startswith(f"| {cat} |") for line in md.splitlines()) == 2
+    assert "### RFusion's error against the bound by vantage points, gaussian / channel" in md
+    bound = json.loads((out / "report.json").read_text())["bound_by_vantage"]
+    assert bound["median_error_m"][0] == pytest.approx(np.median(ep["rfusion_steps.error"][:, 2]))
     bar = json.loads((out / "channel" / "report.json").read_text())["bar"]
     assert [b["category"] for b in bar] == ["pooled", "los_scattered", "nlos_one_pile"]
     alone = tmp_path / "json_only"

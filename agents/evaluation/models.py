@@ -46,6 +46,21 @@ def model_summary(info: dict) -> dict:
             "efficiency_delta": _finite(np.median(efficiency(info["crlb_delta"], err)))}
 
 
+def bound_by_vantage(steps: dict) -> dict:
+    """RFusion's stopping-free rollouts (`run_eval`'s steps, (N, T) arrays) at 3-13 vantage
+    points, as Fig. 8: the median error beside the median bound of the vantage points so far
+    (`env.info`'s "crlb", "crlb_delta"; None where not finite), so that the error after n
+    vantage points reads as geometry or estimator."""
+    vps = steps["vantage_points"][0]
+    ns = [int(n) for n in vps if 3 <= n <= 13]
+    cols = [int(np.flatnonzero(vps == n)[0]) for n in ns]
+    return {"vantage_points": ns, "n": int(steps["error"].shape[0]),
+            "median_error_m": [float(np.median(steps["error"][:, c])) for c in cols],
+            "median_crlb_m": [_finite(np.median(steps["crlb"][:, c])) for c in cols],
+            "median_crlb_delta_m": [_finite(np.median(steps["crlb_delta"][:, c]))
+                                    for c in cols]}
+
+
 def _median_ratio(x, y) -> float:
     return float(np.median(x) / np.median(y))
 
@@ -153,7 +168,16 @@ def model_lines(summary: dict, report: dict, compared: tuple[dict, dict] | None 
     if report.get("bar"):
         lines += ["", f"## The bar per scene category ({model} model)", "", _BAR_NOTE, "",
                   *_bar_table(report["bar"])]
+    mine = report.get("bound_by_vantage")
     if compared is None:
+        if mine:
+            lines += ["", f"### RFusion's error against the bound by vantage points ({model} "
+                      "model; no stopping rule, as Fig. 8)", "",
+                      "| vantage points | median error | median CRLB(δ) | median CRLB |",
+                      "|---|---|---|---|"]
+            lines += [f"| {n} | {fmt(e, 'cm')} | {_bound(d)} | {_bound(b)} |" for n, e, d, b in
+                      zip(mine["vantage_points"], mine["median_error_m"],
+                          mine["median_crlb_delta_m"], mine["median_crlb_m"])]
         return lines
     other, other_report = compared
     where = summary["compare"]["dir"]
@@ -195,4 +219,18 @@ def model_lines(summary: dict, report: dict, compared: tuple[dict, dict] | None 
                          f"{_ci(b['error_gap_m'], b['error_gap_ci95'], 'cm')} | {gap_c} | "
                          f"{_ci(b['travel_ratio'], b['travel_ratio_ci95'], '×')} | {ratio_c} | "
                          f"{met} |")
+    theirs_v = other_report.get("bound_by_vantage")
+    if mine and theirs_v:
+        lines += ["", f"### RFusion's error against the bound by vantage points, {model} / {cm} "
+                  "(no stopping rule, as Fig. 8)", "",
+                  "| vantage points | median error | median CRLB(δ) | median CRLB |",
+                  "|---|---|---|---|"]
+        at = {n: i for i, n in enumerate(theirs_v["vantage_points"])}
+        for i, n in enumerate(mine["vantage_points"]):
+            j = at.get(n)
+
+            def two(key, f, i=i, j=j):
+                return f"{f(mine[key][i])} / " + ("–" if j is None else f(theirs_v[key][j]))
+            lines.append(f"| {n} | {two('median_error_m', lambda v: fmt(v, 'cm'))} | "
+                         f"{two('median_crlb_delta_m', _bound)} | {two('median_crlb_m', _bound)} |")
     return lines

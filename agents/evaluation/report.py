@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from agents.evaluation.models import bar_by_category, model_lines
+from agents.evaluation.models import bar_by_category, bound_by_vantage, model_lines
 from agents.evaluation.paper import (
     FIG10_ERRORS,
     RETRIEVAL,
@@ -481,7 +481,9 @@ def write_report(out_dir, infos: dict, steps: dict | None, stopped: dict | None,
         write_atomic(out / f"{name}.json", (json.dumps(d, indent=1) + "\n").encode())
     bar = [] if categories is None else bar_by_category(infos, categories)
     write_atomic(out / "report.json", (json.dumps(
-        {"rows": report_rows(infos, steps, stopped), "bar": bar}, indent=1) + "\n").encode())
+        {"rows": report_rows(infos, steps, stopped), "bar": bar, "bound_by_vantage": (
+            bound_by_vantage(steps) if steps is not None and "crlb" in steps else None)},
+        indent=1) + "\n").encode())
     plot_all(out)
     write_atomic(out / "report.md", render_report(out).encode())
     return figures
