@@ -27,6 +27,18 @@ def test_eval_refuses_an_unknown_method(tmp_path):
     assert len(out.stderr.strip().splitlines()) == 1
 
 
+def test_eval_refuses_comparing_a_model_with_itself_in_one_line(tmp_path):
+    for extra, said in ((["--compare-model", "gaussian"], "already has rf.model = gaussian"),
+                        (["--compare-policy", str(ROOT / "checkpoints/policy.msgpack")],
+                         "needs --compare-model")):
+        out = subprocess.run([sys.executable, str(ROOT / "rfusion_cli.py"), "eval", *extra,
+                              "--out", str(tmp_path / "o")], capture_output=True, text=True,
+                             cwd=ROOT, timeout=600)
+        assert out.returncode == 2 and said in out.stderr
+        assert len(out.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()
+
+
 PACKAGES = ("rfusion_jax", "envs", "agents", "hardware")
 
 
