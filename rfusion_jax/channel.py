@@ -45,6 +45,12 @@ from rfusion_jax.types import RangeReading, Scene
 _EPS = 1e-12
 _MIRROR = (1.0, 1.0, -1.0)  # the image in the table plane z = 0 (no device array at import)
 _SEED = 17  # of the per-scene hashes (issue 17)
+# The last 3 mm of the direct path before the tag are the tag's own mounting, not a crossing of
+# its item: `envs.scenes.tags.surface_tag` sets a tag 1 mm inside its item (for the camera's
+# occlusion test), i.e. up to 3 mm of path at incidences up to 70°. Counted as a chord, that
+# inset alone cost a tag facing the antenna on a metal item (α = 1000 Np/m) a factor e^{-1}
+# per way; a tag on the item's far side still sees the whole crossing, less 3 mm.
+TAG_SKIN = 0.003  # m
 
 
 def _hash_key(values: jax.Array, salt: int) -> jax.Array:
@@ -86,11 +92,14 @@ def _fresnel_offsets(a: jax.Array, p: jax.Array, centres: jax.Array, wavelength:
     """(M, 5, 3): for each slot, the offsets of five lines parallel to a → p that sample the
     first Fresnel zone at the slot's projection on it: the line itself and four at r_F / √2
     along two normals (an equal-area sampling of the zone's disc),
-    r_F = √(λ d₁ d₂ / (d₁ + d₂))."""
+    r_F = √(λ d₁ d₂ / (d₁ + d₂)). The zone is a far-field notion: where the slot projects within
+    λ/2π of either end (the reactive near field, where the item a tag sits on detunes it rather
+    than shadowing it), only the line itself is sampled."""
     length = jnp.maximum(safe_norm(p - a), _EPS)
     u = (p - a) / length
     t = jnp.clip((centres - a) @ u / length, 0.0, 1.0)
-    rho = jnp.sqrt(wavelength * t * (1.0 - t) * length / 2.0)
+    near = jnp.minimum(t, 1.0 - t) * length < wavelength / (2.0 * jnp.pi)
+    rho = jnp.where(near, 0.0, jnp.sqrt(wavelength * t * (1.0 - t) * length / 2.0))
     helper = jnp.where(jnp.abs(u[2]) < 0.9, jnp.array([0.0, 0.0, 1.0]), jnp.array([1.0, 0.0,
                                                                                    0.0]))
     e1 = jnp.cross(u, helper)
@@ -104,10 +113,12 @@ def fresnel_transmission(freqs: jax.Array, a: jax.Array, p: jax.Array, scene: Sc
                          material: jax.Array) -> jax.Array:
     """(K,) complex transmission of the direct path a → p through the scene's items: per slot,
     the mean over the zone's five sample lines (`_fresnel_offsets`) of
-    exp(−(α + j ω (n − 1)) ℓ), ℓ the line's chord through the slot; the product over slots.
-    An item narrower than the zone (a soda can against 9-17 cm) blocks only some lines."""
+    exp(−(α + j ω (n − 1)) ℓ), ℓ the line's chord through the slot up to `TAG_SKIN` short of
+    the tag; the product over slots. An item narrower than the zone (a soda can against
+    9-17 cm) blocks only some lines."""
     offsets = _fresnel_offsets(a, p, scene.pos, C / jnp.mean(freqs))        # (M, 5, 3)
-    chords = jax.vmap(lambda o: slot_chords(scene, a + o, p + o), in_axes=1, out_axes=1)(
+    end = p - TAG_SKIN * (p - a) / jnp.maximum(safe_norm(p - a), _EPS)
+    chords = jax.vmap(lambda o: slot_chords(scene, a + o, end + o), in_axes=1, out_axes=1)(
         offsets)                                                              # (M, 5)
     index, loss = material[:, 0], material[:, 1]
     gamma = loss[None, :] + 1j * (2.0 * jnp.pi / C) * freqs[:, None] * (index[None, :] - 1.0)

@@ -10,7 +10,12 @@ import numpy as np
 import pytest
 from scipy.stats import spearmanr
 
-from rfusion_jax.channel import channel_reading, round_trip_channel, slab_reflection
+from rfusion_jax.channel import (
+    channel_reading,
+    fresnel_transmission,
+    round_trip_channel,
+    slab_reflection,
+)
 from rfusion_jax.config import config_from_dict
 from rfusion_jax.tof import C, crlb_position, estimate_round_trip, hop_frequencies
 from rfusion_jax.types import GEOM_BOX, Scene
@@ -104,6 +109,20 @@ def test_a_slab_over_the_tag_adds_its_excess_optical_path():
         excess = sum(0.58 * 0.03 * d / (0.45 - 0.001) for d in dist)
         assert bool(r.valid)
         assert float(r.round_trip) - sum(dist) == pytest.approx(excess, abs=1e-3)
+
+
+@pytest.mark.parametrize("x", [-0.2, 0.0, 0.15, 0.3])
+def test_a_tag_on_a_metal_item_is_blocked_by_it_only_from_its_far_side(x):
+    """A tag 1 mm inside its item's surface (`envs.scenes.tags.surface_tag`): on the face
+    towards the antennas its own item, metal, does not block it (that inset was a chord of
+    e^{-1} per way); on the far face, the item's 2 cm of metal do."""
+    box = _scene([((0.05, 0.03, 0.01), (0.0, 0.0, 0.01))], table=False)
+    metal = jnp.array([[1.0, 1000.0]])
+    freqs = jnp.asarray(hop_frequencies(QUIET.channel), jnp.float32)
+    a = jnp.array([x, 0.1, 0.45])
+    near, far = jnp.array([0.02, 0.0, 0.019]), jnp.array([0.02, 0.0, 0.001])
+    assert np.abs(np.asarray(fresnel_transmission(freqs, a, near, box, metal))).min() > 0.99
+    assert np.abs(np.asarray(fresnel_transmission(freqs, a, far, box, metal))).max() < 1e-3
 
 
 @pytest.mark.parametrize("height", [0.02, 0.08, 0.15, 0.25])

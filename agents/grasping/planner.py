@@ -17,7 +17,6 @@ and is pure: callers jit and vmap.
 
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import chex
@@ -294,7 +293,7 @@ def across_angle(angles: jax.Array, chords: jax.Array, bounded: jax.Array):
 # The strip fits of `refine_grasp` use the lines within this of the shortest one: those cross a
 # cover's two long sides (through its middle, every line within atan(length / width) >= 59° of
 # across does, for the 10-25 cm covers), where lines along it would end on its short ends.
-FIT_HALF_WIDTH = math.radians(30.0)
+FIT_HALF_WIDTH = jnp.pi / 6  # 30° (a float: no device array at import)
 
 
 def near_shortest(angles: jax.Array, lengths: jax.Array, ok: jax.Array):
