@@ -31,9 +31,10 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
 # Test files by their measured time on 2 cores, the longest first. `--dist loadfile` hands files
 # to the workers in collection order (`--no-loadscope-reorder`; xdist would otherwise sort them by
 # their number of tests), so no long file starts last while the other worker idles.
-LONGEST_FIRST = ("test_dqn.py", "test_evaluate.py", "test_search.py", "test_reliability_soak.py",
-                 "test_cli.py", "test_grasp.py", "test_sweep.py", "test_gymnasium.py",
-                 "test_hardware_safety.py", "test_retrieval.py", "test_scenes.py")
+LONGEST_FIRST = ("test_dqn.py", "test_evaluate.py", "test_models.py", "test_search.py",
+                 "test_reliability_soak.py", "test_cli.py", "test_grasp.py", "test_sweep.py",
+                 "test_gymnasium.py", "test_hardware_safety.py", "test_retrieval.py",
+                 "test_scenes.py")
 
 
 def pytest_collection_modifyitems(items):
