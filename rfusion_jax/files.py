@@ -63,14 +63,19 @@ def git_commit() -> str:
 
 def read_npz(path: str | Path) -> dict[str, np.ndarray]:
     """Every array of an `.npz`, without pickle. Raises FileNotFoundError, or ValueError with
-    one line saying why for anything else the archive, zlib or numpy's reader refuses."""
+    one line saying why for anything else the archive, zlib or numpy's reader refuses, and for
+    a member that is not a `.npy` array (numpy hands such a member back as raw bytes)."""
     try:
         with np.load(path, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
+            arrays = {k: z[k] for k in z.files}
     except FileNotFoundError:
         raise
     except Exception as e:  # zipfile, zlib, numpy's header parser and the OS raise many types
         raise ValueError(f"not a readable .npz ({type(e).__name__}: {one_line(e)})") from None
+    for k, v in arrays.items():
+        if not isinstance(v, np.ndarray):
+            raise ValueError(f"not a readable .npz (member {k!r} is not a .npy array)")
+    return arrays
 
 
 def write_atomic(path: str | Path, data: bytes) -> Path:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from reliability import CORRUPTIONS, OUTCOMES, corrupt, dump_outcomes, loads_intact_or_refuses
 
@@ -27,7 +27,7 @@ from agents.search.dqn import load_policy
 from envs.scenes import BANK_ARRAYS, BankError, load_bank
 from hardware.recording import Recorder, SessionError, encode, read_session
 from rfusion_jax.config import ConfigError, load_config, to_dict
-from rfusion_jax.files import with_checksum
+from rfusion_jax.files import read_npz, with_checksum
 
 ROOT = Path(__file__).resolve().parents[1]
 POLICY = ROOT / "checkpoints" / "policy.msgpack"
@@ -348,12 +348,25 @@ def test_corrupted_results_json_renders_or_raises_report_error(tmp_path, results
 
 @FUZZ
 @given(corruption=CORRUPTIONS)
+@example(corruption=("zero", (0.7262546578127324, 14)))  # a fresh clone's CI-like run drew it
 def test_corrupted_episodes_npz_reads_intact_or_raises_report_error(tmp_path, results,
                                                                     corruption):
     src, _, arrays = results
     _fuzz(tmp_path, "episodes.npz", (src / "retrieval" / "episodes.npz").read_bytes(),
           corruption, "episodes.npz", read_retrieval_episodes, ReportError,
           lambda got: _leaves_equal(got, arrays))
+
+
+def test_an_npz_member_that_is_not_an_array_is_refused_naming_it(tmp_path):
+    """numpy's `load` hands back a member without the .npy format as raw bytes; `read_npz`
+    refuses it, so no loader meets a `bytes` where it expects an array."""
+    import zipfile
+    path = tmp_path / "odd.npz"
+    np.savez(path, good=np.arange(3))
+    with zipfile.ZipFile(path, "a") as z:
+        z.writestr("notes", b"not an array")
+    with pytest.raises(ValueError, match="member 'notes' is not a .npy array"):
+        read_npz(path)
 
 
 def test_summary_of_wrong_types_is_refused_naming_the_field(tmp_path, results):
