@@ -193,41 +193,31 @@ def test_bound_by_vantage_points_is_numpy_medians_at_fig8s_columns():
 SMOKE = ["env.max_vantage_points=10", "train.hidden=[16, 16]"]
 
 
-@pytest.fixture(scope="module")
-def two_models(tmp_path_factory):
-    d = tmp_path_factory.mktemp("models")
+def test_compare_model_evaluates_the_same_episodes_under_both_models_in_one_report(tmp_path):
+    """`--compare-model` end to end, on the array scan alone (two compiles, where every method
+    would take the suite two minutes): the same episodes and keys under the channel model in
+    OUT/channel, each model's own summary, and one report rendered from the JSON files alone.
+    The bar per category and the bound by vantage points are checked against numpy above."""
     cfg = load_config(ROOT / "configs/smoke.yaml", SMOKE)
     net = QNetwork(75, (16, 16))
-    params = net.init(jax.random.PRNGKey(0), jnp.zeros((1, OBS_SIZE)))
-    policy = save_policy(d / "p.msgpack", net, params, cfg, 0)
-    result = run_eval(policy, BANKS, ["rfusion", "array"], 2, d / "out", orientation_scenes=0,
-                      episodes=2, compare_model="channel")
-    return d / "out", result
-
-
-@pytest.mark.slow
-def test_compare_model_puts_both_models_and_every_category_in_one_report(two_models, tmp_path):
-    out, result = two_models
+    policy = save_policy(tmp_path / "p.msgpack", net,
+                         net.init(jax.random.PRNGKey(0), jnp.zeros((1, OBS_SIZE))), cfg, 0)
+    out = tmp_path / "out"
+    result = run_eval(policy, BANKS, ["array"], 2, out, orientation_scenes=0, episodes=2,
+                      compare_model="channel")
     assert result["rf_model"] == "gaussian" and result["compare"]["model"] == "channel"
     other = json.loads((out / "channel" / "summary.json").read_text())
     assert other["rf_model"] == "channel" and other["overrides"][-1] == "rf.model=channel"
     ep, ep_c = np.load(out / "episodes.npz"), np.load(out / "channel" / "episodes.npz")
-    np.testing.assert_array_equal(ep["rfusion.start_wrist"], ep_c["rfusion.start_wrist"])
+    np.testing.assert_array_equal(ep["array.start_wrist"], ep_c["array.start_wrist"])
+    assert not np.array_equal(ep["array.error"], ep_c["array.error"])  # other readings
     for res, e in ((result, ep), (other, ep_c)):
-        for m in ("rfusion", "array"):
-            r = res["methods"][m]
-            assert r["moves"] == int(e[f"{m}.moves"].sum())
-            bound = np.median(e[f"{m}.crlb"])  # inf: an untrained policy may never move
-            assert r["median_crlb_m"] == (pytest.approx(bound) if np.isfinite(bound) else None)
+        r = res["methods"]["array"]
+        assert r["moves"] == int(e["array.moves"].sum())
+        bound = np.median(e["array.crlb"])
+        assert r["median_crlb_m"] == (pytest.approx(bound) if np.isfinite(bound) else None)
     md = (out / "report.md").read_text()
     assert "## Two ranging models: gaussian beside channel" in md
-    for cat in ("pooled", "los_scattered", "nlos_one_pile"):
-        assert sum(line.startswith(f"| {cat} |") for line in md.splitlines()) == 2
-    assert "### RFusion's error against the bound by vantage points, gaussian / channel" in md
-    bound = json.loads((out / "report.json").read_text())["bound_by_vantage"]
-    assert bound["median_error_m"][0] == pytest.approx(np.median(ep["rfusion_steps.error"][:, 2]))
-    bar = json.loads((out / "channel" / "report.json").read_text())["bar"]
-    assert [b["category"] for b in bar] == ["pooled", "los_scattered", "nlos_one_pile"]
     alone = tmp_path / "json_only"
     (alone / "channel").mkdir(parents=True)
     for f in [*out.glob("*"), *(out / "channel").glob("*")]:
