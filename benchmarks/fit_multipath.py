@@ -22,6 +22,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from rf_correlation import spread  # benchmarks/: the script's own folder
 
 from envs.scenes.banks import load_bank
 from envs.search import antennas, range_with_rotation
@@ -54,14 +55,6 @@ def errors(cfg, bank_name: str, readings: int, seed: int) -> np.ndarray:
     return np.asarray(err, np.float64)[np.asarray(valid)]
 
 
-def summary(err: np.ndarray) -> dict:
-    med = float(np.median(err))
-    dev = np.abs(err - med)
-    return {"readings": int(err.size), "median_cm": round(100 * med, 2),
-            "p90_cm": round(100 * float(np.percentile(dev, 90)), 2),
-            "p99_cm": round(100 * float(np.percentile(dev, 99)), 2)}
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scales", default="0.1,0.2,0.3,0.4")
@@ -76,7 +69,7 @@ def main() -> None:
                           ["rf.model=channel", f"channel.multipath_scale={scale}"])
         los = np.concatenate([errors(cfg, b, args.readings, args.seed) for b in LOS])
         nlos = np.concatenate([errors(cfg, b, args.readings, args.seed) for b in NLOS])
-        rows.append({"scale": scale, "los": summary(los), "nlos": summary(nlos),
+        rows.append({"scale": scale, "los": spread(los), "nlos": spread(nlos),
                      "valid_fraction_los": round(los.size / (len(LOS) * args.readings), 3)})
         print(json.dumps(rows[-1]), flush=True)
     p90 = np.array([r["los"]["p90_cm"] for r in rows]) / 100
