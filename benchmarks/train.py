@@ -3,8 +3,10 @@
     python benchmarks/train.py [--config configs/train.yaml] [--set KEY=VALUE ...]
                                [--iterations 200] [--out FILE]
     python benchmarks/train.py --to-bar [--check-interval 500] [--stop-at-bar]
-                               [--save-policy FILE] [--save-last FILE] [--out FILE]
-    python benchmarks/train.py --policy checkpoints/policy.msgpack [--out FILE]
+                               [--confirm-seeds 2,3] [--save-policy FILE] [--save-holding FILE]
+                               [--save-last FILE] [--out FILE]
+    python benchmarks/train.py --policy checkpoints/policy.msgpack [--confirm-seeds 2,3]
+                               [--out FILE]
 
 Throughput: compile time of `init` and of one chunk of `--iterations` training iterations
 (jit of the whole scan: acting, auto-resetting environments, replay, updates), then the
@@ -17,7 +19,10 @@ travel is at least 1.9x the policy's and the policy's median error is within 0.5
 array's. Its four programs (init, a chunk, the greedy check, the array scan) compile side by
 side in threads, and training starts as soon as the first two are ready. It reports the first
 iteration and the wall time at which the bar was met, or null; wall times count from this
-script's start, imports and compilation included.
+script's start, imports and compilation included. With `--confirm-seeds`, every check also runs
+the same episodes under those seeds' keys (other start poses and noise; `agents.search.bar.draws`,
+one program for all draws), and a policy *holds* when it meets the bar on every draw: the bar's
+own draw alone can be passed by luck, which checking every 500 iterations makes likelier.
 
 With `--policy FILE` it only checks a saved policy against the bar on the same episodes and
 keys (no training, no timing). Prints one JSON object (and writes it to `--out`).
@@ -40,7 +45,7 @@ from agents.search.bar import (
     BAR_KEY_SEED,
     array_medians,
     bar_evaluator,
-    bar_point,
+    bar_points,
     bar_tasks,
     greedy_medians,
 )
@@ -52,7 +57,7 @@ from rfusion_jax.config import config_hash, load_config
 from rfusion_jax.files import git_commit, repo_relative
 
 ROOT = Path(__file__).resolve().parents[1]
-OUTPUT_FLAGS = ("--out", "--save-policy", "--save-last")
+OUTPUT_FLAGS = ("--out", "--save-policy", "--save-holding", "--save-last")
 
 
 def main(argv=None) -> dict:
@@ -68,13 +73,18 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", type=Path)
     ap.add_argument("--save-policy", type=Path,
                     help="with --to-bar: write the first policy that meets the bar here")
+    ap.add_argument("--save-holding", type=Path,
+                    help="with --to-bar --confirm-seeds: write the first policy that meets the "
+                         "bar on every draw here")
+    ap.add_argument("--confirm-seeds", type=_seeds, default=(),
+                    help="comma-separated seeds of further draws of the bar's episodes")
     ap.add_argument("--save-last", type=Path,
                     help="with --to-bar: write the policy of the last chunk trained here")
     ap.add_argument("--stop-at-bar", action="store_true",
                     help="with --to-bar: stop at the first chunk that meets the bar")
     args = ap.parse_args(argv)
     if args.policy:
-        return _emit(check_policy(args.policy), args.out)
+        return _emit(check_policy(args.policy, args.confirm_seeds), args.out)
     cfg = load_config(args.config, args.overrides)
     bank = load_bank(ROOT / "data/train.npz")
     train = make_train(cfg, bank.tasks(*bank.episodes()))
@@ -89,8 +99,11 @@ def main(argv=None) -> dict:
         if args.check_interval < 1 or cfg.train.iterations % args.check_interval:
             raise SystemExit(f"--check-interval {args.check_interval}: must be at least 1 and "
                              f"divide train.iterations = {cfg.train.iterations}")
+        if args.save_holding and not args.confirm_seeds:
+            raise SystemExit("--save-holding: needs --confirm-seeds (the draws to hold on)")
         return _emit({**head, **to_bar(cfg, train, key, args.check_interval, args.save_policy,
-                                       args.stop_at_bar, args.save_last)}, args.out)
+                                       args.stop_at_bar, args.save_last, args.confirm_seeds,
+                                       args.save_holding)}, args.out)
     start = time.perf_counter()
     init = jax.jit(train.init).lower(key).compile()
     init_compile = time.perf_counter() - start
@@ -109,6 +122,17 @@ def main(argv=None) -> dict:
               "iterations_per_s": round(n / seconds, 2)}, args.out)
 
 
+def _seeds(text: str) -> tuple[int, ...]:
+    try:
+        seeds = tuple(int(s) for s in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: not comma-separated integers") from None
+    if BAR_KEY_SEED in seeds or len(set(seeds)) < len(seeds):
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: the seeds must differ from each other and from the bar's {BAR_KEY_SEED}")
+    return seeds
+
+
 def _command(argv) -> str:
     """This run's command line, with its output files written as FILE (no machine's paths)."""
     out = [a if i == 0 or argv[i - 1] not in OUTPUT_FLAGS else "FILE" for i, a in enumerate(argv)]
@@ -123,26 +147,34 @@ def _emit(result: dict, out: Path | None) -> dict:
     return result
 
 
-def check_policy(path: Path) -> dict:
-    """A saved policy against the bar, in the environment of its own config."""
+def check_policy(path: Path, confirm_seeds: tuple[int, ...] = ()) -> dict:
+    """A saved policy against the bar, in the environment of its own config, on the bar's draw
+    and on each of `confirm_seeds`."""
     cfg, network, params, header = load_policy(path)
-    env, tasks, k_eval = SearchEnv(cfg), bar_tasks(), jax.random.PRNGKey(BAR_KEY_SEED)
-    array = array_medians(env, tasks, k_eval)
+    env, tasks, seeds = SearchEnv(cfg), bar_tasks(), (BAR_KEY_SEED, *confirm_seeds)
+    array = array_medians(env, tasks, seeds)
     return {"device": jax.devices()[0].device_kind, "backend": jax.default_backend(),
             "policy": repo_relative(path), "policy_iteration": header.get("iteration"),
-            "config_hash": config_hash(cfg), "array_median_error_m": array[0],
-            "array_median_travel_m": array[1],
-            **bar_evaluator(env, network, tasks, k_eval, array)(params)}
+            "config_hash": config_hash(cfg), "seeds": seeds, **_array_fields(array),
+            **bar_evaluator(env, network, tasks, array, seeds)(params)}
+
+
+def _array_fields(array: list[tuple[float, float]]) -> dict:
+    """The array scan's medians on the bar's draw, and on every draw where there are more."""
+    out = {"array_median_error_m": array[0][0], "array_median_travel_m": array[0][1]}
+    return out if len(array) == 1 else {**out, "array_by_draw": array}
 
 
 def to_bar(cfg, train, key, check_interval: int, save_to: Path | None = None,
-           stop_at_bar: bool = False, save_last: Path | None = None) -> dict:
+           stop_at_bar: bool = False, save_last: Path | None = None,
+           confirm_seeds: tuple[int, ...] = (), save_holding: Path | None = None) -> dict:
     """Train from scratch in chunks of `check_interval` iterations; check the greedy policy
-    against the array scan after each; the first policy that meets the bar is written to
-    `save_to` (if given), and training ends there if `stop_at_bar`; the last chunk's policy is
-    written to `save_last` (if given)."""
+    against the array scan after each, on the bar's draw and on each of `confirm_seeds`; the
+    first policy that meets the bar (on its own draw) is written to `save_to` (if given), and
+    training ends there if `stop_at_bar`; the first that holds on every draw is written to
+    `save_holding`, and the last chunk's policy to `save_last` (if given)."""
     require_array_scan(cfg)  # refused before the compiles, not after them
-    tasks, k_eval = bar_tasks(), jax.random.PRNGKey(BAR_KEY_SEED)
+    tasks, seeds = bar_tasks(), (BAR_KEY_SEED, *confirm_seeds)
     env = SearchEnv(cfg)  # the deployed stopping rule, `localize.stop_*`
     like = jax.eval_shape(train.init, key)
     pool = ThreadPoolExecutor(4)
@@ -157,13 +189,13 @@ def to_bar(cfg, train, key, check_interval: int, save_to: Path | None = None,
     init = job("init", lambda: jax.jit(train.init).lower(key).compile())
     run = job("chunk", lambda: jax.jit(train.run, static_argnums=1).lower(like, check_interval)
               .compile())
-    medians_of = job("check", greedy_medians, env, train.network, tasks, k_eval, like.params)
-    array = job("array", array_medians, env, tasks, k_eval)
+    medians_of = job("check", greedy_medians, env, train.network, tasks, seeds, like.params)
+    array = job("array", array_medians, env, tasks, seeds)
     carry, run = init.result()(key), run.result()
-    curve, met = [], None
+    curve, met, held = [], None, None
     for it in range(check_interval, cfg.train.iterations + 1, check_interval):
         carry, _ = jax.block_until_ready(run(carry))
-        point = bar_point(*medians_of.result()(carry.params), array.result())
+        point = bar_points(medians_of.result()(carry.params), array.result())
         curve.append({"iteration": it, "wall_s": round(time.perf_counter() - START, 1), **point})
         print(json.dumps(curve[-1]), file=sys.stderr, flush=True)  # survives a timeout
         extra = {"trained_by": "benchmarks/train.py --to-bar", "bar": curve[-1]}
@@ -171,14 +203,18 @@ def to_bar(cfg, train, key, check_interval: int, save_to: Path | None = None,
             met = curve[-1]
             if save_to:
                 save_policy(save_to, train.network, carry.params, cfg, it, extra)
-            if stop_at_bar:
-                break
+        if point.get("holds") and held is None:
+            held = curve[-1]
+            if save_holding:
+                save_policy(save_holding, train.network, carry.params, cfg, it, extra)
+        if stop_at_bar and met is not None:
+            break
     if save_last:
         save_policy(save_last, train.network, carry.params, cfg, it, extra)
     pool.shutdown()
-    return {"check_interval": check_interval, "ready_at_s": ready,
-            "array_median_error_m": array.result()[0],
-            "array_median_travel_m": array.result()[1], "curve": curve, "bar_met_at": met}
+    return {"check_interval": check_interval, "seeds": seeds, "ready_at_s": ready,
+            **_array_fields(array.result()), "curve": curve, "bar_met_at": met,
+            **({"holds_at": held} if confirm_seeds else {})}
 
 
 if __name__ == "__main__":

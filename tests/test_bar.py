@@ -17,23 +17,29 @@ from rfusion_jax.config import load_config
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_one_compile_checks_every_policy_and_agrees_with_evaluating_each(monkeypatch):
+def test_one_compile_checks_every_policy_on_every_draw_and_agrees_with_evaluating_each(
+        monkeypatch):
     cfg = load_config(ROOT / "configs/smoke.yaml",
                       ["env.max_vantage_points=10", "train.hidden=[32, 32]"])
     env, network = SearchEnv(cfg), QNetwork(75, (32, 32))
-    tasks, key = bar.bar_tasks(per_bank=2), jax.random.PRNGKey(bar.BAR_KEY_SEED)
+    tasks, seeds = bar.bar_tasks(per_bank=2), (bar.BAR_KEY_SEED, 7)
     traces = []
     infos = bar.greedy_infos
     monkeypatch.setattr(bar, "greedy_infos", lambda *a: traces.append(1) or infos(*a))
-    array = (0.02, 3.0)
-    point = bar.bar_evaluator(env, network, tasks, key, array)
+    arrays = [(0.02, 3.0), (0.03, 2.5)]
+    point = bar.bar_evaluator(env, network, tasks, arrays, seeds)
     params = [network.init(jax.random.PRNGKey(s), jnp.zeros((1, OBS_SIZE))) for s in (0, 1)]
     points = [point(p) for p in params]
-    assert len(traces) == 1  # the second policy reuses the first one's program
-    info = evaluate(env, greedy_episode(env, greedy_policy(network, params[1])), tasks, key)
-    error, travel = float(np.median(info["error"])), float(np.median(info["travelled"]))
-    assert points[1]["median_error_m"] == pytest.approx(error, abs=1e-6)
-    assert points[1]["median_travel_m"] == pytest.approx(travel, abs=1e-6)
-    assert points[1]["travel_ratio"] == pytest.approx(array[1] / travel, rel=1e-6)
-    assert points[1]["bar_met"] == (array[1] / travel >= bar.TRAVEL_RATIO_BAR
-                                    and error - array[0] <= bar.ERROR_GAP_BAR)
+    assert len(traces) == 1  # the second policy reuses the first one's program, both draws
+    episode = greedy_episode(env, greedy_policy(network, params[1]))
+    for draw, seed, array in zip(points[1]["draws"], seeds, arrays, strict=True):
+        info = evaluate(env, episode, tasks, jax.random.PRNGKey(seed))
+        error, travel = float(np.median(info["error"])), float(np.median(info["travelled"]))
+        # one batch of both draws against a batch per draw: float32 rounding may differ
+        assert draw["median_error_m"] == pytest.approx(error, abs=1e-4)
+        assert draw["median_travel_m"] == pytest.approx(travel, abs=1e-4)
+        assert draw["travel_ratio"] == pytest.approx(array[1] / travel, rel=1e-6)
+        assert draw["bar_met"] == (array[1] / travel >= bar.TRAVEL_RATIO_BAR
+                                   and error - array[0] <= bar.ERROR_GAP_BAR)
+    assert points[1]["draws"][0] == {k: points[1][k] for k in points[1]["draws"][0]}
+    assert points[1]["holds"] == all(d["bar_met"] for d in points[1]["draws"])

@@ -8,14 +8,15 @@ and `rfusion sweep` check it with these functions.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from agents.search.baselines import array_scan
-from agents.search.rollout import concatenate, episode_keys, evaluate, greedy_infos
+from agents.search.rollout import concatenate, episode_keys, greedy_infos, paired
 from envs.scenes import load_bank
 from envs.search import SearchEnv, Task
 from rfusion_jax.files import REPO_ROOT
@@ -38,9 +39,27 @@ def medians(info: dict) -> tuple[float, float]:
     return float(np.median(info["error"])), float(np.median(info["travelled"]))
 
 
-def array_medians(env: SearchEnv, tasks: Task, key: jax.Array) -> tuple[float, float]:
-    """The 9-point array scan's median error and travel on the bar's episodes."""
-    return medians(evaluate(env, lambda k, t: array_scan(env, k, t), tasks, key))
+def draws(tasks: Task, seeds: Sequence[int]) -> tuple[Task, jax.Array]:
+    """The bar's episodes once per seed, for one program to run them all: `tasks` repeated
+    `len(seeds)` times, draw d's episode keys `episode_keys(PRNGKey(seeds[d]), n)`. Methods run
+    on the same draw share scenes, start poses and noise; draws differ in poses and noise."""
+    n = jax.tree.leaves(tasks)[0].shape[0]
+    keys = jnp.concatenate([episode_keys(jax.random.PRNGKey(s), n) for s in seeds])
+    return jax.tree.map(lambda x: np.concatenate([x] * len(seeds)), tasks), keys
+
+
+def draw_medians(info: dict, count: int) -> list[tuple[float, float]]:
+    """`medians` of each of the `count` draws that per-episode `info` holds in turn (`draws`)."""
+    return [medians(part) for part in
+            (jax.tree.map(lambda x, d=d: np.split(x, count)[d], info) for d in range(count))]
+
+
+def array_medians(env: SearchEnv, tasks: Task,
+                  seeds: Sequence[int] = (BAR_KEY_SEED,)) -> list[tuple[float, float]]:
+    """The 9-point array scan's median error and travel on the bar's episodes, per draw."""
+    all_tasks, keys = draws(tasks, seeds)
+    info = paired(lambda k, t: env.info(array_scan(env, k, t)), all_tasks, keys)
+    return draw_medians(info, len(seeds))
 
 
 def bar_verdict(error: float, travel: float, array: tuple[float, float]) -> dict:
@@ -51,18 +70,20 @@ def bar_verdict(error: float, travel: float, array: tuple[float, float]) -> dict
             "bar_met": bool(ratio >= TRAVEL_RATIO_BAR and gap <= ERROR_GAP_BAR)}
 
 
-def greedy_medians(env: SearchEnv, network, tasks: Task, key: jax.Array,
-                   params_like=None) -> Callable[[Any], tuple[float, float]]:
-    """params -> (median error, median travel) (m) of the greedy policy of `network` with
-    `params` on `tasks`: one compiled program for every call (the parameters, keys and episodes
-    are its arguments, not constants), so checking a policy after each chunk of training costs
-    no compile. Given `params_like` (the parameters or their shapes), it is compiled here, ahead
-    of the first call (in a thread beside other compiles, say)."""
-    keys = episode_keys(key, jax.tree.leaves(tasks)[0].shape[0])
+def greedy_medians(env: SearchEnv, network, tasks: Task, seeds: Sequence[int] = (BAR_KEY_SEED,),
+                   params_like=None) -> Callable[[Any], list[tuple[float, float]]]:
+    """params -> per draw (`draws` of `seeds`), (median error, median travel) (m) of the greedy
+    policy of `network` with `params` on `tasks`: one compiled program for every call (the
+    parameters, keys and episodes are its arguments, not constants), so checking a policy
+    after each chunk of training costs no compile. Given `params_like` (the parameters or
+    their shapes), it is compiled here, ahead of the first call (in a thread beside other
+    compiles, say)."""
+    all_tasks, keys = draws(tasks, seeds)
     infos = jax.jit(lambda params, keys, tasks: greedy_infos(env, network, params, keys, tasks))
     if params_like is not None:
-        infos = infos.lower(params_like, keys, tasks).compile()
-    return lambda params: medians(jax.tree.map(np.asarray, infos(params, keys, tasks)))
+        infos = infos.lower(params_like, keys, all_tasks).compile()
+    return lambda params: draw_medians(jax.tree.map(np.asarray, infos(params, keys, all_tasks)),
+                                       len(seeds))
 
 
 def bar_point(error: float, travel: float, array: tuple[float, float]) -> dict:
@@ -71,18 +92,30 @@ def bar_point(error: float, travel: float, array: tuple[float, float]) -> dict:
             **bar_verdict(error, travel, array)}
 
 
-def bar_evaluator(env: SearchEnv, network, tasks: Task, key: jax.Array,
-                  array: tuple[float, float]) -> Callable[[Any], dict]:
+def bar_points(medians_by_draw: list[tuple[float, float]],
+               array_by_draw: list[tuple[float, float]]) -> dict:
+    """The first draw's `bar_point` (the bar's own draw), and with more draws, every draw's
+    point under `draws` and `holds`: whether the bar is met on every draw."""
+    points = [bar_point(*m, a) for m, a in zip(medians_by_draw, array_by_draw, strict=True)]
+    if len(points) == 1:
+        return points[0]
+    return {**points[0], "draws": points, "holds": all(p["bar_met"] for p in points)}
+
+
+def bar_evaluator(env: SearchEnv, network, tasks: Task, array: list[tuple[float, float]],
+                  seeds: Sequence[int] = (BAR_KEY_SEED,)) -> Callable[[Any], dict]:
     """params -> the greedy policy of `network` with `params` against the bar, one compile for
     every call (`greedy_medians`).
 
     Args:
       env: the environment (the deployed stopping rule).
       network: the Q-network (`agents.search.dqn.QNetwork`).
-      tasks, key: the bar's episodes (`bar_tasks`) and their keys' key (`BAR_KEY_SEED`).
-      array: the array scan's (median error, median travel) on them (`array_medians`).
+      tasks: the bar's episodes (`bar_tasks`).
+      array: the array scan's (median error, median travel) on them, per draw
+        (`array_medians` of the same `seeds`).
+      seeds: the draws' keys' seeds; the first is the bar's own (`BAR_KEY_SEED`).
     Returns:
-      params -> the policy's median error and travel (m) and its `bar_verdict`.
+      params -> `bar_points`: the policy's median error and travel (m) and its `bar_verdict`.
     """
-    of = greedy_medians(env, network, tasks, key)
-    return lambda params: bar_point(*of(params), array)
+    of = greedy_medians(env, network, tasks, seeds)
+    return lambda params: bar_points(of(params), array)

@@ -215,7 +215,7 @@ def run_group(cfg: Config, traced: list[dict], seeds: int, tasks, eval_tasks,
     train_s = time.perf_counter() - start - compile_s
     progress({"phase": "evaluating", "iteration": t.iterations})
     env, k_eval = SearchEnv(cfg), jax.random.PRNGKey(BAR_KEY_SEED)
-    array = array_medians(env, eval_tasks, k_eval)
+    array = array_medians(env, eval_tasks)[0]  # the bar's draw, BAR_KEY_SEED
     info = evaluate_runs(env, train.network, carry.params, eval_tasks, k_eval)
     results = []
     for r, (settings, seed) in enumerate(runs):
