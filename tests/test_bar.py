@@ -38,7 +38,9 @@ def test_one_compile_checks_every_policy_on_every_draw_and_agrees_with_evaluatin
         # one batch of both draws against a batch per draw: float32 rounding may differ
         assert draw["median_error_m"] == pytest.approx(error, abs=1e-4)
         assert draw["median_travel_m"] == pytest.approx(travel, abs=1e-4)
+        error, travel = draw["median_error_m"], draw["median_travel_m"]
         assert draw["travel_ratio"] == pytest.approx(array[1] / travel, rel=1e-6)
+        assert draw["error_gap_m"] == pytest.approx(error - array[0], abs=1e-9)
         assert draw["bar_met"] == (array[1] / travel >= bar.TRAVEL_RATIO_BAR
                                    and error - array[0] <= bar.ERROR_GAP_BAR)
     assert points[1]["draws"][0] == {k: points[1][k] for k in points[1]["draws"][0]}
