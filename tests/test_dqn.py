@@ -223,7 +223,6 @@ jax.distributed.initialize(f"localhost:{port}", num_processes=num, process_id=pi
 jax.config.update("jax_compilation_cache_dir", os.path.join(out, "cache"))  # process 0 writes
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)  # it: the resumes hit
 from agents.search import trainer
-from agents.search.dqn import make_train
 from envs.scenes import load_bank
 from rfusion_jax.config import load_config, to_dict
 from rfusion_jax.files import repo_path
@@ -239,9 +238,11 @@ try:
     trainer.run_training(cfg, out, on_chunk=stop)
 except Stop:
     pass
+from jax.experimental import multihost_utils
+multihost_utils.sync_global_devices("cut")  # process 0 has written the checkpoint
 trainer.run_training(cfg, out, resume=True)
 bank = load_bank(repo_path(cfg.train.bank))
-carry = jax.jit(make_train(cfg, bank.tasks(*bank.episodes())).init)(jax.random.PRNGKey(0))
+carry = trainer.programs_for(cfg, bank).init(jax.random.PRNGKey(0))  # the run's own init
 print("env state on", len(carry.env_state.possible.sharding.device_set), "of",
       jax.device_count(), "devices in", jax.process_count(), "processes")
 """.replace("SETTINGS", repr(RESUME_SETTINGS))

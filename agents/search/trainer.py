@@ -14,6 +14,7 @@ or initial state is placed back with the live state's shardings, and only proces
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from collections.abc import Callable
@@ -56,9 +57,6 @@ def run_training(cfg: Config, out_dir: Path, resume: bool = False,
     out_dir = Path(out_dir)
     t = cfg.train
     bank = load_bank(repo_path(t.bank), expect_category="train")
-    tasks = bank.tasks(*bank.episodes())
-    train = make_train(cfg, tasks, report=on_progress)
-    env = SearchEnv(cfg)  # evaluated under the deployed stopping rule, `localize.stop_*`
     key = jax.random.PRNGKey(t.seed)
     ckpt = out_dir / CHECKPOINT
     expect = {"kind": "train-state", "config_hash": config_hash(cfg)}
@@ -72,7 +70,9 @@ def run_training(cfg: Config, out_dir: Path, resume: bool = False,
     elif ckpt.exists():
         raise FileExistsError(f"{out_dir} already holds a run; pass --resume to continue it "
                               f"or choose another --out")
-    carry = jax.jit(train.init)(key)
+    programs = programs_for(cfg, bank, on_progress)
+    train = programs.train
+    carry = programs.init(key)
     header = {**expect, "config": to_dict(cfg)}
     if init_policy is not None and not resume:
         _, network, params, policy_header = load_policy(init_policy)
@@ -93,12 +93,9 @@ def run_training(cfg: Config, out_dir: Path, resume: bool = False,
         (out_dir / "config.json").write_text(json.dumps(to_dict(cfg), indent=2) + "\n")
         if resume:
             _drop_metrics_after(out_dir / "metrics.jsonl", int(carry.iteration))
-    run = jax.jit(train.run, static_argnums=1)
+    run, greedy_eval = programs.run, programs.greedy_eval
     evaluation = eval_tasks(cfg)
     eval_keys = episode_keys(jax.random.PRNGKey(t.seed + 1), len(evaluation.tag))
-    # the parameters are an argument, not a constant: one compile serves every chunk
-    greedy_eval = jax.jit(lambda params, keys, tasks: greedy_infos(env, train.network, params,
-                                                                   keys, tasks))
     writer = _tensorboard(out_dir) if writes else None
     done = int(carry.iteration)
     last_eval = None
@@ -131,6 +128,47 @@ def run_training(cfg: Config, out_dir: Path, resume: bool = False,
         if on_chunk is not None:
             on_chunk(record)
     return last_eval or {}
+
+
+@dataclasses.dataclass(frozen=True)
+class Programs:
+    """The jitted programs of one training config: `init(key)`, `run(carry, n)` (n static) and
+    `greedy_eval(params, keys, tasks)`, with the `make_train` result they come from."""
+
+    train: Callable
+    init: Callable
+    run: Callable
+    greedy_eval: Callable
+
+
+# [(key, Programs, on_progress)]: the latest run's, kept for a resume or a rerun
+_LAST_PROGRAMS: list = []
+
+
+def _file_state(path: Path):
+    st = Path(path).stat()
+    return str(Path(path).resolve()), st.st_mtime_ns, st.st_size
+
+
+def programs_for(cfg: Config, bank, on_progress=None) -> Programs:
+    """The programs of `cfg` on training bank `bank` (reporting to `on_progress`), the same
+    objects as the previous call's where the config, the bank files on disk and the callback
+    are the same: a run and its resume, or a second run, in one process trace and compile them
+    once (the jit caches are per function object). Only the latest set is kept."""
+    t = cfg.train
+    key = (json.dumps(to_dict(cfg), sort_keys=True), _file_state(repo_path(t.bank)),
+           _file_state(repo_path(t.eval_bank)), jax.device_count(), jax.process_count())
+    if _LAST_PROGRAMS and _LAST_PROGRAMS[0][0] == key and _LAST_PROGRAMS[0][2] is on_progress:
+        return _LAST_PROGRAMS[0][1]
+    train = make_train(cfg, bank.tasks(*bank.episodes()), report=on_progress)
+    env = SearchEnv(cfg)  # evaluated under the deployed stopping rule, `localize.stop_*`
+    # the parameters are an argument, not a constant: one compile serves every chunk
+    greedy_eval = jax.jit(lambda params, keys, tasks: greedy_infos(env, train.network, params,
+                                                                   keys, tasks))
+    made = Programs(train=train, init=jax.jit(train.init),
+                    run=jax.jit(train.run, static_argnums=1), greedy_eval=greedy_eval)
+    _LAST_PROGRAMS[:] = [(key, made, on_progress)]
+    return made
 
 
 def _drop_metrics_after(path: Path, iteration: int) -> None:
