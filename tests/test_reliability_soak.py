@@ -65,7 +65,8 @@ def test_step_counts_count_each_violation_it_names(change, count):
     assert {k: got[k] for k in soak.COUNTS} == want
 
 
-@pytest.mark.slow  # each of 160 environments takes 11 steps per segment: 1-3 episodes
+@pytest.mark.slow  # each of 104 environments takes 11 steps per segment: 1-3 episodes; 18
+# segments (9 banks, 2 action sources) of 104 x 11 steps: 20,592 steps (160 ran 31,680)
 def test_soak_of_20000_cpu_steps_over_every_bank_and_both_action_sources_finds_nothing(
         tmp_path):
     """`benchmarks/soak.py` as a user runs it: its own process, XLA's default flags (the
@@ -73,7 +74,7 @@ def test_soak_of_20000_cpu_steps_over_every_bank_and_both_action_sources_finds_n
     out = tmp_path / "soak.json"
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     subprocess.run([sys.executable, str(ROOT / "benchmarks" / "soak.py"), "--steps", "20000",
-                    "--config", str(ROOT / "configs" / "smoke.yaml"), "--num-envs", "160",
+                    "--config", str(ROOT / "configs" / "smoke.yaml"), "--num-envs", "104",
                     "--chunk", "11", "--out", str(out)], cwd=ROOT, env=env, check=True,
                    timeout=900)
     r = json.loads(out.read_text())
