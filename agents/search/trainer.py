@@ -160,13 +160,20 @@ def programs_for(cfg: Config, bank, on_progress=None) -> Programs:
            _file_state(repo_path(t.eval_bank)), jax.device_count(), jax.process_count())
     if _LAST_PROGRAMS and _LAST_PROGRAMS[0][0] == key and _LAST_PROGRAMS[0][2] is on_progress:
         return _LAST_PROGRAMS[0][1]
-    train = make_train(cfg, bank.tasks(*bank.episodes()), report=on_progress)
+    # The training episodes (16 MB at configs/smoke.yaml's bank) are an argument of the
+    # programs rather than constants folded into them: the same computation, lowered,
+    # fingerprinted and cached without them.
+    tasks = jax.tree.map(np.asarray, bank.tasks(*bank.episodes()))
+    train = make_train(cfg, tasks, report=on_progress)
+    built = lambda tasks: make_train(cfg, tasks, report=on_progress)  # noqa: E731
+    init = jax.jit(lambda key, tasks: built(tasks).init(key))
+    run = jax.jit(lambda carry, n, tasks: built(tasks).run(carry, n), static_argnums=1)
     env = SearchEnv(cfg)  # evaluated under the deployed stopping rule, `localize.stop_*`
     # the parameters are an argument, not a constant: one compile serves every chunk
     greedy_eval = jax.jit(lambda params, keys, tasks: greedy_infos(env, train.network, params,
                                                                    keys, tasks))
-    made = Programs(train=train, init=jax.jit(train.init),
-                    run=jax.jit(train.run, static_argnums=1), greedy_eval=greedy_eval)
+    made = Programs(train=train, init=lambda key: init(key, tasks),
+                    run=lambda carry, n: run(carry, n, tasks), greedy_eval=greedy_eval)
     _LAST_PROGRAMS[:] = [(key, made, on_progress)]
     return made
 
