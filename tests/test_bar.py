@@ -10,7 +10,7 @@ import pytest
 
 import agents.search.bar as bar
 from agents.search.dqn import QNetwork, greedy_policy
-from agents.search.rollout import evaluate, greedy_episode
+from agents.search.rollout import episode_keys, greedy_episode, paired
 from envs.search import OBS_SIZE, SearchEnv
 from rfusion_jax.config import load_config
 
@@ -31,16 +31,25 @@ def test_one_compile_checks_every_policy_on_every_draw_and_agrees_with_evaluatin
     params = [network.init(jax.random.PRNGKey(s), jnp.zeros((1, OBS_SIZE))) for s in (0, 1)]
     points = [point(p) for p in params]
     assert len(traces) == 1  # the second policy reuses the first one's program, both draws
+    # the draws: the same episodes, draw d with the keys that `evaluate` gives seed d
+    all_tasks, keys = bar.draws(tasks, seeds)
+    n = len(tasks.tag)
+    for d, seed in enumerate(seeds):
+        np.testing.assert_array_equal(keys[d * n:(d + 1) * n],
+                                      episode_keys(jax.random.PRNGKey(seed), n))
+        for a, b in zip(jax.tree.leaves(all_tasks), jax.tree.leaves(tasks), strict=True):
+            np.testing.assert_array_equal(a[d * n:(d + 1) * n], b)
+    # every draw's figures are those of evaluating the policy on that draw's episodes (one
+    # batch of all draws, as the check runs them: float32 rounding depends on the batch)
     episode = greedy_episode(env, greedy_policy(network, params[1]))
-    for draw, seed, array in zip(points[1]["draws"], seeds, arrays, strict=True):
-        info = evaluate(env, episode, tasks, jax.random.PRNGKey(seed))
-        error, travel = float(np.median(info["error"])), float(np.median(info["travelled"]))
-        # one batch of both draws against a batch per draw: float32 rounding may differ
-        assert draw["median_error_m"] == pytest.approx(error, abs=1e-4)
-        assert draw["median_travel_m"] == pytest.approx(travel, abs=1e-4)
-        error, travel = draw["median_error_m"], draw["median_travel_m"]
+    info = paired(lambda k, t: env.info(episode(k, t)), all_tasks, keys)
+    for d, (draw, array) in enumerate(zip(points[1]["draws"], arrays, strict=True)):
+        error = float(np.median(info["error"][d * n:(d + 1) * n]))
+        travel = float(np.median(info["travelled"][d * n:(d + 1) * n]))
+        assert draw["median_error_m"] == pytest.approx(error, abs=1e-6)
+        assert draw["median_travel_m"] == pytest.approx(travel, abs=1e-6)
         assert draw["travel_ratio"] == pytest.approx(array[1] / travel, rel=1e-6)
-        assert draw["error_gap_m"] == pytest.approx(error - array[0], abs=1e-9)
+        assert draw["error_gap_m"] == pytest.approx(error - array[0], abs=1e-6)
         assert draw["bar_met"] == (array[1] / travel >= bar.TRAVEL_RATIO_BAR
                                    and error - array[0] <= bar.ERROR_GAP_BAR)
     assert points[1]["draws"][0] == {k: points[1][k] for k in points[1]["draws"][0]}
