@@ -50,8 +50,9 @@ def draws(tasks: Task, seeds: Sequence[int]) -> tuple[Task, jax.Array]:
 
 def draw_medians(info: dict, count: int) -> list[tuple[float, float]]:
     """`medians` of each of the `count` draws that per-episode `info` holds in turn (`draws`)."""
-    return [medians(part) for part in
-            (jax.tree.map(lambda x, d=d: np.split(x, count)[d], info) for d in range(count))]
+    n = len(info["error"]) // count
+    return [medians(jax.tree.map(lambda x, d=d: x[d * n:(d + 1) * n], info))
+            for d in range(count)]
 
 
 def array_medians(env: SearchEnv, tasks: Task,

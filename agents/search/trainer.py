@@ -141,7 +141,7 @@ class Programs:
     greedy_eval: Callable
 
 
-# [(key, Programs, on_progress)]: the latest run's, kept for a resume or a rerun
+# [(key, Programs)]: the latest run's, kept for a resume or a rerun
 _LAST_PROGRAMS: list = []
 
 
@@ -152,20 +152,21 @@ def _file_state(path: Path):
 
 def programs_for(cfg: Config, bank, on_progress=None) -> Programs:
     """The programs of `cfg` on training bank `bank` (reporting to `on_progress`), the same
-    objects as the previous call's where the config, the bank files on disk and the callback
-    are the same: a run and its resume, or a second run, in one process trace and compile them
-    once (the jit caches are per function object). Only the latest set is kept."""
+    objects as the previous call's where the config, the training bank's file on disk and the
+    callback are the same: a run and its resume, or a second run, in one process trace and
+    compile them once (the jit caches are per function object). Only the latest set is kept."""
     t = cfg.train
+    # the evaluation episodes are an argument of `greedy_eval`, not part of any program
     key = (json.dumps(to_dict(cfg), sort_keys=True), _file_state(repo_path(t.bank)),
-           _file_state(repo_path(t.eval_bank)), jax.device_count(), jax.process_count())
-    if _LAST_PROGRAMS and _LAST_PROGRAMS[0][0] == key and _LAST_PROGRAMS[0][2] is on_progress:
+           jax.device_count(), jax.process_count(), on_progress)  # a callback by identity
+    if _LAST_PROGRAMS and _LAST_PROGRAMS[0][0] == key:
         return _LAST_PROGRAMS[0][1]
     # The training episodes (16 MB at configs/smoke.yaml's bank) are an argument of the
     # programs rather than constants folded into them: the same computation, lowered,
     # fingerprinted and cached without them.
     tasks = jax.tree.map(np.asarray, bank.tasks(*bank.episodes()))
-    train = make_train(cfg, tasks, report=on_progress)
     built = lambda tasks: make_train(cfg, tasks, report=on_progress)  # noqa: E731
+    train = built(tasks)
     init = jax.jit(lambda key, tasks: built(tasks).init(key))
     run = jax.jit(lambda carry, n, tasks: built(tasks).run(carry, n), static_argnums=1)
     env = SearchEnv(cfg)  # evaluated under the deployed stopping rule, `localize.stop_*`
@@ -174,7 +175,7 @@ def programs_for(cfg: Config, bank, on_progress=None) -> Programs:
                                                                    keys, tasks))
     made = Programs(train=train, init=lambda key: init(key, tasks),
                     run=lambda carry, n: run(carry, n, tasks), greedy_eval=greedy_eval)
-    _LAST_PROGRAMS[:] = [(key, made, on_progress)]
+    _LAST_PROGRAMS[:] = [(key, made)]
     return made
 
 
