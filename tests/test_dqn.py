@@ -13,9 +13,11 @@ from agents.checkpoint import CheckpointError, load, read_header, save
 from agents.search.dqn import (
     POLICY_FORMAT,
     POLICY_SECTIONS,
+    HParams,
     QNetwork,
     epsilon,
     load_policy,
+    optimizer,
     replay_add,
     replay_init,
     replay_sample,
@@ -80,6 +82,25 @@ def test_epsilon_decays_linearly_then_holds():
         expect = t.eps_start + min(it / horizon, 1) * (t.eps_end - t.eps_start)
         assert float(epsilon(CFG, jnp.float32(it), jnp.float32(t.eps_end))) == pytest.approx(
             expect, abs=1e-6)
+
+
+@pytest.mark.parametrize("final", [1.0, 0.1, 0.0])
+def test_learning_rate_follows_the_cosine_decay_of_a_numpy_reference(final):
+    # Adam's step on a constant gradient is the learning rate itself (m / sqrt(v) = 1 after
+    # bias correction), so each step's size is the schedule's value at that step.
+    cfg = load_config(ROOT / "configs/smoke.yaml", ["train.iterations=6",
+                                                     "train.updates_per_iteration=2",
+                                                     f"train.final_lr_fraction={final}"])
+    hp = HParams.from_config(cfg)
+    opt = optimizer(cfg, hp)
+    params = {"w": jnp.zeros(3)}
+    state = opt.init(params)
+    horizon = cfg.train.iterations * cfg.train.updates_per_iteration
+    for step in range(horizon + 2):
+        updates, state = opt.update({"w": jnp.ones(3)}, state, params)
+        cosine = 0.5 * (1 + np.cos(np.pi * min(step, horizon) / horizon))
+        expect = cfg.train.learning_rate * (final + (1 - final) * cosine if final < 1 else 1.0)
+        np.testing.assert_allclose(-np.asarray(updates["w"]), expect, rtol=1e-4)
 
 
 def test_checkpoints_round_trip_and_refuse_bad_files(tmp_path):

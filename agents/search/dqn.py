@@ -179,6 +179,16 @@ def training_config(cfg: Config) -> Config:
         cfg.localize, stop_tol=t.stop_tol, stop_consecutive=t.stop_consecutive))
 
 
+def optimizer(cfg: Config, hp: HParams) -> optax.GradientTransformation:
+    """Adam at `hp.learning_rate`, cosine-decayed to `train.final_lr_fraction` of it over the
+    run's iterations x updates_per_iteration gradient steps (constant when the fraction is 1)."""
+    t = cfg.train
+    if t.final_lr_fraction == 1.0:
+        return optax.adam(hp.learning_rate)
+    return optax.adam(optax.cosine_decay_schedule(
+        hp.learning_rate, t.iterations * t.updates_per_iteration, t.final_lr_fraction))
+
+
 def make_train(cfg: Config, tasks: Task, env: SearchEnv | None = None,
                report: Callable[[dict], None] | None = None, shard_envs: bool = True):
     """Builds `train(key, hparams=None) -> (carry, metrics)` plus `init` and `run` for chunks.
@@ -207,9 +217,6 @@ def make_train(cfg: Config, tasks: Task, env: SearchEnv | None = None,
         idx = jax.random.randint(key, (n,), 0, n_tasks)
         return jax.tree.map(lambda x: x[idx], tasks)
 
-    def optimizer(hp: HParams):
-        return optax.adam(hp.learning_rate)
-
     def init(key, hparams: HParams | None = None) -> TrainCarry:
         hp = HParams.from_config(cfg) if hparams is None else hparams
         k_net, k_tasks, k_reset, k_loop = jax.random.split(key, 4)
@@ -217,7 +224,8 @@ def make_train(cfg: Config, tasks: Task, env: SearchEnv | None = None,
         env_state, obs = shard(jax.vmap(env.reset)(jax.random.split(k_reset, t.num_envs),
                                                    pick_tasks(k_tasks, t.num_envs)))
         return TrainCarry(params=params, target_params=params,
-                          opt_state=optimizer(hp).init(params), replay=replay_init(t.buffer_size),
+                          opt_state=optimizer(cfg, hp).init(params),
+                          replay=replay_init(t.buffer_size),
                           env_state=env_state, obs=obs, key=k_loop,
                           iteration=jnp.zeros((), jnp.int32), hparams=hp)
 
@@ -240,7 +248,7 @@ def make_train(cfg: Config, tasks: Task, env: SearchEnv | None = None,
         replay = replay_add(c.replay, c.obs, action, reward, next_obs, done, live)
 
         # Learn.
-        opt = optimizer(hp)
+        opt = optimizer(cfg, hp)
         learn = replay.size >= t.min_buffer
 
         def update(carry, k):

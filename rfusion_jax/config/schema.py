@@ -345,6 +345,10 @@ class TrainConfig(_Section):
     num_envs: int = _field(256, "parallel environments (each iteration steps all of them)", lo=1)
     gamma: float = _field(0.9, "discount factor γ", lo=0.0, hi=1.0)
     learning_rate: float = _field(1e-3, "Adam learning rate", lo=0.0, lo_open=True)
+    final_lr_fraction: float = _field(1.0, "cosine decay of the learning rate over "
+                                      "iterations x updates_per_iteration gradient steps to "
+                                      "this fraction of learning_rate (1: constant)",
+                                      lo=0.0, hi=1.0)
     buffer_size: int = _field(100_000, "replay buffer capacity (transitions)", lo=1)
     min_buffer: int = _field(10_000, "transitions collected before learning starts", lo=1)
     batch_size: int = _field(128, "minibatch size", lo=1)
