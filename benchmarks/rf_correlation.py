@@ -16,8 +16,10 @@ over the pairs valid both times (`scipy.stats.spearmanr`), with a 95% interval (
 σ = √(1.06 / (n − 3)), Fieller, Hartley and Pearson 1957), and ρ of the errors with each
 scene's mean removed (what the per-task tag delay b and a pile's bias, shared by every pose of
 a scene, leave out). The first readings give each category's bias (median error) and the
-p90 / p99 of |error − median|, and pooled over LOS and over NLOS the issue's numbers: LOS p90
-(median removed, 3.0-4.0 cm), NLOS bias (positive) and tails. Prints and writes one JSON
+p90 / p99 of |error − median|, and pooled over the line-of-sight readings (neither direct
+path's first Fresnel zone crosses an item, `rfusion_jax.channel.line_of_sight`, whatever the
+bank) and the others the issue's numbers: LOS p90 (median removed, 3.0-4.0 cm), NLOS bias
+(positive) and tails; `los_banks` and `nlos_banks` pool by bank instead. Prints and writes one JSON
 object; `--png` draws ρ against d and the error distributions (matplotlib, Agg).
 """
 
@@ -35,7 +37,7 @@ import numpy as np
 
 from envs.scenes.banks import load_bank
 from envs.search import antennas
-from rfusion_jax.channel import round_trip_error, sample_reading
+from rfusion_jax.channel import line_of_sight, round_trip_error, sample_reading
 from rfusion_jax.config import load_config
 from rfusion_jax.files import git_commit, repo_relative, write_atomic
 
@@ -47,12 +49,14 @@ OVERRIDES = ["rf.model=channel"]
 
 @functools.lru_cache(maxsize=2)
 def _reader(cfg):
-    """jit(vmap) of (key, task, wrist, yaw) -> (valid, error m) of one channel-model reading."""
+    """jit(vmap) of (key, task, wrist, yaw) -> (valid, error m, line of sight) of one
+    channel-model reading."""
     def one(key, task, wrist, yaw):
         tx, rx, axis = antennas(cfg, wrist, yaw)
         reading = sample_reading(key, task.tag, tx, rx, task.tag_axis, axis, task.scene,
                                  task.material, cfg.rf, cfg.channel)
-        return reading.valid, round_trip_error(reading, task.tag, tx, rx)
+        return (reading.valid, round_trip_error(reading, task.tag, tx, rx),
+                line_of_sight(task.tag, tx, rx, task.scene, cfg.channel))
     return jax.jit(jax.vmap(one))
 
 
@@ -97,14 +101,14 @@ def category_case(cfg, bank, scenes: int, poses: int, displacements: list[float]
     key = jax.random.PRNGKey(seed)
 
     def at(i, d):
-        v, e = read(jax.random.split(jax.random.fold_in(key, i), n), tasks,
-                    jnp.asarray(wrist + d * direction, jnp.float32), yaw)
-        return np.asarray(v), np.asarray(e, np.float64)
+        v, e, clear = read(jax.random.split(jax.random.fold_in(key, i), n), tasks,
+                           jnp.asarray(wrist + d * direction, jnp.float32), yaw)
+        return np.asarray(v), np.asarray(e, np.float64), np.asarray(clear)
 
-    v0, e0 = at(0, 0.0)
+    v0, e0, clear0 = at(0, 0.0)
     rows = []
     for i, d in enumerate(displacements):
-        v, e = at(i + 1, d)
+        v, e, _ = at(i + 1, d)
         ok = v0 & v
         rho, ci = _spearman(e0[ok], e[ok])
         centred, _ = _spearman(_centred(e0[ok], scene[ok]), _centred(e[ok], scene[ok]))
@@ -113,8 +117,9 @@ def category_case(cfg, bank, scenes: int, poses: int, displacements: list[float]
                      "rho_scene_centred": round(centred, 4)})
     out = {"scenes": int(scene.max() + 1), "poses_per_scene": poses,
            "valid_fraction": round(float(v0.mean()), 3), "errors": spread(e0[v0]),
+           "line_of_sight_fraction": round(float(clear0[v0].mean()), 3),
            "correlation": rows}
-    return out, e0[v0]
+    return out, e0[v0], clear0[v0]
 
 
 def plot(result: dict, errors: dict[str, np.ndarray], path: Path) -> None:
@@ -179,17 +184,18 @@ def main(argv=None) -> dict:
     result = {"benchmark": "rf_correlation", "device": str(jax.devices()[0]),
               "command": command, "commit": git_commit(), "config": "configs/default.yaml",
               "overrides": OVERRIDES, "banks": {}, "categories": {}}
-    errors = {}
+    errors, clear = {}, {}
     for name in LOS + NLOS:
         path = ROOT / "data" / f"eval_{name}.npz"
         result["banks"][name] = repo_relative(path)
-        case, errors[name] = category_case(cfg, load_bank(path), args.scenes, args.poses,
-                                           displacements, args.seed)
+        case, errors[name], clear[name] = category_case(cfg, load_bank(path), args.scenes,
+                                                        args.poses, displacements, args.seed)
         result["categories"][name] = case
         print(json.dumps({name: case}), flush=True)
-    los = np.concatenate([errors[n] for n in LOS])
-    nlos = np.concatenate([errors[n] for n in NLOS])
-    result["pooled"] = {"los": spread(los), "nlos": spread(nlos)}
+    err, sight = (np.concatenate([d[n] for n in LOS + NLOS]) for d in (errors, clear))
+    result["pooled"] = {"los": spread(err[sight]), "nlos": spread(err[~sight]),
+                        "los_banks": spread(np.concatenate([errors[n] for n in LOS])),
+                        "nlos_banks": spread(np.concatenate([errors[n] for n in NLOS]))}
     same = [c["correlation"][0] for c in result["categories"].values()
             if c["correlation"][0]["d_cm"] == 0]
     result["checks"] = {

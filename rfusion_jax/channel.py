@@ -35,6 +35,7 @@ from __future__ import annotations
 import chex
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from rfusion_jax.camera import slot_chords
 from rfusion_jax.config import ChannelConfig, RFConfig
@@ -109,17 +110,32 @@ def _fresnel_offsets(a: jax.Array, p: jax.Array, centres: jax.Array, wavelength:
     return rho[:, None, None] * normals[None]
 
 
+def fresnel_chords(a: jax.Array, p: jax.Array, scene: Scene, wavelength) -> jax.Array:
+    """(M, 5) m: each slot's chord along the five lines that sample the first Fresnel zone of
+    the direct path a → p (`_fresnel_offsets`), each line ending `TAG_SKIN` short of the tag."""
+    offsets = _fresnel_offsets(a, p, scene.pos, wavelength)                  # (M, 5, 3)
+    end = p - TAG_SKIN * (p - a) / jnp.maximum(safe_norm(p - a), _EPS)
+    return jax.vmap(lambda o: slot_chords(scene, a + o, end + o), in_axes=1, out_axes=1)(
+        offsets)
+
+
+def line_of_sight(p: jax.Array, tx: jax.Array, rx: jax.Array, scene: Scene,
+                  ch: ChannelConfig) -> jax.Array:
+    """() bool: a reading of the tag at `p` is line of sight: the first Fresnel zone (at the
+    hops' mean frequency) of neither direct path, tx → p and rx → p, crosses an item, so that
+    `fresnel_transmission` is 1 at every hop both ways."""
+    wavelength = C / float(np.mean(hop_frequencies(ch)))
+    return jnp.all(jnp.stack([fresnel_chords(a, p, scene, wavelength) for a in (tx, rx)])
+                   <= 0.0)
+
+
 def fresnel_transmission(freqs: jax.Array, a: jax.Array, p: jax.Array, scene: Scene,
                          material: jax.Array) -> jax.Array:
     """(K,) complex transmission of the direct path a → p through the scene's items: per slot,
-    the mean over the zone's five sample lines (`_fresnel_offsets`) of
-    exp(−(α + j ω (n − 1)) ℓ), ℓ the line's chord through the slot up to `TAG_SKIN` short of
-    the tag; the product over slots. An item narrower than the zone (a soda can against
-    9-17 cm) blocks only some lines."""
-    offsets = _fresnel_offsets(a, p, scene.pos, C / jnp.mean(freqs))        # (M, 5, 3)
-    end = p - TAG_SKIN * (p - a) / jnp.maximum(safe_norm(p - a), _EPS)
-    chords = jax.vmap(lambda o: slot_chords(scene, a + o, end + o), in_axes=1, out_axes=1)(
-        offsets)                                                              # (M, 5)
+    the mean over the zone's five sample lines (`fresnel_chords`) of
+    exp(−(α + j ω (n − 1)) ℓ), ℓ the line's chord through the slot; the product over slots. An
+    item narrower than the zone (a soda can against 9-17 cm) blocks only some lines."""
+    chords = fresnel_chords(a, p, scene, C / jnp.mean(freqs))                # (M, 5)
     index, loss = material[:, 0], material[:, 1]
     gamma = loss[None, :] + 1j * (2.0 * jnp.pi / C) * freqs[:, None] * (index[None, :] - 1.0)
     tau = jnp.mean(jnp.exp(-gamma[:, :, None] * chords[None]), axis=-1)      # (K, M)

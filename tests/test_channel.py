@@ -11,8 +11,10 @@ import pytest
 from scipy.stats import spearmanr
 
 from rfusion_jax.channel import (
+    TAG_SKIN,
     channel_reading,
     fresnel_transmission,
+    line_of_sight,
     round_trip_channel,
     slab_reflection,
 )
@@ -125,6 +127,49 @@ def test_a_tag_on_a_metal_item_is_blocked_by_it_only_from_its_far_side(x):
     assert np.abs(np.asarray(fresnel_transmission(freqs, a, far, box, metal))).max() < 1e-3
 
 
+def _segment_meets_box(a, b, half, centre):
+    """numpy slab test: does the segment a → b pass through the axis-aligned box?"""
+    d = b - a
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1, t2 = (centre - half - a) / d, (centre + half - a) / d
+    lo = np.where(d == 0, np.where(np.abs(a - centre) <= half, -np.inf, np.inf), np.minimum(t1, t2))
+    hi = np.where(d == 0, np.where(np.abs(a - centre) <= half, np.inf, -np.inf), np.maximum(t1, t2))
+    return max(lo.max(), 0.0) < min(hi.min(), 1.0)
+
+
+def test_line_of_sight_is_a_reading_whose_direct_paths_cross_no_item():
+    """`line_of_sight` holds exactly where both ways' Fresnel transmission is 1 at every hop;
+    a direct path whose central line crosses the box (numpy slab test, stopping `TAG_SKIN`
+    short of the tag) is never line of sight; the tag on its box's near face is, on its far
+    face is not."""
+    half, centre = np.array([0.05, 0.03, 0.04]), np.array([0.0, 0.0, 0.04])
+    box = _scene([(tuple(half), tuple(centre))], table=False)
+    lossy = jnp.array([[1.5, 5.0]])
+    freqs = jnp.asarray(hop_frequencies(QUIET.channel), jnp.float32)
+    sight = jax.jit(lambda p, tx, rx: line_of_sight(p, tx, rx, box, QUIET.channel))
+    trans = jax.jit(jax.vmap(lambda a, p: fresnel_transmission(freqs, a, p, box, lossy),
+                             in_axes=(0, None)))
+    rng = np.random.default_rng(3)
+    crossed = clear = 0
+    for _ in range(60):
+        p = rng.uniform([-0.1, -0.06, 0.0], [0.1, 0.06, 0.1])
+        w = rng.uniform([-0.35, -0.5, 0.3], [0.35, 0.5, 0.5])
+        tx, rx = w + [0.04, 0.0, 0.0], w - [0.04, 0.0, 0.0]
+        args = [jnp.asarray(v, jnp.float32) for v in (p, tx, rx)]
+        los = bool(sight(*args))
+        t = np.asarray(trans(jnp.stack(args[1:]), args[0]))
+        assert los == bool(np.all(np.abs(t - 1.0) < 1e-6))
+        ends = [p - TAG_SKIN * (p - a) / np.linalg.norm(p - a) for a in (tx, rx)]
+        if any(_segment_meets_box(a, e, half, centre) for a, e in zip((tx, rx), ends)):
+            crossed += 1
+            assert not los
+        clear += los
+    assert crossed > 5 and clear > 5  # both kinds were drawn
+    tx, rx = jnp.array([0.06, 0.0, 0.45]), jnp.array([-0.02, 0.0, 0.45])
+    assert bool(sight(jnp.array([0.02, 0.0, 0.079]), tx, rx))
+    assert not bool(sight(jnp.array([0.02, 0.0, 0.001]), tx, rx))
+
+
 @pytest.mark.parametrize("height", [0.02, 0.08, 0.15, 0.25])
 def test_the_tables_image_matches_the_two_ray_channel(height):
     """Direct + table image per link (float64: spreading, Γ of a chipboard slab), product of
@@ -230,10 +275,12 @@ def test_the_correlation_benchmark_on_a_shipped_bank_pairs_poses_and_centres_per
         ref[scene == j] -= err[scene == j].mean()
     np.testing.assert_allclose(bench._centred(err, scene), ref, atol=1e-12)
     cfg = load_config(root / "configs" / "default.yaml", bench.OVERRIDES)
-    case, errors = bench.category_case(cfg, load_bank(root / "data/eval_nlos_one_pile.npz"), 6,
-                                       40, [0.0, 0.6], seed=0)
+    bank = load_bank(root / "data/eval_nlos_one_pile.npz")
+    case, errors, clear = bench.category_case(cfg, bank, 6, 40, [0.0, 0.6], seed=0)
     same, far = case["correlation"]
     assert same["pairs"] > 60 and far["pairs"] > 30 and errors.size == case["errors"]["readings"]
+    assert clear.shape == errors.shape and clear.mean() == pytest.approx(
+        case["line_of_sight_fraction"], abs=1e-3)
     assert same["rho"] >= 0.98 and far["rho"] < same["rho"] and case["errors"]["median_cm"] > 0
 
 
