@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import sys
 from pathlib import Path
 
 import jax
@@ -33,7 +34,7 @@ from envs.scenes.banks import load_bank
 from envs.search import antennas, range_with_rotation
 from rfusion_jax.channel import line_of_sight
 from rfusion_jax.config import load_config
-from rfusion_jax.files import write_atomic
+from rfusion_jax.files import git_commit, write_atomic
 from rfusion_jax.rf import round_trip_distance
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -94,8 +95,9 @@ def main() -> None:
     scales = np.array([r["scale"] for r in rows])
     order = np.argsort(p90)
     fitted = float(np.interp(args.target, p90[order], scales[order]))
-    out = {"benchmark": "fit_multipath", "target_p90_m": args.target, "rows": rows,
-           "fitted_scale": round(fitted, 3)}
+    out = {"benchmark": "fit_multipath", "command": "python benchmarks/fit_multipath.py "
+           + " ".join(sys.argv[1:]), "commit": git_commit(), "device": str(jax.devices()[0]),
+           "target_p90_m": args.target, "rows": rows, "fitted_scale": round(fitted, 3)}
     text = json.dumps(out, indent=1)
     print(text)
     if args.out:

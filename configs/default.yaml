@@ -32,7 +32,7 @@ channel:  # wideband backscatter channel (rf.model: channel)
   sweep_retries: 4  # most repeats of a sweep, §6.1
   integration_db: 44.8  # gain of each hop's channel estimate over the per-sample SNR (dB): 10 log10 of the 30,000 samples per tag state of a hop (hardware.bladerf_samples = 60,000, two states)
   min_hops: 3  # hops above threshold a reading needs (hardware/bladerf_ranger.py)
-  multipath_scale: 0.054  # FITTED ASSUMPTION: amplitude of all multipath, the table's image and the scatterers (relative to a direct path of the same length), chosen so that line-of-sight readings have a 90th-percentile round-trip error of δ = 3.5 cm (§3 fn. 1; benchmarks/fit_multipath.py)
+  multipath_scale: 0.071  # FITTED ASSUMPTION: amplitude of all multipath, the table's image and the scatterers (relative to a direct path of the same length), chosen so that line-of-sight readings (channel.line_of_sight: no item in either direct path's first Fresnel zone) have a 90th-percentile round-trip error of δ = 3.5 cm (§3 fn. 1; benchmarks/fit_multipath.py)
   scatterers: 4  # items nearest the tag that scatter (a handful, issue 17)
   tag_delay_std: 0.005  # σ of the tag's phase delay b on what it sits on (m); an assumption, the paper gives none
   table_index: 1.606  # table's refractive index: chipboard εr = 2.58, ITU-R P.2040-1 Table 3

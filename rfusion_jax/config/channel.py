@@ -26,9 +26,10 @@ class ChannelConfig(_Section):
     min_hops: int = _field(3, "hops above threshold a reading needs (hardware/bladerf_ranger.py)",
                            lo=2)
     multipath_scale: float = _field(
-        0.054, "FITTED ASSUMPTION: amplitude of all multipath, the table's image and the "
+        0.071, "FITTED ASSUMPTION: amplitude of all multipath, the table's image and the "
         "scatterers (relative to a direct path of the same length), chosen so that "
-        "line-of-sight readings have a 90th-percentile round-trip error of δ = 3.5 cm "
+        "line-of-sight readings (channel.line_of_sight: no item in either direct path's "
+        "first Fresnel zone) have a 90th-percentile round-trip error of δ = 3.5 cm "
         "(§3 fn. 1; benchmarks/fit_multipath.py)", lo=0.0)
     scatterers: int = _field(4, "items nearest the tag that scatter (a handful, issue 17)", lo=0)
     tag_delay_std: float = _field(0.005, "σ of the tag's phase delay b on what it sits on (m); "
