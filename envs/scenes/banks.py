@@ -43,18 +43,27 @@ from rfusion_jax.types import (
     with_slot_types,
 )
 
-GENERATOR_VERSION = 2   # bump whenever the library, sampling or settling changes a bank's bytes
+GENERATOR_VERSION = 3   # bump whenever the library, sampling or settling changes a bank's bytes
 BANK_FORMAT = "rfusion-scene-bank"
 BANK_FORMAT_VERSION = 2  # 2: the header carries `sha256` over the header and every array
 BANK_LEGACY_VERSIONS = (1,)  # read without a checksum: banks written before checksums existed
 
 
 def generator_version(category: str) -> int:
-    """The generator version a category's banks record: 2 for the buried NLOS categories (new
-    in version 2), 1 for `TRAIN` and the five Fig. 7 categories, whose drops version 2 leaves
-    bit for bit as they were (so the shipped banks regenerate)."""
+    """The generator version a category's new banks record: 3 for the buried NLOS categories
+    (version 2 buried them under two flat boxes dropped onto the target, version 3 under its
+    own pile alone), 1 for `TRAIN` and the five Fig. 7 categories, whose drops versions 2 and 3
+    leave bit for bit as they were (so the shipped banks regenerate)."""
     category_code(category)
     return GENERATOR_VERSION if category in BURIED_CATEGORIES else 1
+
+
+def loadable_versions(category: str) -> tuple[int, ...]:
+    """The generator versions `load_bank` accepts for a category: its own and, for the buried
+    categories, version 2 (their banks still load, and regenerate only with that version's
+    code)."""
+    return (2, GENERATOR_VERSION) if category in BURIED_CATEGORIES else (
+        generator_version(category),)
 
 
 class BankError(ValueError):
@@ -216,7 +225,7 @@ def _posed_scene(model, qpos, drop: Drop, cfg, waves: int = 1) -> Scene:
 def settle_drops(category: str, drops: Sequence[Drop], models, steps: int, backend: str, cfg,
                  seed: int, indices: Sequence[int], attempts: Sequence[int]):
     """Settles drops wave by wave: all first waves in one batch, then the scenes with a second
-    wave (NLOS covers, `cover_target`; the rest of a buried target's pile, `drop_onto`) in
+    wave (NLOS covers, `cover_target`; a buried target's pile, `drop_onto`) in
     another; final (qpos, qvel) per scene.
 
     Args:
@@ -355,7 +364,7 @@ def load_bank(path: str | Path, expect_category: str | None = None, cfg=None) ->
 
     Raises BankError naming the field for: an unreadable, truncated or corrupt file, a missing
     or malformed header or array, a wrong dtype or shape, another format version, a generator
-    version other than its category's (`generator_version`), a category other than
+    version its category does not accept (`loadable_versions`), a category other than
     `expect_category`, (when `cfg` is given) another config hash, or
     content that does not match the header's `sha256` (format version 2; version 1 banks,
     written before checksums, are read without one). The returned header has no `sha256`.
@@ -395,9 +404,9 @@ def load_bank(path: str | Path, expect_category: str | None = None, cfg=None) ->
     category = header["category"]
     if category != TRAIN and category not in EVAL_CATEGORIES:
         raise BankError(path, "header.category", f"unknown category {category!r}")
-    if header["generator_version"] != generator_version(category):
-        raise BankError(path, "header.generator_version", f"expected "
-                        f"{generator_version(category)} for {category!r}, got "
+    if header["generator_version"] not in loadable_versions(category):
+        raise BankError(path, "header.generator_version", f"expected one of "
+                        f"{list(loadable_versions(category))} for {category!r}, got "
                         f"{header['generator_version']} (regenerate the bank: see "
                         f"data/README.md)")
     if expect_category is not None and category != expect_category:

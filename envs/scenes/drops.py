@@ -1,6 +1,6 @@
 """Drops: the initial conditions of one scene (`sample_drop`), deterministic from (category, seed,
 scene index, attempt), and the second wave's poses once the first has settled: the boxes laid
-over a covered NLOS target (`cover_target`) or the rest of a buried target's pile dropped onto it
+over a covered NLOS target (`cover_target`) or a buried target's pile dropped onto it
 (`drop_onto`)."""
 
 from __future__ import annotations
@@ -45,7 +45,8 @@ class Drop:
     used: np.ndarray    # (M,) bool: dropped (False: parked outside the workspace)
     qpos: np.ndarray    # (M, 7) free-joint position and quaternion (w, x, y, z)
     target: int         # designated target slot, -1 for training scenes (any may be)
-    piles: np.ndarray   # (P, 2) pile centres (x, y), P = 0 for scattered scenes
+    piles: np.ndarray   # (P, 2) pile centres (x, y), P = 0 for scattered scenes; NLOS: the
+                        # target's pile first
     wave: np.ndarray    # (M,) int32: 0 dropped at once; 1 placed after the first settling
 
 
@@ -75,7 +76,7 @@ def drop_rng(category: str, seed: int, index: int, attempt: int,
       index: the scene's index within the bank.
       attempt: the drop attempt number.
       stream: which draws: 0 the drop itself, 1 the acceptance test, 2 the tags, 3 the second
-        wave (covers, `cover_target`; the rest of a buried pile, `drop_onto`).
+        wave (covers, `cover_target`; a buried target's pile, `drop_onto`).
 
     Returns:
       A numpy `Generator`, the same for the same arguments.
@@ -183,10 +184,13 @@ def sample_drop(category: str, seed: int, index: int, attempt: int, cfg) -> Drop
     5-15 distractors plus a target; LOS categories drop the target last (scattered, or on top of
     the pile). NLOS ones (§7: "fully occluded by at least another larger item in the pile") lay a
     small target (<= NLOS_TARGET_MAX long) flat at a pile's centre, drop the rest of the pile
-    around it and, once settled, lay two larger flat boxes over it (`cover_target`); their buried
-    versions (`BURIED_CATEGORIES`) drop those two boxes first, lying flat at a random yaw from
-    straight above the target, and the rest of the pile in a second wave from random poses about
-    the pile's centre onto the settled target (`drop_onto`).
+    around it and, once settled, lay two larger flat boxes over it (`cover_target`). Their buried
+    versions (`BURIED_CATEGORIES`, generator version 3) lay the target flat at one drop point of
+    its pile (N(centre, σ of the pile's drops)), the first object of the pile to reach the table,
+    and drop the whole of its pile, ordinary items from random poses, onto it in a second wave
+    (`drop_onto`); in two-pile scenes the target's pile is either of the two (a fair draw), so in
+    big-and-small scenes it is the small one half of the time. The target's pile is always
+    `piles[0]`; `_accept` keeps the scene only when the target is hidden from every camera.
 
     Args:
       category: `TRAIN` or one of `EVAL_CATEGORIES`.
@@ -250,10 +254,14 @@ def sample_drop(category: str, seed: int, index: int, attempt: int, cfg) -> Drop
         else:
             n_first = n_dis
         first, second = others[:n_first], others[n_first:]
+        if buried and n_piles == 2 and rng.integers(2):
+            first, second = second, first   # the target's pile: either one, of either size
         covers = []
-        if nlos:  # the target flat at the centre, the pile around it, larger items flat on top
+        if nlos:  # the target flat on the table: at a drop point of its pile if buried, else at
+            # the pile's centre; larger boxes flat on top
             t = LIBRARY[t_item]
-            xy = centres[0] + 0.01 * rng.standard_normal(2)
+            sigma = _spread(cfg, len(first)) if buried else 0.01
+            xy = centres[0] + sigma * rng.standard_normal(2)
             z, q = _rest_pose(t, rng.uniform(0, 2 * np.pi))
             items[target], used[target] = t_item, True
             qpos[target] = np.concatenate([[xy[0], xy[1], z + _GAP], q])
@@ -293,10 +301,10 @@ def top_height(geom_type: int, size: np.ndarray, pos: np.ndarray, rot: np.ndarra
 
 def drop_onto(drop: Drop, scene: Scene, qpos: np.ndarray, rng, cfg) -> np.ndarray:
     """(M, 7) poses of the second wave: each object dropped from a random pose about the first
-    pile's centre onto the settled first wave (`scene`'s active slots), at the lowest of a few
-    drop points (N(centre, σ of a pile of the wave's size)) clear of the bounding spheres of what
-    lies there and of the wave's earlier objects, as the first wave is dropped, so that the rest
-    of a buried target's pile falls onto it in a compact heap (§7)."""
+    pile's centre (the target's) onto the settled first wave (`scene`'s active slots), at the
+    lowest of a few drop points (N(centre, σ of a pile of the wave's size)) clear of the bounding
+    spheres of what lies there and of the wave's earlier objects, as the first wave is dropped,
+    so that a buried target's pile falls onto it in a compact heap (§7)."""
     qpos = np.array(qpos, float).reshape(-1, 7)
     placer = _Placer(rng, cfg.workspace.lower, cfg.workspace.upper)
     for j in np.flatnonzero(scene.active):
