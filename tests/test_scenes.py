@@ -181,38 +181,64 @@ def test_shipped_nlos_targets_are_hidden_and_los_targets_seen_by_mujocos_ray_cas
 
 @pytest.fixture(scope="module")
 def buried_bank():
-    """Two buried one-pile scenes, and the second regenerated alone, with the flat covers'
-    placement disabled (seed 261209: 1 and 2 re-drops, cheap)."""
+    """Two buried two-pile scenes, and the second regenerated alone, with the flat covers'
+    placement disabled."""
     def no_covers(*args):
         raise AssertionError("a buried scene must not lay covers (cover_target)")
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(banks, "cover_target", no_covers)
-        return [generate_bank("nlos_one_pile_buried", n, 261209, SMALL, backend="rollout",
+        return [generate_bank("nlos_two_piles_buried", n, 261209, SMALL, backend="rollout",
                               settle_steps=SHORT, start=start) for n, start in ((2, 0), (1, 1))]
 
 
 def test_buried_scenes_are_deterministic_hidden_and_drop_the_pile_onto_the_target(buried_bank):
-    """Buried NLOS scenes (generator version 2) regenerate bit for bit, lay no covers, and their
+    """Buried NLOS scenes (generator version 3) regenerate bit for bit, lay no covers, and their
     targets are hidden from the whole camera grid by MuJoCo's mj_ray; in the drop the target
-    rests on the table at the pile centre, two large boxes fall flat straight onto it and the
-    rest of the pile waits for the second wave (`drop_onto`), not for `cover_target`."""
+    rests on the table in its pile (`piles[0]`), two large boxes fall flat straight onto it and
+    the rest of its pile waits for the second wave (`drop_onto`), not for `cover_target`."""
     a, again = buried_bank
     for k in banks.BANK_ARRAYS:
         np.testing.assert_array_equal(getattr(again, k)[0], getattr(a, k)[1], err_msg=k)
-    assert a.header["generator_version"] == banks.GENERATOR_VERSION == 2
+    assert a.header["generator_version"] == banks.GENERATOR_VERSION == 3
     rng = np.random.default_rng(1)
     for i in range(a.num_scenes):
         assert _seen_from_the_camera_grid(a, i, rng) < 0.01, i
-        drop = sample_drop("nlos_one_pile_buried", 261209, i, int(a.attempts[i]), SMALL)
+        drop = sample_drop("nlos_two_piles_buried", 261209, i, int(a.attempts[i]), SMALL)
         np.testing.assert_array_equal(np.where(drop.used, drop.items, -1), a.item[i])
-        t, first = drop.target, np.flatnonzero(drop.used & (drop.wave == 0))
-        covers = [j for j in first if j != t]
-        assert len(covers) == drops.NLOS_COVERS and drop.qpos[t, 2] < 0.05
-        for c in covers:   # straight above the target, lying flat (body z up)
-            assert np.linalg.norm(drop.qpos[c, :2] - drop.qpos[t, :2]) < 0.05
+        t = drop.target
+        near = [j for j in np.flatnonzero(drop.used & (drop.wave == 0)) if j != t
+                and np.linalg.norm(drop.qpos[j, :2] - drop.qpos[t, :2]) < 0.05]
+        assert len(near) == drops.NLOS_COVERS and drop.qpos[t, 2] < 0.05
+        for c in near:   # straight above the target, lying flat (body z up)
             assert drop.qpos[c, 2] > drop.qpos[t, 2]
             assert abs(drop.qpos[c, 4]) < 1e-9 and abs(drop.qpos[c, 5]) < 1e-9
-        assert np.sum(drop.wave == 1) == int(drop.used.sum()) - 1 - drops.NLOS_COVERS
+        assert np.sum(drop.wave == 1) >= 1
+
+
+def _target_piles(category, n):
+    """Per drop of scenes 0..n-1 (attempt 0, the shipped config): the target's distance from
+    its pile's centre (m) and, in two-pile scenes, its pile's distractors (covers and second
+    wave) less the other pile's."""
+    dist, lead = [], []
+    for i in range(n):
+        d = sample_drop(category, 3, i, 0, CFG)
+        t = d.target
+        dist.append(float(np.linalg.norm(d.qpos[t, :2] - d.piles[0])))
+        near = np.linalg.norm(d.qpos[:, :2] - d.qpos[t, :2], axis=1) < 0.05   # its covers
+        mine = int(np.sum(d.used & ((d.wave == 1) | near))) - 1
+        lead.append(2 * mine - (int(d.used.sum()) - 1))
+    return np.array(dist), np.array(lead)
+
+
+@pytest.mark.parametrize("category", ["nlos_two_piles_buried", "nlos_big_small_pile_buried"])
+def test_a_buried_target_lies_anywhere_in_either_pile(category):
+    """Generator version 3 lays a buried target at a drop point of its pile, N(centre, σ of the
+    pile), not at the centre as the flat-cover twin does, and its pile is the larger one in
+    some scenes, the smaller in others (a fair draw), so "dig the largest pile" is no shortcut."""
+    dist, lead = _target_piles(category, 40)
+    flat, _ = _target_piles(category.removesuffix("_buried"), 10)
+    assert flat.max() < 0.04 and np.median(dist) > 0.04 and dist.max() > 0.08, dist
+    assert np.any(lead > 0) and np.any(lead < 0), lead
 
 
 def test_shipped_tags_sit_on_the_surface_with_tangent_dipoles():
@@ -347,13 +373,14 @@ def test_regenerated_scenes_are_deterministic_and_stay_put(category):
 
 def test_shipped_banks_regenerate_from_their_seeds():
     """The shipped banks are what `generate_bank` makes from their headers' seeds (spot check
-    of one training scene and one NLOS scene at the full step count)."""
-    for name in ("train", "eval_nlos_two_piles"):
+    of one training scene, one NLOS scene and one buried one at the full step count)."""
+    for name in ("train", "eval_nlos_two_piles", "eval_nlos_big_small_pile_buried"):
         bank = load_bank(DATA / f"{name}.npz", cfg=CFG)
         h = bank.header
         i = int(np.argmin(bank.attempts))
         again = generate_bank(h["category"], 1, h["seed"], CFG, backend=h["backend"], start=i)
-        assert again.header["generator_version"] == h["generator_version"] == 1
+        assert again.header["generator_version"] == h["generator_version"] == \
+            generator_version(h["category"])
         for k in ("item", "active", "target", "attempts", "geom_type"):
             np.testing.assert_array_equal(getattr(again, k)[0], getattr(bank, k)[i], err_msg=k)
         for k in ("pos", "rot", "tag_pos", "tag_axis"):
@@ -410,13 +437,17 @@ def test_rollout_and_mjx_settle_into_physically_equivalent_piles():
 
 def test_banks_record_and_are_checked_against_their_categorys_generator_version(
         buried_bank, small_bank, tmp_path):
-    """Version 2 banks of a buried category load; one claiming version 1, or a flat-cover
-    category's (version 1) bank claiming version 2, is refused naming the field."""
+    """Version 3 banks of a buried category load, and so do its version 2 banks; one claiming
+    version 1, or a flat-cover category's (version 1) bank claiming version 2 or 3, is refused
+    naming the field."""
     path = save_bank(buried_bank[0], tmp_path / "buried.npz")
-    _assert_banks_equal(load_bank(path, expect_category="nlos_one_pile_buried"), buried_bank[0])
+    _assert_banks_equal(load_bank(path, expect_category="nlos_two_piles_buried"), buried_bank[0])
+    old = dataclasses.replace(buried_bank[0], header={**buried_bank[0].header,
+                                                      "generator_version": 2})
+    _assert_banks_equal(load_bank(save_bank(old, tmp_path / "v2.npz")), old)
     assert [generator_version(c) for c in (TRAIN, *EVAL_CATEGORIES)] == \
-        [1] * (1 + len(CATEGORIES)) + [2] * len(BURIED_CATEGORIES)
-    for src, version in ((path, 1), (small_bank[1], 2)):
+        [1] * (1 + len(CATEGORIES)) + [3] * len(BURIED_CATEGORIES)
+    for src, version in ((path, 1), (small_bank[1], 2), (small_bank[1], 3)):
         bad = _rewrite(src, tmp_path / "bad.npz", _set_header("generator_version", version))
         with pytest.raises(BankError, match="field 'header.generator_version'"):
             load_bank(bad)

@@ -18,8 +18,9 @@ it:
 * Categories: `train` (§6.2: 0-3 piles of 35 objects, any object may be the target) and the five
   of Fig. 7 (§7: 5-15 distractors; in NLOS the target is hidden from every camera pose above,
   checked by ray casting with `rfusion_jax.camera.ray_scene`), whose NLOS targets lie under two
-  flat covers; `BURIED_CATEGORIES` (`nlos_one_pile_buried`, ...; generator version 2) bury them
-  by the drop itself: the covers fall onto the target, the rest of the pile onto both.
+  flat covers; `BURIED_CATEGORIES` (`nlos_one_pile_buried`, ...; generator version 3) bury them
+  by the drop itself: the target lies at a random drop point of either pile, two covers fall
+  onto it, the rest of its pile onto both.
 * Banks: `generate_bank`, `save_bank`, `load_bank` (versioned `.npz`, JSON header, no pickle),
   and `Bank.task` / `Bank.tasks` give `envs.search.Task`s.
 

@@ -185,12 +185,13 @@ def sample_drop(category: str, seed: int, index: int, attempt: int, cfg) -> Drop
     the pile). NLOS ones (§7: "fully occluded by at least another larger item in the pile") lay a
     small target (<= NLOS_TARGET_MAX long) flat at a pile's centre, drop the rest of the pile
     around it and, once settled, lay two larger flat boxes over it (`cover_target`). Their buried
-    versions (`BURIED_CATEGORIES`, generator version 3) lay the target flat at one drop point of
-    its pile (N(centre, σ of the pile's drops)), the first object of the pile to reach the table,
-    and drop the whole of its pile, ordinary items from random poses, onto it in a second wave
-    (`drop_onto`); in two-pile scenes the target's pile is either of the two (a fair draw), so in
-    big-and-small scenes it is the small one half of the time. The target's pile is always
-    `piles[0]`; `_accept` keeps the scene only when the target is hidden from every camera.
+    versions (`BURIED_CATEGORIES`, generator version 3) lay the target flat at a drop point of
+    its pile (N(centre, σ of the pile's drops), not its centre), drop those two boxes lying flat
+    at a random yaw from straight above it, and the rest of its pile in a second wave from random
+    poses about the pile's centre onto the settled target (`drop_onto`); in two-pile scenes the
+    target's pile is either of the two (a fair draw: in big-and-small scenes the small one half
+    of the time). The target's pile is `piles[0]`. (Without the two boxes a drop hides the target
+    from every camera too seldom to generate a bank: data/README.md.)
 
     Args:
       category: `TRAIN` or one of `EVAL_CATEGORIES`.
