@@ -10,22 +10,24 @@
 # single/summary.json's "retrieval" row holds success, median and p90 picks of both methods),
 # ordered/ (`--targets 3`: ordered/summary.json), and each job's .log and .rc (exit status).
 # A category's two evaluations start as soon as its bank is written, so at most 8 generations
-# then 16 evaluations run at once: one core each (JAX on the CPU, one thread per process).
+# then 16 evaluations run at once, each JAX process on the CPU with XLA's Eigen thread pool off.
 # Set FAILURES=1 to add benchmarks/retrieval_failures.py per bank (failure modes, the uncover
-# bound; the same episodes as single/) into OUT/C/failures/, PYTHON to choose the interpreter.
-# Every job runs with JAX_PLATFORMS=cpu; the whole run ends with a one-line table per category.
+# bound; the same episodes as single/) into OUT/C/failures/, CATEGORIES="C1 C2 ..." to run only
+# those, SERIAL=1 to run one job at a time, PYTHON to choose the interpreter. Every job runs
+# with JAX_PLATFORMS=cpu; the run ends with each category's exit statuses and figures.
 set -euo pipefail
 if [[ $# -lt 3 ]]; then
-    sed -n '2,17p' "$0" >&2
+    sed -n '2,18p' "$0" >&2
     exit 2
 fi
 S=$1 N=$2 OUT=$3 K=${4:-$2}
 ROOT=$(cd "$(dirname "$0")/.." && pwd)
 PY=${PYTHON:-python}
-CATS=(los_scattered los_one_pile nlos_one_pile nlos_two_piles nlos_big_small_pile
-      nlos_one_pile_buried nlos_two_piles_buried nlos_big_small_pile_buried)
+ALL="los_scattered los_one_pile nlos_one_pile nlos_two_piles nlos_big_small_pile"
+ALL+=" nlos_one_pile_buried nlos_two_piles_buried nlos_big_small_pile_buried"
+read -ra CATS <<<"${CATEGORIES:-$ALL}"
 export JAX_PLATFORMS=cpu PYTHONPATH="$ROOT${PYTHONPATH:+:$PYTHONPATH}" OMP_NUM_THREADS=1 \
-    XLA_FLAGS="--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+    XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_cpu_multi_thread_eigen=false"
 mkdir -p "$OUT"
 
 job() {  # job NAME DIR CMD...: runs CMD, its output in DIR/NAME.log, its exit status in .rc
@@ -37,6 +39,10 @@ job() {  # job NAME DIR CMD...: runs CMD, its output in DIR/NAME.log, its exit s
     set -e
 }
 
+spawn() {  # in the background, or in the foreground with SERIAL=1
+    if [[ ${SERIAL:-0} == 1 ]]; then "$@"; else "$@" & fi
+}
+
 category() {
     local c=$1 d="$OUT/$1"
     mkdir -p "$d"
@@ -45,17 +51,17 @@ category() {
     [[ $(cat "$d/scenes.rc") == 0 ]] || return 0
     local ev=("$PY" "$ROOT/rfusion_cli.py" eval --retrieval --bank "$d/bank.npz" --methods rfusion
               --orientation-scenes 0 --seed 0)
-    job single "$d" "${ev[@]}" --out "$d/single" &
-    job ordered "$d" "${ev[@]}" --targets 3 --retrieval-scenes "$K" --out "$d/ordered" &
+    spawn job single "$d" "${ev[@]}" --out "$d/single"
+    spawn job ordered "$d" "${ev[@]}" --targets 3 --retrieval-scenes "$K" --out "$d/ordered"
     if [[ ${FAILURES:-0} == 1 ]]; then
-        job failures "$d" "$PY" "$ROOT/benchmarks/retrieval_failures.py" --bank "$d/bank.npz" \
-            --out "$d/failures" &
+        spawn job failures "$d" "$PY" "$ROOT/benchmarks/retrieval_failures.py" \
+            --bank "$d/bank.npz" --out "$d/failures"
     fi
     wait
 }
 
 for c in "${CATS[@]}"; do
-    category "$c" &
+    spawn category "$c"
 done
 wait
 for c in "${CATS[@]}"; do
