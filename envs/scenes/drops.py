@@ -187,11 +187,12 @@ def sample_drop(category: str, seed: int, index: int, attempt: int, cfg) -> Drop
     around it and, once settled, lay two larger flat boxes over it (`cover_target`). Their buried
     versions (`BURIED_CATEGORIES`, generator version 3) lay the target flat at a drop point of
     its pile (N(centre, σ of the pile's drops), not its centre), drop those boxes (one where its
-    pile has a single box slot) lying flat at a random yaw from straight above it, and the rest of its pile in a second wave from random
-    poses about the pile's centre onto the settled target (`drop_onto`); in two-pile scenes the
-    target's pile is either of the two (a fair draw: in big-and-small scenes the small one half
-    of the time). The target's pile is `piles[0]`. (Without the two boxes a drop hides the target
-    from every camera too seldom to generate a bank: data/README.md.)
+    pile has a single box slot) lying flat at a random yaw from straight above it, and the rest
+    of its pile in a second wave from random poses about the pile's centre onto the settled
+    target (`drop_onto`); in two-pile scenes the target's pile is either of the two (a fair
+    draw: in big-and-small scenes the small one half of the time). The target's pile is
+    `piles[0]`. (Without the boxes a drop hides the target from every camera too seldom to
+    generate a bank: data/README.md.)
 
     Args:
       category: `TRAIN` or one of `EVAL_CATEGORIES`.
