@@ -35,6 +35,7 @@ from envs.scenes import LIBRARY, build_model, load_bank, scene_from_mujoco
 from envs.search import Task
 from rfusion_jax.camera import deproject, top_down_rotation
 from rfusion_jax.config import Config
+from rfusion_jax.files import repo_relative
 from rfusion_jax.rf import round_trip_distance
 from rfusion_jax.types import (
     GEOM_CAPSULE,
@@ -523,8 +524,13 @@ def test_end_to_end_retrieval_and_figures(tiny_banks, tmp_path):
     """The shipped policy localizes and the loop declutters a shipped NLOS scene (a cover
     first) and retrieves its target, with the depth planner above in place of GG-CNN (whose
     grasps the demo runs); the JSON numbers recompute from episodes.npz."""
-    run_retrieval_eval(None, ROOT / "checkpoints/policy.msgpack", None, tiny_banks, 0,
-                       tmp_path, planner=(view, depth_planner()))
+    result = run_retrieval_eval(None, ROOT / "checkpoints/policy.msgpack", None, tiny_banks, 0,
+                                tmp_path, planner=(view, depth_planner()))
+    for path, record in zip(tiny_banks, result["banks"]):   # what the report will state
+        header = load_bank(path).header
+        assert record == {"path": repo_relative(path), "category": header["category"],
+                          "scenes": 1, "bank_seed": header["seed"],
+                          "generator_version": header["generator_version"]}
     eps = np.load(tmp_path / "episodes.npz")
     assert bool(eps["rfusion.nlos_two_piles.success"][0])
     assert int(eps["rfusion.nlos_two_piles.picks"][0]) >= 2   # a cover first, then the target

@@ -194,7 +194,7 @@ def buried_bank():
 def test_buried_scenes_are_deterministic_hidden_and_drop_the_pile_onto_the_target(buried_bank):
     """Buried NLOS scenes (generator version 3) regenerate bit for bit, lay no covers, and their
     targets are hidden from the whole camera grid by MuJoCo's mj_ray; in the drop the target
-    rests on the table in its pile (`piles[0]`), large boxes fall flat straight onto it and
+    rests on the table in its pile (`piles[0]`), one large box falls flat straight onto it and
     the rest of its pile waits for the second wave (`drop_onto`), not for `cover_target`."""
     a, again = buried_bank
     for k in banks.BANK_ARRAYS:
@@ -208,8 +208,7 @@ def test_buried_scenes_are_deterministic_hidden_and_drop_the_pile_onto_the_targe
         t = drop.target
         near = [j for j in np.flatnonzero(drop.used & (drop.wave == 0)) if j != t
                 and np.linalg.norm(drop.qpos[j, :2] - drop.qpos[t, :2]) < 0.05]
-        # two, or one when the target's (smaller) pile has one box slot only
-        assert 1 <= len(near) <= drops.NLOS_COVERS and drop.qpos[t, 2] < 0.05
+        assert len(near) == drops.BURIED_COVERS and drop.qpos[t, 2] < 0.05
         for c in near:   # straight above the target, lying flat (body z up)
             assert drop.qpos[c, 2] > drop.qpos[t, 2]
             assert abs(drop.qpos[c, 4]) < 1e-9 and abs(drop.qpos[c, 5]) < 1e-9

@@ -218,8 +218,8 @@ def run_retrieval_eval(cfg: Config | None, policy_path, ggcnn_path, bank_paths, 
       scenes: the first this many scenes of each bank; None: all.
 
     Returns:
-      {"fig10", "fig14", "table2" (their JSON dicts), "files", "seed", "banks", "policy",
-      "grasp_planner"}.
+      {"fig10", "fig14", "table2" (their JSON dicts), "files", "seed", "banks" (per bank its
+      path, category, scenes, bank_seed and generator_version), "policy", "grasp_planner"}.
     """
     from agents.evaluation.figures import save_fig10, save_fig14, save_table2
     from agents.grasping.ggcnn import load_ggcnn
@@ -239,8 +239,12 @@ def run_retrieval_eval(cfg: Config | None, policy_path, ggcnn_path, bank_paths, 
     localize = policy_localizer(search, greedy_policy(qnet, qparams))
     renv = RetrievalEnv(pcfg, grasp_intrinsics(pcfg))
     ours, vision, injected = {}, {}, {e: None for e in FIG10_ERRORS}
+    records = []
     for b, path in enumerate(bank_paths):
         bank = first_scenes(load_bank(path), scenes)
+        records.append({"path": repo_relative(path), "category": bank.category,
+                        "scenes": bank.num_scenes, "bank_seed": bank.header["seed"],
+                        "generator_version": bank.header["generator_version"]})
         if bank.category not in EVAL_CATEGORIES:
             raise ValueError(f"{path}: retrieval needs an evaluation bank, got "
                              f"{bank.category!r}")
@@ -280,7 +284,7 @@ def run_retrieval_eval(cfg: Config | None, policy_path, ggcnn_path, bank_paths, 
                    if eps is not None for k, v in eps.items()})
     write_npz_atomic(out / "episodes.npz", arrays)
     return {"fig10": fig10, "fig14": fig14, "table2": table2, "files": files, "seed": seed,
-            "banks": [repo_relative(p) for p in bank_paths], "policy": repo_relative(policy_path),
+            "banks": records, "policy": repo_relative(policy_path),
             "grasp_planner": planner_name}
 
 

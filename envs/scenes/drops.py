@@ -25,8 +25,9 @@ BURIED = "_buried"       # suffix: the NLOS category with its target buried by t
 BURIED_CATEGORIES = tuple(c + BURIED for c in CATEGORIES if c.startswith("nlos"))
 EVAL_CATEGORIES = (*CATEGORIES, *BURIED_CATEGORIES)
 NLOS_TARGET_MAX = 0.10   # NLOS targets: items at most this long (m), not balls (they roll out)
-NLOS_COVERS = 2          # NLOS: flat boxes laid (buried: dropped) over the target (§7: hidden
-                         # by a larger item),
+NLOS_COVERS = 2          # NLOS: flat boxes laid over the target (§7: hidden by a larger item)
+BURIED_COVERS = 1        # buried: one such box dropped onto it before its pile (§7: "at least
+                         # another larger item"; §9.3: two picks, the optimum, in two piles)
 NLOS_COVER_WIDTH = 0.10  # each at least this wide (m) in its narrower direction
 NLOS_OVER_SPREAD = 0.01  # buried: σ of the covers' drop points about the target (m)
 NLOS_MIN_DISTRACTORS = 10  # NLOS piles hold 10-15 items (§9.5: "similar number of items")
@@ -186,13 +187,13 @@ def sample_drop(category: str, seed: int, index: int, attempt: int, cfg) -> Drop
     small target (<= NLOS_TARGET_MAX long) flat at a pile's centre, drop the rest of the pile
     around it and, once settled, lay two larger flat boxes over it (`cover_target`). Their buried
     versions (`BURIED_CATEGORIES`, generator version 3) lay the target flat at a drop point of
-    its pile (N(centre, σ of the pile's drops), not its centre), drop those boxes (one where its
-    pile has a single box slot) lying flat at a random yaw from straight above it, and the rest
-    of its pile in a second wave from random poses about the pile's centre onto the settled
-    target (`drop_onto`); in two-pile scenes the target's pile is either of the two (a fair
-    draw: in big-and-small scenes the small one half of the time). The target's pile is
-    `piles[0]`. (Without the boxes a drop hides the target from every camera too seldom to
-    generate a bank: data/README.md.)
+    its pile (N(centre, σ of the pile's drops), not its centre), drop one such box
+    (`BURIED_COVERS`) lying flat at a random yaw from straight above it, and the rest of its
+    pile in a second wave from random poses about the pile's centre onto the settled target
+    (`drop_onto`); in two-pile scenes the target's pile is either of the two (a fair draw: in
+    big-and-small scenes the small one half of the time). The target's pile is `piles[0]`.
+    (Without the box a drop hides the target from every camera too seldom to generate a bank:
+    data/README.md.)
 
     Args:
       category: `TRAIN` or one of `EVAL_CATEGORIES`.
@@ -270,8 +271,9 @@ def sample_drop(category: str, seed: int, index: int, attempt: int, cfg) -> Drop
             placer.add(qpos[target, :3], t.rbound)
             longer = lambda it: (it.geom_type == GEOM_BOX
                                  and np.sort(it.extents)[1] >= NLOS_COVER_WIDTH)
-            covers = [s for s in first if items_of(int(layout[s]), longer)][:NLOS_COVERS]
-        if buried:  # the covers fall flat onto the target; the rest of its pile onto them later
+            covers = [s for s in first if items_of(int(layout[s]), longer)][
+                :BURIED_COVERS if buried else NLOS_COVERS]
+        if buried:  # the cover falls flat onto the target; the rest of its pile onto it later
             for c in covers:
                 drop(c, pick_item(c, longer), qpos[target, :2], NLOS_OVER_SPREAD, candidates=1,
                      flat=True)
