@@ -162,6 +162,7 @@ train:  # DQN training
   num_envs: 256  # parallel environments (each iteration steps all of them)
   gamma: 0.9  # discount factor γ
   learning_rate: 0.001  # Adam learning rate
+  final_lr_fraction: 1.0  # cosine decay of the learning rate over iterations x updates_per_iteration gradient steps to this fraction of learning_rate (1: constant)
   buffer_size: 100000  # replay buffer capacity (transitions)
   min_buffer: 10000  # transitions collected before learning starts
   batch_size: 128  # minibatch size
