@@ -194,6 +194,10 @@ class SearchEnv:
         self.actions = action_grid(cfg)
         self.num_actions = int(self.actions.shape[0])
         self.tolerance = reading_tolerance(cfg.rf.delta, cfg.fusion.voxel_size)
+        # One trace of a vantage point per environment, shared by every program built on it
+        # (reset, step, the baselines, each evaluated method): on a CPU, tracing costs about as
+        # much as compiling.
+        self._measure = jax.jit(self._measure, static_argnames="fit_plane")
 
     # --- pieces of a step, each for one environment -------------------------------------------
 
