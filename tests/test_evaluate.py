@@ -240,7 +240,7 @@ def test_retrieval_results_join_the_summary_and_the_report(evaluation, tmp_path)
                 for k, v in e.items()}, **{"injected_1cm.efficiency": rng.random(20)})
     vision = {c: {"success": rng.random(10) < 0.5, "picks": rng.integers(2, 9, 10)}
               for c in eps}
-    source = {"seed": 7, "policy": "checkpoints/policy.msgpack",
+    source = {"commit": "abc123", "seed": 7, "policy": "checkpoints/policy.msgpack",
               "banks": [{"path": "fresh/eval_nlos_one_pile.npz", "category": "nlos_one_pile",
                          "scenes": 10, "bank_seed": 1234, "generator_version": 1}]}
     add_retrieval(out, {"fig14": {"rfusion": {c: picks_summary(e) for c, e in eps.items()},
@@ -262,6 +262,7 @@ def test_retrieval_results_join_the_summary_and_the_report(evaluation, tmp_path)
     assert (out / "report.md").read_text() == _rendered_from_the_json_alone(out, tmp_path)
     assert "RFusion median travel" in rows  # the search rows stay
     assert summary["retrieval_source"] == source   # the report says where its rows come from
-    assert ("Retrieval rows (§8.3, §9.3, §9.5): policy `checkpoints/policy.msgpack`, seed 7; "
+    assert ("Retrieval rows (§8.3, §9.3, §9.5): commit `abc123`, policy "
+            "`checkpoints/policy.msgpack`, seed 7; "
             "banks: fresh/eval_nlos_one_pile.npz: nlos_one_pile (10 scenes, bank seed 1234, "
             "generator v1).") in (out / "report.md").read_text()

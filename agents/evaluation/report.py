@@ -302,7 +302,8 @@ def _retrieval_source(summary: dict) -> list[str]:
     src = summary.get("retrieval_source")
     if not src:
         return []
-    return [f"Retrieval rows (§8.3, §9.3, §9.5): policy `{src['policy']}`, seed {src['seed']}; "
+    return [f"Retrieval rows (§8.3, §9.3, §9.5): commit `{src['commit'] or 'unknown'}`, policy "
+            f"`{src['policy']}`, seed {src['seed']}; "
             "banks: " + ", ".join(f"{b['path']}: {b['category']} ({b['scenes']} scenes, bank "
                                   f"seed {b['bank_seed']}, generator v{b['generator_version']})"
                                   for b in src["banks"]) + ".", ""]
@@ -581,8 +582,8 @@ def _episodes_problem(ep: dict[str, np.ndarray], groups: dict[str, tuple[str, ..
 def add_retrieval(out_dir, retrieval: dict) -> None:
     """Adds the retrieval evaluation (its files under `out_dir/retrieval`) to `summary.json`
     (the "retrieval" entry: per category n, success rate, median and p90 picks, and the same
-    of the vision-only baseline on the same scenes; "retrieval_source": its seed, banks and
-    policy, which the report states), `report.json` and `report.md`."""
+    of the vision-only baseline on the same scenes; "retrieval_source": its commit, seed,
+    banks and policy, which the report states), `report.json` and `report.md`."""
     out = Path(out_dir)
     summary = read_json(out / "summary.json", SUMMARY_SCHEMA)
     finite = lambda v: v if np.isfinite(v) else None  # noqa: E731  (no picks: nothing succeeded)
@@ -590,7 +591,7 @@ def add_retrieval(out_dir, retrieval: dict) -> None:
     summary["retrieval"] = {c: {**{k: finite(r[k]) for k in keys}, "vision_only": {
         k: finite(retrieval["fig14"]["vision_only"][c][k]) for k in keys}}
         for c, r in retrieval["fig14"]["rfusion"].items()}
-    summary["retrieval_source"] = {k: retrieval[k] for k in ("seed", "banks", "policy")}
+    summary["retrieval_source"] = {k: retrieval[k] for k in ("commit", "seed", "banks", "policy")}
     write_atomic(out / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
     report = read_json(out / "report.json", REPORT_SCHEMA)
     report["rows"] = [r for r in report["rows"] if not r["section"].startswith(

@@ -39,7 +39,7 @@ from envs.retrieval import (
 from envs.scenes import EVAL_CATEGORIES, Bank
 from envs.search import SearchEnv
 from rfusion_jax.config import Config, with_sections
-from rfusion_jax.files import repo_relative, write_atomic, write_npz_atomic
+from rfusion_jax.files import git_commit, repo_relative, write_atomic, write_npz_atomic
 
 # The config sections of grasping and the retrieval loop: not the search policy's (it never
 # sees them), so they come from the config in use rather than the policy file's header.
@@ -218,8 +218,9 @@ def run_retrieval_eval(cfg: Config | None, policy_path, ggcnn_path, bank_paths, 
       scenes: the first this many scenes of each bank; None: all.
 
     Returns:
-      {"fig10", "fig14", "table2" (their JSON dicts), "files", "seed", "banks" (per bank its
-      path, category, scenes, bank_seed and generator_version), "policy", "grasp_planner"}.
+      {"fig10", "fig14", "table2" (their JSON dicts), "files", "commit", "seed", "banks" (per
+      bank its path, category, scenes, bank_seed and generator_version), "policy",
+      "grasp_planner"}.
     """
     from agents.evaluation.figures import save_fig10, save_fig14, save_table2
     from agents.grasping.ggcnn import load_ggcnn
@@ -283,7 +284,8 @@ def run_retrieval_eval(cfg: Config | None, policy_path, ggcnn_path, bank_paths, 
     arrays.update({f"injected_{100 * e:.0f}cm.{k}": v for e, eps in injected.items()
                    if eps is not None for k, v in eps.items()})
     write_npz_atomic(out / "episodes.npz", arrays)
-    return {"fig10": fig10, "fig14": fig14, "table2": table2, "files": files, "seed": seed,
+    return {"fig10": fig10, "fig14": fig14, "table2": table2, "files": files,
+            "commit": git_commit(), "seed": seed,
             "banks": records, "policy": repo_relative(policy_path),
             "grasp_planner": planner_name}
 
