@@ -94,29 +94,21 @@ def _orient_up(n: jax.Array, c: jax.Array) -> jax.Array:
 
 
 def fit_table_plane(key: jax.Array, points: jax.Array, valid: jax.Array, hypotheses: int = 64,
-                    threshold: float = 0.01, max_below: float = 0.05
-                    ) -> tuple[jax.Array, jax.Array]:
-    """The largest plane in the cloud with nothing under it (§3 Step 2, the table): RANSAC,
-    then a least-squares refit.
+                    threshold: float = 0.01) -> tuple[jax.Array, jax.Array]:
+    """The largest plane in the cloud (§3 Step 2): RANSAC, then a least-squares refit.
 
     Each of `hypotheses` (static) hypotheses is the plane through three valid points drawn
-    uniformly at random. A plane with more than `max_below` of the valid points further than
-    `threshold` below it is a surface resting on something (the top of a box that fills a close
-    view of a pile, with the table visible around it), never the table, and is not a candidate.
-    Of the rest, the one with the most points within `threshold` wins, and the plane is refit
-    to its inliers by total least squares (centroid and the smallest principal axis).
+    uniformly at random; the one with the most points within `threshold` wins, and the plane is
+    refit to its inliers by total least squares (centroid and the smallest principal axis).
 
     Args:
       key: PRNG key.
       points: (N, 3) world points (e.g. from `deproject`).
       valid: (N,) bool.
-      hypotheses, threshold, max_below: `fusion.ransac_hypotheses`, `ransac_threshold` (m) and
-        `ransac_max_below` (a fraction of the valid points).
 
     Returns:
-      plane (4,) = (n, c) with n·x + c = 0, ‖n‖ = 1, n_z >= 0; and ok: a candidate plane with
-      at least three inliers spanning it. When not ok the plane is `TABLE_PRIOR` (z = 0):
-      finite, flagged.
+      plane (4,) = (n, c) with n·x + c = 0, ‖n‖ = 1, n_z >= 0; and ok: at least three inliers
+      spanning a plane. When not ok the plane is `TABLE_PRIOR` (z = 0): finite, flagged.
     """
     chex.assert_rank([points, valid], [2, 1])
     valid = valid & jnp.all(jnp.isfinite(points), axis=-1)
@@ -127,13 +119,10 @@ def fit_table_plane(key: jax.Array, points: jax.Array, valid: jax.Array, hypothe
     ranks = jax.random.randint(key, (hypotheses, 3), 0, jnp.maximum(counts[-1], 1))
     idx = jnp.minimum(jnp.searchsorted(counts, ranks, side="right"), points.shape[0] - 1)
     normals, offsets, ok_h = jax.vmap(_plane_through)(pts[idx])
-    up = jnp.where(normals[:, 2] < 0, -1.0, 1.0)                       # orient each one up
-    signed = (pts @ normals.T + offsets) * up                           # (N, hypotheses)
-    inliers = (jnp.abs(signed) < threshold) & valid[:, None]
-    below = jnp.sum((signed < -threshold) & valid[:, None], axis=0)
-    candidate = ok_h & (below <= max_below * counts[-1])
-    score = jnp.where(candidate, jnp.sum(inliers, axis=0), -1)
-    best = inliers[:, jnp.argmax(score)] & jnp.any(candidate)
+    dist = jnp.abs(pts @ normals.T + offsets)                           # (N, hypotheses)
+    inliers = (dist < threshold) & valid[:, None]
+    score = jnp.where(ok_h, jnp.sum(inliers, axis=0), -1)
+    best = inliers[:, jnp.argmax(score)]
 
     # least-squares refit: the plane through the inliers' centroid normal to their flattest axis
     w = best.astype(points.dtype)
