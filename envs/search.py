@@ -32,6 +32,7 @@ Besides `SearchEnv` (with `Task` and `SearchState`): the wrist geometry `yaw_mat
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -195,6 +196,14 @@ class SearchEnv:
         self.num_actions = int(self.actions.shape[0])
         self.tolerance = reading_tolerance(cfg.rf.delta, cfg.fusion.voxel_size)
 
+    # Equal configs, equal environments: `_measure`'s jit takes the environment as a static
+    # argument, so one trace of a vantage point per config serves every program built on it.
+    def __eq__(self, other) -> bool:
+        return type(other) is type(self) and other.cfg == self.cfg
+
+    def __hash__(self) -> int:
+        return hash(self.cfg)
+
     # --- pieces of a step, each for one environment -------------------------------------------
 
     def candidates(self, s: SearchState) -> jax.Array:
@@ -232,8 +241,11 @@ class SearchEnv:
             s.tx, s.rx, s.round_trip, s.valid, p0, cfg.localize, bounds=(lo, hi)))(starts))
         return centres, centre_valid, est
 
+    @functools.partial(jax.jit, static_argnums=0, static_argnames="fit_plane")
     def _measure(self, key, s: SearchState, wrist, yaw, fit_plane: bool = False):
-        """Simulated reading and view at a new vantage point, then `update`."""
+        """Simulated reading and view at a new vantage point, then `update`. Jitted: traced
+        once per config (reset, step, the baselines and every evaluated method share it; on a
+        CPU, tracing costs about as much as compiling)."""
         cfg, c = self.cfg, self.cfg.camera
         k_read, k_view, k_plane, k_fuse = jax.random.split(key, 4)
         task = s.task

@@ -20,6 +20,7 @@ Also offers `best_estimate` (the best fix of several starts), the stopping rule 
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import chex
 import jax
@@ -122,6 +123,9 @@ def _worst_beyond(abs_res, valid, params: LocalizeConfig):
     return valid & (abs_res > params.outlier_threshold) & (rank < budget)
 
 
+# jitted: one trace per shape and `params`, shared by every program that localizes (on a CPU,
+# tracing costs about as much as compiling)
+@functools.partial(jax.jit, static_argnames="params")
 def trilaterate(tx: jax.Array, rx: jax.Array, round_trip: jax.Array, valid: jax.Array,
                 init: jax.Array, params: LocalizeConfig,
                 bounds: tuple[jax.Array, jax.Array] | None = None) -> Estimate:

@@ -28,13 +28,18 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     atexit.register(shutil.rmtree, os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
 
 
-# Test files by their measured time on 2 cores, the longest first. `--dist loadfile` hands files
-# to the workers in collection order (`--no-loadscope-reorder`; xdist would otherwise sort them by
-# their number of tests), so no long file starts last while the other worker idles.
-LONGEST_FIRST = ("test_dqn.py", "test_evaluate.py", "test_models.py", "test_search.py",
-                 "test_reliability_soak.py", "test_cli.py", "test_grasp.py", "test_sweep.py",
-                 "test_gymnasium.py", "test_hardware_safety.py", "test_retrieval.py",
-                 "test_scenes.py")
+# Test files by their measured CPU seconds on 2 cores (own process and subprocesses, which
+# unlike wall time hardly depend on the machine's other load), the longest first; the files left
+# out take under 10 s each. `--dist loadfile` hands files to the workers in collection order
+# (`--no-loadscope-reorder`; xdist would otherwise sort them by their number of tests), so no
+# long file starts last while the other worker idles.
+LONGEST_FIRST = ("test_dqn.py", "test_evaluate.py", "test_search.py", "test_reliability_soak.py",
+                 "test_cli.py", "test_reliability_kills.py", "test_grasp.py", "test_sweep.py",
+                 "test_gymnasium.py", "test_models.py", "test_scenes.py", "test_channel.py",
+                 "test_bar.py", "test_dqn_loop.py", "test_retrieval.py",
+                 "test_hardware_safety.py", "test_localize.py", "test_grasp_reach.py",
+                 "test_hardware_runner.py", "test_ordered.py", "test_camera.py",
+                 "test_viewer.py", "test_cloud.py", "test_fusion.py")
 
 
 def pytest_collection_modifyitems(items):
