@@ -51,9 +51,10 @@ BANK_LEGACY_VERSIONS = (1,)  # read without a checksum: banks written before che
 
 def generator_version(category: str) -> int:
     """The generator version a category's new banks record: 3 for the buried NLOS categories
-    (version 2 buried them under two flat boxes dropped onto the target, version 3 under its
-    own pile alone), 1 for `TRAIN` and the five Fig. 7 categories, whose drops versions 2 and 3
-    leave bit for bit as they were (so the shipped banks regenerate)."""
+    (version 2 buried them at the pile centre under two flat boxes dropped onto the target,
+    version 3 anywhere in either pile under one box and the rest of its pile), 1 for `TRAIN`
+    and the five Fig. 7 categories, whose drops versions 2 and 3 leave bit for bit as they were
+    (so the shipped banks regenerate)."""
     category_code(category)
     return GENERATOR_VERSION if category in BURIED_CATEGORIES else 1
 
