@@ -14,7 +14,7 @@ environment steps per second of a second, compiled chunk (warm, blocked on the r
 
 With `--to-bar` it instead trains from scratch the config's `train.iterations` in chunks of
 `--check-interval` and, after each chunk, evaluates the greedy policy against the 9-point array
-scan on every `data/eval_*.npz` episode (paired keys): the bar is met when the array's median
+scan on every episode of the five Fig. 7 banks `data/eval_{category}.npz` (paired keys): the bar is met when the array's median
 travel is at least 1.9x the policy's and the policy's median error is within 0.5 cm of the
 array's. Its four programs (init, a chunk, the greedy check, the array scan) compile side by
 side in threads, and training starts as soon as the first two are ready. It reports the first

@@ -11,6 +11,7 @@ import pytest
 import agents.search.bar as bar
 from agents.search.dqn import QNetwork, greedy_policy
 from agents.search.rollout import episode_keys, greedy_episode, paired
+from envs.scenes import BURIED_CATEGORIES, CATEGORIES, load_bank
 from envs.search import OBS_SIZE, SearchEnv
 from rfusion_jax.config import load_config
 
@@ -54,3 +55,11 @@ def test_one_compile_checks_every_policy_on_every_draw_and_agrees_with_evaluatin
                                    and error - array[0] <= bar.ERROR_GAP_BAR)
     assert points[1]["draws"][0] == {k: points[1][k] for k in points[1]["draws"][0]}
     assert points[1]["holds"] == all(d["bar_met"] for d in points[1]["draws"])
+
+
+def test_the_bars_episodes_are_the_five_fig7_banks_and_not_the_buried_ones():
+    shipped = sorted(p.stem for p in (ROOT / "data").glob("eval_*.npz"))
+    assert len(shipped) == len(CATEGORIES) + len(BURIED_CATEGORIES)  # the buried ones are there
+    tasks = bar.bar_tasks(per_bank=1)
+    first = [load_bank(ROOT / "data" / f"eval_{c}.npz").task(0) for c in sorted(CATEGORIES)]
+    np.testing.assert_array_equal(tasks.tag, np.stack([t.tag for t in first]))

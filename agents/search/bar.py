@@ -1,5 +1,5 @@
 """The quality bar of issue 5 (point 4): a greedy policy against the 9-point array scan on every
-`data/eval_*.npz` episode, paired keys.
+episode of the five Fig. 7 evaluation banks (`data/eval_{category}.npz`), paired keys.
 
 The bar is met when the array's median travel is at least `TRAVEL_RATIO_BAR` times the policy's
 and the policy's median error is within `ERROR_GAP_BAR` of the array's. `benchmarks/train.py`
@@ -17,7 +17,7 @@ import numpy as np
 
 from agents.search.baselines import array_scan
 from agents.search.rollout import concatenate, episode_keys, greedy_infos, paired
-from envs.scenes import load_bank
+from envs.scenes import CATEGORIES, load_bank
 from envs.search import SearchEnv, Task
 from rfusion_jax.files import REPO_ROOT
 
@@ -26,11 +26,12 @@ BAR_KEY_SEED = 1  # the episodes' keys: episode_keys(PRNGKey(1), n)
 
 
 def bar_tasks(per_bank: int | None = None) -> Task:
-    """Every episode of every `data/eval_*.npz` bank, in bank order; with `per_bank`, only the
-    first `per_bank` episodes of each."""
+    """Every episode of the five Fig. 7 banks `data/eval_{category}.npz`, in name order (the
+    banks and order of the report's search rows; the buried banks are retrieval's, not the
+    bar's); with `per_bank`, only the first `per_bank` episodes of each."""
     if per_bank is not None and per_bank < 1:
         raise ValueError(f"episodes per bank = {per_bank}: must be at least 1")
-    banks = [load_bank(p) for p in sorted((REPO_ROOT / "data").glob("eval_*.npz"))]
+    banks = [load_bank(REPO_ROOT / "data" / f"eval_{c}.npz") for c in sorted(CATEGORIES)]
     return concatenate([b.tasks(*(x[:per_bank] for x in b.episodes())) for b in banks])
 
 
