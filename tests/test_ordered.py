@@ -12,7 +12,12 @@ import pytest
 from test_retrieval import INTR, QUIET_RF, depth_planner, make_scene, view
 
 import rfusion_cli
-from agents.evaluation.ordered import choose_targets, parse_targets
+from agents.evaluation.ordered import (
+    choose_targets,
+    ordered_report_lines,
+    ordered_summary,
+    parse_targets,
+)
 from envs.ordered import Memory, OrderedEnv, run_ordered
 from envs.retrieval import RetrievalEnv
 from envs.scenes import load_bank
@@ -215,3 +220,32 @@ def test_demo_refuses_a_bad_targets_value_in_one_line(tmp_path, capsys):
     err = capsys.readouterr().err
     assert code == 2 and err.strip() == ("rfusion demo: error: --targets must be a whole number "
                                          "of items, got 'two'")
+
+
+def test_the_reports_ordered_section_gives_each_items_medians_over_its_successes_both_ways():
+    rng = np.random.default_rng(5)
+    eps = {mode: {"success": rng.random((9, 3)) < 0.8, "picks": rng.integers(1, 5, (9, 3)),
+                  "travel": rng.uniform(0.2, 2.0, (9, 3)),
+                  "vantage_points": rng.integers(1, 9, (9, 3))} for mode in ("reuse", "scratch")}
+    eps["scratch"]["success"][:, 2] = False  # an item that never succeeds from scratch: no medians
+    ordered = {"targets": 3, "seed": 4, "banks": [
+        {"path": "b.npz", "category": "nlos_one_pile", "scenes": 9, "bank_seed": 7,
+         "generator_version": 1}],
+        "categories": {"nlos_one_pile": {m: ordered_summary(e) for m, e in eps.items()}}}
+    rows = [r for r in ordered_report_lines(ordered) if r.startswith("| ") and "---" not in r][1:]
+    assert len(rows) == 3
+    for k, row in enumerate(rows):
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        want = []
+        for key, f in (("success", "{:.0%}"), ("picks", "{:.1f}"), ("travel", "{:.2f} m"),
+                       ("vantage_points", "{:.0f}")):
+            both = []
+            for m in ("reuse", "scratch"):
+                ok = eps[m]["success"][:, k]
+                v = ok.mean() if key == "success" else (
+                    np.median(eps[m][key][ok, k]) if ok.any() else None)
+                both.append("–" if v is None else f.format(v))
+            want.append(" / ".join(both))
+        assert cells[3:] == [str(k + 1), *want]
+    whole = [f"{eps[m]['success'].all(axis=1).mean():.0%}" for m in ("reuse", "scratch")]
+    assert rows[0].split("|")[3].strip() == " / ".join(whole)

@@ -184,13 +184,42 @@ def run_ordered_eval(cfg: Config | None, policy_path, ggcnn_path, bank_paths, n:
 
 def add_ordered(out_dir, result: dict) -> None:
     """Adds the ordered retrieval's per-category numbers (`run_ordered_eval`'s "categories",
-    "targets", "banks") to `out_dir/summary.json` as its "ordered_retrieval" entry."""
-    from agents.evaluation.report import SUMMARY_SCHEMA, read_json
+    "targets", "banks") to `out_dir/summary.json` as its "ordered_retrieval" entry, and
+    re-renders `out_dir/report.md` with them."""
+    from agents.evaluation.report import SUMMARY_SCHEMA, read_json, render_report
     path = Path(out_dir) / "summary.json"
     summary = read_json(path, SUMMARY_SCHEMA)
     summary["ordered_retrieval"] = {k: result[k] for k in ("targets", "seed", "banks",
                                                           "categories")}
     write_atomic(path, (json.dumps(summary, indent=2, allow_nan=True) + "\n").encode())
+    write_atomic(Path(out_dir) / "report.md", render_report(out_dir).encode())
+
+
+def ordered_report_lines(ordered: dict) -> list[str]:
+    """`report.md`'s section of the ordered retrieval (summary.json's "ordered_retrieval"):
+    per category and item, re-using / from scratch, success, median picks, travel and new
+    vantage points."""
+    n, fmt = ordered["targets"], lambda x, f: "–" if not np.isfinite(x) else f.format(x)
+    both = lambda r, s, key, f: f"{fmt(r[key], f)} / {fmt(s[key], f)}"  # noqa: E731
+    lines = ["", f"## Ordered retrieval of {n} items (§2)", "",
+             f"Seed {ordered['seed']}; banks: " + ", ".join(
+                 f"{b['path']} ({b['category']}, first {b['scenes']} scenes, bank seed "
+                 f"{b['bank_seed']}, generator v{b['generator_version']})"
+                 for b in ordered["banks"]) + ". Each cell: re-using the carved map and the "
+             "valid readings between items / retrieving each item from scratch; picks, travel "
+             "and vantage points are medians over the item's successful episodes.", "",
+             "| category | scenes | whole list retrieved | item | success | picks | travel | "
+             "new vantage points |", "|---|---|---|---|---|---|---|---|"]
+    for c, modes in ordered["categories"].items():
+        r, s = modes["reuse"], modes["scratch"]
+        for k, (a, z) in enumerate(zip(r["items"], s["items"])):
+            head = (f"| {c} | {r['n']} | {both(r, s, 'all_success_rate', '{:.0%}')} |"
+                    if k == 0 else "| | | |")
+            lines.append(f"{head} {k + 1} | {both(a, z, 'success_rate', '{:.0%}')} | "
+                         f"{both(a, z, 'median_picks', '{:.1f}')} | "
+                         f"{both(a, z, 'median_travel_m', '{:.2f} m')} | "
+                         f"{both(a, z, 'median_vantage_points', '{:.0f}')} |")
+    return lines
 
 
 def ordered_lines(result: dict) -> list[str]:

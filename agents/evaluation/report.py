@@ -365,6 +365,9 @@ def render_report(out_dir) -> str:
         read_json(out / compare["dir"] / "summary.json", SUMMARY_SCHEMA),
         read_json(out / compare["dir"] / "report.json", REPORT_SCHEMA))
     lines += model_lines(summary, report, compared)
+    if "ordered_retrieval" in summary:
+        from agents.evaluation.ordered import ordered_report_lines  # it imports this module
+        lines += ordered_report_lines(summary["ordered_retrieval"])
     figures = sorted(str(p.relative_to(out)) for p in [*out.glob("*.png"),
                                                         *out.glob("retrieval/*.png")])
     if figures:
