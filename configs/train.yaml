@@ -11,13 +11,14 @@ env:
   success_radius: 0.02  # pay only fixes within 2 cm: the policy must buy aperture for accuracy
 train:
   num_envs: 1024
-  iterations: 6000
+  iterations: 12000  # 12.3 million env-steps; the bar holds from 7500-9500 (docs/benchmarks/train_to_bar_h200_lr01_12000*.json)
   updates_per_iteration: 8
   batch_size: 256
   buffer_size: 500000
   min_buffer: 20000
   target_update_interval: 50
   learning_rate: 0.0005
+  final_lr_fraction: 0.1  # cosine-decayed to 5e-5 over the 96,000 gradient steps (constant: the bar held from 124-129 s, or never)
   eps_decay_fraction: 0.6
   eval_episodes: 128
   log_interval: 100
