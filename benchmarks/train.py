@@ -14,15 +14,16 @@ environment steps per second of a second, compiled chunk (warm, blocked on the r
 
 With `--to-bar` it instead trains from scratch the config's `train.iterations` in chunks of
 `--check-interval` and, after each chunk, evaluates the greedy policy against the 9-point array
-scan on every episode of the five Fig. 7 banks `data/eval_{category}.npz` (paired keys): the
-bar is met when the array's median travel is at least 1.9x the policy's and the policy's median
+scan on every episode of the five Fig. 7 banks `data/eval_{category}.npz` (paired keys): the bar
+is met when the array's median travel is at least 1.9x the policy's and the policy's median
 error is within 0.5 cm of the array's. Its four programs (init, a chunk, the greedy check, the
 array scan) compile side by side in threads, and training starts as soon as the first two are
-ready. It reports the first iteration and the wall time at which the bar was met, or null;
-wall times count from this script's start, imports and compilation included. With `--confirm-seeds`, every check also runs
-the same episodes under those seeds' keys (other start poses and noise; `agents.search.bar.draws`,
-one program for all draws), and a policy *holds* when it meets the bar on every draw: the bar's
-own draw alone can be passed by luck, which checking every 500 iterations makes likelier.
+ready. It reports the first iteration and the wall time at which the bar was met, or null; wall
+times count from this script's start, imports and compilation included. With `--confirm-seeds`,
+every check also runs the same episodes under those seeds' keys (other start poses and noise;
+`agents.search.bar.draws`, one program for all draws), and a policy *holds* when it meets the
+bar on every draw: the bar's own draw alone can be passed by luck, which checking every 500
+iterations makes likelier.
 
 With `--policy FILE` it only checks a saved policy against the bar on the same episodes and
 keys (no training, no timing). Prints one JSON object (and writes it to `--out`).
