@@ -12,12 +12,8 @@ import pytest
 from test_retrieval import INTR, QUIET_RF, depth_planner, make_scene, view
 
 import rfusion_cli
-from agents.evaluation.ordered import (
-    choose_targets,
-    ordered_report_lines,
-    ordered_summary,
-    parse_targets,
-)
+from agents.evaluation.ordered import choose_targets, ordered_summary, parse_targets
+from agents.evaluation.ordered_report import ordered_report_lines
 from envs.ordered import Memory, OrderedEnv, run_ordered
 from envs.retrieval import RetrievalEnv
 from envs.scenes import load_bank

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from agents.evaluation.models import bar_by_category, bound_by_vantage, model_lines
+from agents.evaluation.ordered_report import ordered_report_lines
 from agents.evaluation.paper import (
     FIG10_ERRORS,
     RETRIEVAL,
@@ -124,9 +125,6 @@ def read_episodes(path: str | Path) -> dict[str, np.ndarray]:
 
 QUANTILES = np.linspace(0.0, 1.0, 101)
 ABLATIONS = ("rfusion", "no_rl_vision", "rl_no_vision", "array")
-
-
-
 
 
 def _quantiles(x: np.ndarray) -> list[float]:
@@ -366,7 +364,6 @@ def render_report(out_dir) -> str:
         read_json(out / compare["dir"] / "report.json", REPORT_SCHEMA))
     lines += model_lines(summary, report, compared)
     if "ordered_retrieval" in summary:
-        from agents.evaluation.ordered import ordered_report_lines  # it imports this module
         lines += ordered_report_lines(summary["ordered_retrieval"])
     figures = sorted(str(p.relative_to(out)) for p in [*out.glob("*.png"),
                                                         *out.glob("retrieval/*.png")])
