@@ -134,8 +134,9 @@ NLOS = ["hardware.sim_bank=data/eval_nlos_one_pile.npz", "hardware.sim_scene=2"]
 def test_sim_robot_sets_aside_the_covers_then_retrieves_the_nlos_target_and_replays(
         cfg, pipeline, tmp_path):
     """The whole §5 loop through the hardware Protocols on an NLOS pile: each wrong item is
-    verified by ranging and put down at the set-aside pose, the tag is re-ranged and, having
-    moved, localized again, and the target comes out last; the replay asks for the same calls."""
+    verified by ranging and put down at the set-aside pose, the tag is re-ranged and localized
+    again exactly when the re-range says it moved, and the target comes out last; the replay
+    asks for the same calls."""
     cfg = robot_config(cfg, cfg, NLOS)
     devices = make_devices(cfg, "sim", seed=0)
     world = devices["arm"].world
@@ -149,7 +150,9 @@ def test_sim_robot_sets_aside_the_covers_then_retrieves_the_nlos_target_and_repl
     _, events = read_session(path)
     kinds = [e["kind"] for e in events if e["kind"] in ("verify", "set_aside", "rerange",
                                                         "localize")]
-    assert kinds[:3] == ["verify", "set_aside", "rerange"] and "localize" in kinds
+    assert kinds[:3] == ["verify", "set_aside", "rerange"]
+    moved = [e["moved"] for e in events if e["kind"] == "rerange"]
+    assert kinds.count("localize") == min(sum(moved), cfg.retrieval.max_localizations - 1)
     verdicts = [e["verified"] for e in events if e["kind"] == "verify"]
     assert verdicts == [False] * (out.picks - 1) + [True]
     place = np.asarray(cfg.hardware.set_aside_position)
@@ -176,7 +179,8 @@ def test_sim_robot_sets_aside_the_covers_then_retrieves_the_nlos_target_and_repl
     assert caught, "a changed reading must change a decision or a command"
 
 
-def test_three_empty_grasps_abort_and_each_retry_avoids_the_ones_that_failed(cfg, pipeline):
+def test_three_empty_grasps_abort_and_each_retry_avoids_the_ones_that_failed_since_it_localized(
+        cfg, pipeline):
     corner = np.array([cfg.workspace.reach_upper[0] - 0.05, cfg.workspace.reach_upper[1] - 0.05,
                        0.02])
     asked = []
@@ -192,10 +196,22 @@ def test_three_empty_grasps_abort_and_each_retry_avoids_the_ones_that_failed(cfg
     out = Runner(cfg, Live(cfg, devices, rec), pipeline, rec, 3, planner=plan,
                  log=lambda m: None).run()
     assert out.status == "aborted after 3 empty grasps" and out.picks == 0
-    assert [int(v.sum()) for _, v in asked] == [0, 1, 2]
-    np.testing.assert_allclose(asked[2][0][:2], [corner - [0.04, 0, 0], corner - [0.02, 0, 0]],
-                               atol=1e-6)  # the newest first
-    assert [e["kind"] for e in rec.events].count("rerange") == 2
+    kinds = [e["kind"] for e in rec.events]
+    assert kinds.count("rerange") == 2
+    # grasp k (1-based) was planned at corner - 0.02 k; a localization forgets the failed ones
+    since, want = [], []
+    for kind in kinds:
+        if kind == "grasp":
+            want.append(since[::-1])  # the newest first
+            since.append(len(want))
+        elif kind == "localize":
+            since = []
+    assert len(want) == 3 and max(map(len, want)) >= 1  # the scene re-plans beside a failure
+    for (centres, valid), failed in zip(asked, want, strict=True):
+        assert int(valid.sum()) == len(failed)
+        np.testing.assert_allclose(centres[:len(failed)],
+                                   [corner - [0.02 * k, 0, 0] for k in failed] or
+                                   np.zeros((0, 3)), atol=1e-6)
 
 
 def _fail(device, kind):
