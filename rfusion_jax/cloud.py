@@ -132,9 +132,8 @@ def fit_table_plane(key: jax.Array, points: jax.Array, valid: jax.Array, hypothe
     A fitted plane with more than `max_below` of the valid points further than `threshold`
     below it rests on something (the top of a box that fills a close view of a pile, with the
     table visible around it): the fit is then repeated on those points alone, up to `refits`
-    (static) times. Only the refit plane is tested, not each hypothesis (a tilted hypothesis
-    through the table has far points below it), so a fit of the table itself is kept: its depth
-    noise leaves no points that far below it.
+    (static) times. Only the fitted plane is tested, not each hypothesis, so a table fit is
+    never redone: noise and the hypotheses' tilt put no points that far below it.
 
     Args:
       key: PRNG key.
@@ -142,7 +141,7 @@ def fit_table_plane(key: jax.Array, points: jax.Array, valid: jax.Array, hypothe
       valid: (N,) bool.
       hypotheses, threshold, max_below: `fusion.ransac_hypotheses`, `ransac_threshold` (m) and
         `ransac_max_below` (a fraction of the valid points).
-      refits: static; at most this many fits on the points below.
+      refits: static; fits on the points below at most.
 
     Returns:
       plane (4,) = (n, c) with n·x + c = 0, ‖n‖ = 1, n_z >= 0; and ok: at least three inliers
