@@ -60,7 +60,6 @@ fusion:  # geometric fusion
   max_outlier_readings: 1  # readings a candidate may violate Eq. 2 for
   ransac_hypotheses: 64  # table-plane RANSAC hypotheses
   ransac_threshold: 0.01  # table-plane inlier distance (m)
-  ransac_max_below: 0.05  # a fitted table plane with more than this fraction of the valid points further than ransac_threshold below it rests on something and is refit on those points
 
 features:  # RF-visual encoding
   dop_cap: 1.0  # RF-DOP σ cap (dimensionless, Eq. 5): < 3 readings, singular

@@ -299,8 +299,7 @@ class SearchEnv:
                 points, pvalid = deproject(depth, self.intrinsics, cam_pos, cam_rot)
                 plane, _ = fit_table_plane(k_plane, points, pvalid,
                                            cfg.fusion.ransac_hypotheses,
-                                           cfg.fusion.ransac_threshold,
-                                           cfg.fusion.ransac_max_below)
+                                           cfg.fusion.ransac_threshold)
                 s = s.replace(plane=plane)
             possible = carve(self.grid, possible, depth, self.intrinsics, cam_pos, cam_rot,
                              s.plane)

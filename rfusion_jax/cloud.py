@@ -93,55 +93,18 @@ def _orient_up(n: jax.Array, c: jax.Array) -> jax.Array:
     return jnp.concatenate([s * n, (s * c)[None]])
 
 
-def _largest_plane(key: jax.Array, pts: jax.Array, valid: jax.Array, hypotheses: int,
-                   threshold: float) -> tuple[jax.Array, jax.Array]:
-    """RANSAC's largest plane among the `valid` points `pts` (zeros elsewhere), refit to its
-    inliers: (plane (4,), ok), `TABLE_PRIOR` where not ok (see `fit_table_plane`)."""
-    # Three valid points per hypothesis, uniformly: the r-th valid point for uniform ranks r
-    # (no valid point: draws slot 0 and is flagged below).
-    counts = jnp.cumsum(valid.astype(jnp.int32))
-    ranks = jax.random.randint(key, (hypotheses, 3), 0, jnp.maximum(counts[-1], 1))
-    idx = jnp.minimum(jnp.searchsorted(counts, ranks, side="right"), pts.shape[0] - 1)
-    normals, offsets, ok_h = jax.vmap(_plane_through)(pts[idx])
-    dist = jnp.abs(pts @ normals.T + offsets)                           # (N, hypotheses)
-    inliers = (dist < threshold) & valid[:, None]
-    score = jnp.where(ok_h, jnp.sum(inliers, axis=0), -1)
-    best = inliers[:, jnp.argmax(score)]
-
-    # least-squares refit: the plane through the inliers' centroid normal to their flattest axis
-    w = best.astype(pts.dtype)
-    count = jnp.sum(w)
-    centroid = jnp.sum(pts * w[:, None], axis=0) / jnp.maximum(count, 1.0)
-    centred = (pts - centroid) * w[:, None]
-    cov = centred.T @ centred / jnp.maximum(count, 1.0)
-    evals, evecs = jnp.linalg.eigh(cov)
-    n = evecs[:, 0]
-    ok = (count >= 3) & (evals[1] > 1e-12) & jnp.all(jnp.isfinite(evecs))
-    plane = _orient_up(n, -jnp.dot(n, centroid))
-    return jnp.where(ok, plane, jnp.array(TABLE_PRIOR, pts.dtype)), ok
-
-
 def fit_table_plane(key: jax.Array, points: jax.Array, valid: jax.Array, hypotheses: int = 64,
-                    threshold: float = 0.01, max_below: float = 0.05, refits: int = 2
-                    ) -> tuple[jax.Array, jax.Array]:
-    """The table (§3 Step 2): the largest plane in the cloud with (almost) nothing under it.
+                    threshold: float = 0.01) -> tuple[jax.Array, jax.Array]:
+    """The largest plane in the cloud (§3 Step 2): RANSAC, then a least-squares refit.
 
     Each of `hypotheses` (static) hypotheses is the plane through three valid points drawn
     uniformly at random; the one with the most points within `threshold` wins, and the plane is
     refit to its inliers by total least squares (centroid and the smallest principal axis).
-    A fitted plane with more than `max_below` of the valid points further than `threshold`
-    below it rests on something (the top of a box that fills a close view of a pile, with the
-    table visible around it): the fit is then repeated on those points alone, up to `refits`
-    (static) times. Only the fitted plane is tested, not each hypothesis, so a table fit is
-    never redone: noise and the hypotheses' tilt put no points that far below it.
 
     Args:
       key: PRNG key.
       points: (N, 3) world points (e.g. from `deproject`).
       valid: (N,) bool.
-      hypotheses, threshold, max_below: `fusion.ransac_hypotheses`, `ransac_threshold` (m) and
-        `ransac_max_below` (a fraction of the valid points).
-      refits: static; fits on the points below at most.
 
     Returns:
       plane (4,) = (n, c) with n·x + c = 0, ‖n‖ = 1, n_z >= 0; and ok: at least three inliers
@@ -150,14 +113,28 @@ def fit_table_plane(key: jax.Array, points: jax.Array, valid: jax.Array, hypothe
     chex.assert_rank([points, valid], [2, 1])
     valid = valid & jnp.all(jnp.isfinite(points), axis=-1)
     pts = jnp.where(valid[:, None], points, 0.0)
-    plane, ok = _largest_plane(key, pts, valid, hypotheses, threshold)
-    for r in range(refits):
-        below = valid & (plane_distance(plane, pts) < -threshold)
-        lower, lower_ok = _largest_plane(jax.random.fold_in(key, r + 1), pts, below,
-                                         hypotheses, threshold)
-        take = ok & lower_ok & (jnp.sum(below) > max_below * jnp.sum(valid))
-        plane = jnp.where(take, lower, plane)
-    return plane, ok
+    # Three valid points per hypothesis, uniformly: the r-th valid point for uniform ranks r
+    # (no valid point: draws slot 0 and is flagged below).
+    counts = jnp.cumsum(valid.astype(jnp.int32))
+    ranks = jax.random.randint(key, (hypotheses, 3), 0, jnp.maximum(counts[-1], 1))
+    idx = jnp.minimum(jnp.searchsorted(counts, ranks, side="right"), points.shape[0] - 1)
+    normals, offsets, ok_h = jax.vmap(_plane_through)(pts[idx])
+    dist = jnp.abs(pts @ normals.T + offsets)                           # (N, hypotheses)
+    inliers = (dist < threshold) & valid[:, None]
+    score = jnp.where(ok_h, jnp.sum(inliers, axis=0), -1)
+    best = inliers[:, jnp.argmax(score)]
+
+    # least-squares refit: the plane through the inliers' centroid normal to their flattest axis
+    w = best.astype(points.dtype)
+    count = jnp.sum(w)
+    centroid = jnp.sum(pts * w[:, None], axis=0) / jnp.maximum(count, 1.0)
+    centred = (pts - centroid) * w[:, None]
+    cov = centred.T @ centred / jnp.maximum(count, 1.0)
+    evals, evecs = jnp.linalg.eigh(cov)
+    n = evecs[:, 0]
+    ok = (count >= 3) & (evals[1] > 1e-12) & jnp.all(jnp.isfinite(evecs))
+    plane = _orient_up(n, -jnp.dot(n, centroid))
+    return jnp.where(ok, plane, jnp.array(TABLE_PRIOR, points.dtype)), ok
 
 
 def plane_distance(plane: jax.Array, x: jax.Array) -> jax.Array:

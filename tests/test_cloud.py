@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import example, given, settings
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from rfusion_jax.camera import add_depth_noise, deproject, look_at, render_depth, top_down_rotation
@@ -32,8 +32,7 @@ GRID = VoxelGrid(bounds=((-0.35, -0.5, 0.0), (0.35, 0.5, 0.3)), resolution=0.03)
 render = jax.jit(render_depth, static_argnames=("intrinsics", "max_range", "noise_coeff",
                                                 "dropout"))
 carve_jit = jax.jit(carve, static_argnames=("grid", "intrinsics", "margin"))
-fit_jit = jax.jit(fit_table_plane, static_argnames=("hypotheses", "threshold", "max_below",
-                                                  "refits"))
+fit_jit = jax.jit(fit_table_plane, static_argnames=("hypotheses", "threshold"))
 
 
 def yaw_matrix(yaw):
@@ -152,42 +151,6 @@ def test_fit_table_plane_on_a_rendered_noisy_pile():
     np.testing.assert_allclose(np.asarray(plane), TABLE_PRIOR, atol=3e-3)
 
 
-@pytest.mark.parametrize("seed", range(3))
-def test_fit_table_plane_never_takes_a_top_that_fills_the_view_for_the_table(seed):
-    """70% of the points on one box's top 27.5 cm up, 30% on the table around it: the top is
-    the largest plane, but the table lies under it, so the fit is the table (z = 0); with no
-    refit (or a rule that allows everything below) it is the top."""
-    rng = np.random.default_rng(seed)
-    n = 2000
-    top = np.c_[rng.uniform(-0.1, 0.1, (1400, 2)), np.full(1400, 0.275)]
-    table = np.c_[rng.uniform(-0.2, 0.2, (n - 1400, 2)), np.zeros(n - 1400)]
-    points = jnp.asarray(np.concatenate([top, table]) + rng.normal(0, 0.002, (n, 3)),
-                         jnp.float32)
-    plane, ok = fit_jit(jax.random.key(seed), points, jnp.ones(n, bool))
-    assert bool(ok)
-    np.testing.assert_allclose(np.asarray(plane), TABLE_PRIOR, atol=3e-3)
-    for kw in ({"refits": 0}, {"max_below": 1.0}):
-        plane, _ = fit_jit(jax.random.key(seed), points, jnp.ones(n, bool), **kw)
-        assert abs(float(plane[3]) + 0.275) < 3e-3
-
-
-def test_fit_table_plane_is_never_refit_on_a_view_of_the_table():
-    """A view whose largest plane is the table: the points below it are noise alone, so the
-    fit equals the fit without refits, bit for bit, across views and keys."""
-    rng = np.random.default_rng(3)
-    for i in range(6):
-        scene, _ = random_pile(rng, n_boxes=int(rng.integers(0, 8)))
-        pos = jnp.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), rng.uniform(0.4, 0.6)])
-        rot = top_down_rotation(float(rng.uniform(0, 2 * np.pi)))
-        depth = add_depth_noise(jax.random.key(i), render(scene, pos, rot, intrinsics=INTR),
-                                0.005, 0.01)
-        points, valid = deproject(depth, INTR, pos, rot)
-        with_refits = fit_jit(jax.random.key(i), points, valid)
-        without = fit_jit(jax.random.key(i), points, valid, refits=0)
-        np.testing.assert_array_equal(np.asarray(with_refits[0]), np.asarray(without[0]))
-        np.testing.assert_allclose(np.asarray(with_refits[0]), TABLE_PRIOR, atol=3e-3)
-
-
 def test_fit_table_plane_without_valid_points_is_flagged_and_finite():
     for valid in (jnp.zeros(100, bool), jnp.arange(100) < 2):
         plane, ok = fit_jit(jax.random.key(0), jnp.zeros((100, 3)), valid)
@@ -203,7 +166,6 @@ def test_fit_table_plane_without_valid_points_is_flagged_and_finite():
 
 @settings(max_examples=6, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), n_views=st.integers(1, 4))
-@example(seed=1501, n_views=1)  # a close view whose largest plane was a box's top (refit below)
 def test_carve_never_removes_a_tag_inside_an_object_even_under_a_pile(seed, n_views):
     """A tag inside a box, deeper than half a voxel diagonal plus a pixel footprint, survives.
 

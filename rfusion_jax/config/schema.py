@@ -97,10 +97,6 @@ class FusionConfig(_Section):
     max_outlier_readings: int = _field(1, "readings a candidate may violate Eq. 2 for", lo=0)
     ransac_hypotheses: int = _field(64, "table-plane RANSAC hypotheses", lo=1)
     ransac_threshold: float = _field(0.01, "table-plane inlier distance (m)", lo=0.0, lo_open=True)
-    ransac_max_below: float = _field(0.05, "a fitted table plane with more than this fraction of "
-                                     "the valid points further than ransac_threshold below it "
-                                     "rests on something and is refit on those points", lo=0.0,
-                                     hi=1.0)
 
 
 @_frozen
