@@ -20,6 +20,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from agents.evaluation.ordered_report import banks_text
 from agents.evaluation.retrieval import GRASPING, first_scenes, grasp_planner
 from agents.search.rollout import bank_episode_keys, greedy_episode, rollout_from
 from envs.ordered import OrderedEnv, Search, run_ordered
@@ -199,9 +200,7 @@ def ordered_lines(result: dict) -> list[str]:
     """The printed table of `run_ordered_eval`'s result: per category, the whole list's
     success, then per item success, median picks and travel, re-using against from scratch."""
     lines = [f"ordered retrieval of {result['targets']} items (seed {result['seed']}); banks: "
-             + ", ".join(f"{b['path']} ({b['category']}, {b['scenes']} scenes, bank seed "
-                         f"{b['bank_seed']}, generator v{b['generator_version']})"
-                         for b in result["banks"])]
+             + banks_text(result["banks"])]
     for c, modes in result["categories"].items():
         r, s = modes["reuse"], modes["scratch"]
         lines.append(f"  {c:<20} n {r['n']:>3}  all {result['targets']} retrieved: "
