@@ -209,9 +209,8 @@ def test_three_empty_grasps_abort_and_each_retry_avoids_the_ones_that_failed_sin
     assert len(want) == 3 and max(map(len, want)) >= 1  # the scene re-plans beside a failure
     for (centres, valid), failed in zip(asked, want, strict=True):
         assert int(valid.sum()) == len(failed)
-        np.testing.assert_allclose(centres[:len(failed)],
-                                   [corner - [0.02 * k, 0, 0] for k in failed] or
-                                   np.zeros((0, 3)), atol=1e-6)
+        np.testing.assert_allclose(centres[:len(failed)], np.reshape(
+            [corner - [0.02 * k, 0, 0] for k in failed], (-1, 3)), atol=1e-6)
 
 
 def _fail(device, kind):
