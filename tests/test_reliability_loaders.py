@@ -329,6 +329,8 @@ def results(tmp_path_factory):
 @FUZZ
 @given(corruption=CORRUPTIONS, name=st.sampled_from(["summary.json", "report.json",
                                                      "table1.json"]))
+# CI drew it (stop 30): "median_travel_m" of the ordered retrieval became "median_trawel_m"
+@example(corruption=("flip", [(0.75, 0)]), name="summary.json")
 def test_corrupted_results_json_renders_or_raises_report_error(tmp_path, results, corruption,
                                                                name):
     """JSON results have no checksum: a changed digit renders as another number; what must
@@ -344,6 +346,42 @@ def test_corrupted_results_json_renders_or_raises_report_error(tmp_path, results
         assert str(out / name) in str(e) and "\n" not in str(e), str(e)
         outcome = "refused"
     OUTCOMES[name, corruption[0], outcome] += 1
+
+
+def _leaf_paths(value, at=()):
+    """The key paths of every dict entry under `value` (lists: their first element)."""
+    if isinstance(value, list) and value:
+        yield from _leaf_paths(value[0], (*at, 0))
+    elif isinstance(value, dict):
+        for k, v in value.items():
+            yield (*at, k)
+            yield from _leaf_paths(v, (*at, k))
+
+
+@pytest.mark.parametrize("name", ["summary.json", "report.json"])
+def test_every_field_the_report_reads_is_checked_when_it_is_missing(tmp_path, results, name):
+    """Each key of the shipped results, dropped in turn, gives a report (a key the report
+    does not read, or one whose section it leaves out) or `ReportError` naming the file and the
+    field, never another exception: the optional sections (the ranging model's, the bar per
+    category, the retrieval's source, the ordered retrieval) are checked as the rest is."""
+    src, _, _ = results
+    original = json.loads((src / name).read_text())
+    refused = 0
+    for path in _leaf_paths(original):
+        data = json.loads(json.dumps(original))
+        parent = data
+        for k in path[:-1]:
+            parent = parent[k]
+        del parent[path[-1]]
+        out = tmp_path / "_".join(map(str, path))
+        shutil.copytree(src, out)
+        (out / name).write_text(json.dumps(data))
+        try:
+            render_report(out)
+        except ReportError as e:
+            assert str(out / name) in str(e) and f"{path[-1]}' is missing" in str(e), str(e)
+            refused += 1
+    assert refused > 20
 
 
 @FUZZ

@@ -187,7 +187,8 @@ def add_ordered(out_dir, result: dict) -> None:
     """Adds the ordered retrieval's per-category numbers (`run_ordered_eval`'s "categories",
     "targets", "banks") to `out_dir/summary.json` as its "ordered_retrieval" entry, and
     re-renders `out_dir/report.md` with them."""
-    from agents.evaluation.report import SUMMARY_SCHEMA, read_json, render_report
+    from agents.evaluation.report import render_report
+    from agents.evaluation.results_schema import SUMMARY_SCHEMA, read_json
     path = Path(out_dir) / "summary.json"
     summary = read_json(path, SUMMARY_SCHEMA)
     summary["ordered_retrieval"] = {k: result[k] for k in ("targets", "seed", "banks",

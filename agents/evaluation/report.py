@@ -7,8 +7,9 @@ checked.
 
 `write_report` writes everything for `run_eval` (the figures' numbers from `fig8`, `fig9`,
 `fig11`, `fig12`, `fig13`, `table1` and `report_rows`; the PNGs from `plot_all`);
-`add_retrieval` adds the retrieval evaluation; `read_json`, `read_episodes` and
-`read_retrieval_episodes` read the files back, refusing a bad one with `ReportError`. The
+`add_retrieval` adds the retrieval evaluation; `read_episodes` and `read_retrieval_episodes`
+read the arrays back, and `agents.evaluation.results_schema.read_json` the JSON files, refusing
+a bad one with `ReportError`. The
 re-reads, the Cramér-Rao bound, the bar per category and a second RF model's columns come from
 `agents.evaluation.models` (report.json's "bar" and "bound_by_vantage").
 """
@@ -29,82 +30,16 @@ from agents.evaluation.paper import (
     STOPPING_CRITERIA,
     TAG_ORIENTATIONS_DEG,
 )
+from agents.evaluation.results_schema import (
+    REPORT_SCHEMA,
+    SUMMARY_SCHEMA,
+    TABLE1_SCHEMA,
+    ReportError,
+    read_json,
+)
 from agents.evaluation.stats import BOOTSTRAP_RESAMPLES, LABELS, bootstrap_ci
 from agents.evaluation.stats import fmt as _fmt
-from rfusion_jax.files import one_line, read_npz, write_atomic
-
-
-class ReportError(ValueError):
-    """A results file (`summary.json`, `report.json`, `table1.json`, `episodes.npz`) is
-    missing, corrupt or not shaped as `rfusion eval` writes it."""
-
-
-# What `render_report` and `add_retrieval` read, and its JSON types (`_schema_problem`).
-_NUM = (int, float)
-_OPT = (int, float, type(None))
-SUMMARY_SCHEMA = {
-    "commit": (str, type(None)), "config_hash": str, "seed": int,
-    "bank": [{"category": str, "scenes": int, "generator_version": int}],
-    "methods": {str: {"n": int, "median_error_m": _OPT, "p90_error_m": _OPT,
-                      "median_travel_m": _OPT, "p90_travel_m": _OPT,
-                      "median_vantage_points": _NUM, "success_rate": _NUM}},
-}
-REPORT_SCHEMA = {"rows": [{"quantity": str, "section": str, "ours": _OPT, "paper": _OPT,
-                           "ratio": _OPT, "n": int, "ci95": ([_OPT], type(None)),
-                           "unit": str}]}
-TABLE1_SCHEMA = {"orientations_deg": [_NUM],
-                 "methods": {str: {"n": [int], "failed_rate": [_NUM], "median_error_m": [_OPT]}}}
-
-
-def _schema_problem(value, schema, where: str = "") -> str:
-    """'' when `value` has the shape of `schema`, else the first dotted field that has not.
-
-    A schema is a type; a tuple of schemas (any one of them); a list [s] (every element is s);
-    a dict {key: s} of required keys; or {str: s} (a mapping whose every value is s)."""
-    name = where or "<top>"
-    if isinstance(schema, tuple) and not all(isinstance(s, type) for s in schema):
-        problems = [_schema_problem(value, s, where) for s in schema]
-        return "" if "" in problems else problems[0]
-    if isinstance(schema, list):
-        if not isinstance(value, list):
-            return f"field '{name}' must be a list"
-        return next((p for i, v in enumerate(value)
-                     if (p := _schema_problem(v, schema[0], f"{where}[{i}]"))), "")
-    if isinstance(schema, dict):
-        if not isinstance(value, dict):
-            return f"field '{name}' must be an object"
-        if set(schema) == {str}:
-            return next((p for k, v in value.items()
-                         if (p := _schema_problem(v, schema[str], f"{where}.{k}".lstrip(".")))),
-                        "")
-        for k, s in schema.items():
-            if k not in value:
-                return f"field '{where}.{k}'".replace("'.", "'") + " is missing"
-            if p := _schema_problem(value[k], s, f"{where}.{k}".lstrip(".")):
-                return p
-        return ""
-    types = schema if isinstance(schema, tuple) else (schema,)
-    if isinstance(value, bool) and bool not in types or not isinstance(value, types):
-        return f"field '{name}' is {type(value).__name__}, expected " \
-               f"{' or '.join(t.__name__ for t in types)}"
-    return ""
-
-
-def read_json(path: str | Path, schema=None):
-    """The JSON in `path`, checked against `schema`; `ReportError` naming the file otherwise."""
-    path = Path(path)
-    try:
-        data = json.loads(path.read_bytes().decode("utf-8"))
-    except FileNotFoundError:
-        raise ReportError(f"{path}: no such file (run `rfusion eval` first)") from None
-    except OSError as e:
-        raise ReportError(f"{path}: cannot read it ({e.strerror or e})") from None
-    except (UnicodeDecodeError, ValueError, RecursionError) as e:
-        raise ReportError(f"{path}: not JSON ({one_line(e)})") from None
-    why = "" if schema is None else _schema_problem(data, schema)
-    if why:
-        raise ReportError(f"{path}: {why}")
-    return data
+from rfusion_jax.files import read_npz, write_atomic
 
 
 def read_episodes(path: str | Path) -> dict[str, np.ndarray]:
