@@ -12,7 +12,8 @@ is then in front of the depth z_obs (on its pixel's ray), so a surface point ins
 not have produced that return, and depth noise up to the margin does not carve occupied cells.
 
 Offers the grid (`voxel_grid_from_config`, `voxel_centres`, `empty_grid`, `masked_box`), the
-table plane (`fit_table_plane`, RANSAC; `plane_distance`, `TABLE_PRIOR`) and carving (`carve`,
+table plane (`fit_table_plane`, RANSAC with nothing below the table; `plane_distance`,
+`TABLE_PRIOR`) and carving (`carve`,
 from `view_keep` and `above_plane`, with `carve_margin`).
 """
 
@@ -93,18 +94,48 @@ def _orient_up(n: jax.Array, c: jax.Array) -> jax.Array:
     return jnp.concatenate([s * n, (s * c)[None]])
 
 
-def fit_table_plane(key: jax.Array, points: jax.Array, valid: jax.Array, hypotheses: int = 64,
-                    threshold: float = 0.01) -> tuple[jax.Array, jax.Array]:
-    """The largest plane in the cloud (§3 Step 2): RANSAC, then a least-squares refit.
+# A table hypothesis loses BELOW_WEIGHT inliers for each valid point more than BELOW_MARGIN
+# thresholds under it: nothing lies under the table, while a box's top has the table around the
+# box under it (noise and a hypothesis' tilt keep table points within a few thresholds).
+BELOW_WEIGHT = 10.0
+BELOW_MARGIN = 3.0
 
-    Each of `hypotheses` (static) hypotheses is the plane through three valid points drawn
-    uniformly at random; the one with the most points within `threshold` wins, and the plane is
-    refit to its inliers by total least squares (centroid and the smallest principal axis).
+
+def _tls_plane(pts: jax.Array, w: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The plane through the centroid of the points with weight w (N,) in {0, 1}, normal to
+    their flattest axis (total least squares): (plane (4,) with n_z >= 0, ok)."""
+    count = jnp.sum(w)
+    centroid = jnp.sum(pts * w[:, None], axis=0) / jnp.maximum(count, 1.0)
+    centred = (pts - centroid) * w[:, None]
+    evals, evecs = jnp.linalg.eigh(centred.T @ centred / jnp.maximum(count, 1.0))
+    n = evecs[:, 0]
+    ok = (count >= 3) & (evals[1] > 1e-12) & jnp.all(jnp.isfinite(evecs))
+    return _orient_up(n, -jnp.dot(n, centroid)), ok
+
+
+def fit_table_plane(key: jax.Array, points: jax.Array, valid: jax.Array, hypotheses: int = 64,
+                    threshold: float = 0.01, refits: int = 2,
+                    below_weight: float = BELOW_WEIGHT) -> tuple[jax.Array, jax.Array]:
+    """The table (§3 Step 2): the largest plane with nothing under it, by RANSAC and
+    least-squares refits.
+
+    Each of `hypotheses` (static) hypotheses is the plane through three valid points: half of
+    them drawn uniformly, half from the lowest quarter of the valid points (world z), so that a
+    table seen only around a box whose top fills a close view is still drawn. A hypothesis
+    scores its inliers (within `threshold`) less `below_weight` per valid point further than
+    `BELOW_MARGIN` thresholds below it: the paper's "largest plane", except that a box's top
+    has the table under it. The winner is refit to its inliers by total least squares, then
+    `refits` (static) times to the inliers of the refit plane: a hypothesis through three noisy
+    points is tilted and holds only part of the table, and near-equal winners (which the
+    rounding of two compiled programs may pick between) end on one plane. The table is taken
+    to be the lowest surface in view (true of the simulated one, which is unbounded).
 
     Args:
       key: PRNG key.
       points: (N, 3) world points (e.g. from `deproject`).
       valid: (N,) bool.
+      hypotheses, threshold: `fusion.ransac_hypotheses`, `ransac_threshold` (m).
+      refits, below_weight: see above (below_weight 0: the paper's largest plane).
 
     Returns:
       plane (4,) = (n, c) with n·x + c = 0, ‖n‖ = 1, n_z >= 0; and ok: at least three inliers
@@ -113,27 +144,29 @@ def fit_table_plane(key: jax.Array, points: jax.Array, valid: jax.Array, hypothe
     chex.assert_rank([points, valid], [2, 1])
     valid = valid & jnp.all(jnp.isfinite(points), axis=-1)
     pts = jnp.where(valid[:, None], points, 0.0)
-    # Three valid points per hypothesis, uniformly: the r-th valid point for uniform ranks r
-    # (no valid point: draws slot 0 and is flagged below).
-    counts = jnp.cumsum(valid.astype(jnp.int32))
-    ranks = jax.random.randint(key, (hypotheses, 3), 0, jnp.maximum(counts[-1], 1))
-    idx = jnp.minimum(jnp.searchsorted(counts, ranks, side="right"), points.shape[0] - 1)
+    # Three valid points per hypothesis: the r-th valid point (uniform) or the r-th lowest of
+    # the lowest quarter, for uniform ranks r (no valid point: slot 0, flagged below).
+    count = jnp.sum(valid, dtype=jnp.int32)
+    k_all, k_low = jax.random.split(key)
+    n_low = hypotheses // 2
+    ranks_all = jax.random.randint(k_all, (hypotheses - n_low, 3), 0, jnp.maximum(count, 1))
+    ranks_low = jax.random.randint(k_low, (n_low, 3), 0, jnp.maximum(count // 4, 1))
+    by_valid = jnp.argsort(~valid, stable=True)   # the valid points first, in order
+    by_height = jnp.argsort(jnp.where(valid, pts[:, 2], jnp.inf), stable=True)
+    idx = jnp.concatenate([by_valid[ranks_all], by_height[ranks_low]])
     normals, offsets, ok_h = jax.vmap(_plane_through)(pts[idx])
-    dist = jnp.abs(pts @ normals.T + offsets)                           # (N, hypotheses)
-    inliers = (dist < threshold) & valid[:, None]
-    score = jnp.where(ok_h, jnp.sum(inliers, axis=0), -1)
-    best = inliers[:, jnp.argmax(score)]
-
-    # least-squares refit: the plane through the inliers' centroid normal to their flattest axis
-    w = best.astype(points.dtype)
-    count = jnp.sum(w)
-    centroid = jnp.sum(pts * w[:, None], axis=0) / jnp.maximum(count, 1.0)
-    centred = (pts - centroid) * w[:, None]
-    cov = centred.T @ centred / jnp.maximum(count, 1.0)
-    evals, evecs = jnp.linalg.eigh(cov)
-    n = evecs[:, 0]
-    ok = (count >= 3) & (evals[1] > 1e-12) & jnp.all(jnp.isfinite(evecs))
-    plane = _orient_up(n, -jnp.dot(n, centroid))
+    up = jnp.where(normals[:, 2] < 0, -1.0, 1.0)  # normals up: "below" is n·x + c < 0
+    normals, offsets = normals * up[:, None], offsets * up
+    signed = pts @ normals.T + offsets                                 # (N, hypotheses)
+    inliers = (jnp.abs(signed) < threshold) & valid[:, None]
+    below = (signed < -BELOW_MARGIN * threshold) & valid[:, None]
+    score = jnp.sum(inliers, axis=0) - below_weight * jnp.sum(below, axis=0)
+    best = inliers[:, jnp.argmax(jnp.where(ok_h, score, -jnp.inf))]
+    plane, ok = _tls_plane(pts, best.astype(points.dtype))
+    for _ in range(refits):
+        again = valid & (jnp.abs(plane_distance(plane, pts)) < threshold)
+        refit, refit_ok = _tls_plane(pts, again.astype(points.dtype))
+        plane = jnp.where(ok & refit_ok, refit, plane)
     return jnp.where(ok, plane, jnp.array(TABLE_PRIOR, points.dtype)), ok
 
 

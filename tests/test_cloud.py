@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from rfusion_jax.camera import add_depth_noise, deproject, look_at, render_depth, top_down_rotation
@@ -151,6 +151,48 @@ def test_fit_table_plane_on_a_rendered_noisy_pile():
     np.testing.assert_allclose(np.asarray(plane), TABLE_PRIOR, atol=3e-3)
 
 
+@pytest.mark.parametrize("seed,top_share", [(0, 0.7), (1, 0.8), (2, 0.9)])
+def test_fit_table_plane_never_takes_a_top_that_fills_the_view_for_the_table(seed, top_share):
+    """Most points on one box's top 27.5 cm up, the rest on the table around it: the top is
+    the largest plane, but the table lies under it, so the fit is the table (z = 0); scored by
+    inliers alone (below_weight 0, the paper's "largest plane") it is the top."""
+    rng = np.random.default_rng(seed)
+    n, n_top = 2000, int(top_share * 2000)
+    top = np.c_[rng.uniform(-0.1, 0.1, (n_top, 2)), np.full(n_top, 0.275)]
+    table = np.c_[rng.uniform(-0.2, 0.2, (n - n_top, 2)), np.zeros(n - n_top)]
+    points = jnp.asarray(np.concatenate([top, table]) + rng.normal(0, 0.002, (n, 3)),
+                         jnp.float32)
+    plane, ok = fit_jit(jax.random.key(seed), points, jnp.ones(n, bool))
+    assert bool(ok)
+    np.testing.assert_allclose(np.asarray(plane), TABLE_PRIOR, atol=3e-3)
+    plane, _ = fit_jit(jax.random.key(seed), points, jnp.ones(n, bool), below_weight=0.0)
+    assert abs(float(plane[3]) + 0.275) < 3e-3
+
+
+def test_fit_table_plane_batched_equals_plain_on_close_views_of_piles():
+    """The fitted plane decides which voxels are carved, so `vmap` (as training and the vector
+    environments run it) and one view at a time give the same plane to 1e-6 on close views of
+    tall piles (the refits make near-equal RANSAC winners end on one plane)."""
+    rng = np.random.default_rng(5)
+    depths, poses = [], []
+    for i in range(12):
+        scene, _ = random_pile(rng, n_boxes=int(rng.integers(2, 8)))
+        pos = jnp.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), rng.uniform(0.3, 0.6)])
+        rot = top_down_rotation(float(rng.uniform(0, 2 * np.pi)))
+        depths.append(add_depth_noise(jax.random.key(i), render(scene, pos, rot,
+                                                                intrinsics=INTR), 0.01, 0.05))
+        poses.append((pos, rot))
+    pos, rot = jnp.stack([p for p, _ in poses]), jnp.stack([r for _, r in poses])
+    pts, val = jax.vmap(deproject, in_axes=(0, None, 0, 0))(jnp.stack(depths), INTR, pos, rot)
+    keys = jax.random.split(jax.random.key(3), len(depths))
+    planes, oks = jax.jit(jax.vmap(fit_table_plane))(keys, pts, val)
+    for i in range(len(depths)):
+        plane, ok = fit_jit(keys[i], pts[i], val[i])
+        np.testing.assert_allclose(np.asarray(planes[i]), np.asarray(plane), atol=1e-6)
+        np.testing.assert_allclose(np.asarray(plane), TABLE_PRIOR, atol=3e-3)
+        assert bool(oks[i]) and bool(ok)
+
+
 def test_fit_table_plane_without_valid_points_is_flagged_and_finite():
     for valid in (jnp.zeros(100, bool), jnp.arange(100) < 2):
         plane, ok = fit_jit(jax.random.key(0), jnp.zeros((100, 3)), valid)
@@ -166,6 +208,7 @@ def test_fit_table_plane_without_valid_points_is_flagged_and_finite():
 
 @settings(max_examples=6, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), n_views=st.integers(1, 4))
+@example(seed=1501, n_views=1)  # a close view whose largest plane is a box's top (below-weight)
 def test_carve_never_removes_a_tag_inside_an_object_even_under_a_pile(seed, n_views):
     """A tag inside a box, deeper than half a voxel diagonal plus a pixel footprint, survives.
 
