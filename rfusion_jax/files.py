@@ -16,6 +16,7 @@ import io
 import json
 import os
 import socket
+import struct
 import tempfile
 from collections.abc import Mapping
 from pathlib import Path
@@ -61,17 +62,46 @@ def git_commit() -> str:
     return out.stdout.strip() if out.returncode == 0 else ""
 
 
+# The zip format's end-of-central-directory record (APPNOTE.TXT 4.3.16): signature, disk
+# numbers, entries on this disk, entries in all, directory size and offset, comment length.
+_END_RECORD = struct.Struct("<4s4H2LH")
+_END_SIGNATURE = b"PK\x05\x06"
+
+
+def _declared_entries(path: str | Path) -> int | None:
+    """The number of entries a zip's end-of-central-directory record declares (None: no such
+    record in the last 64 KiB + 22 bytes, or a ZIP64 archive, which declares 0xFFFF)."""
+    with open(path, "rb") as f:
+        f.seek(0, os.SEEK_END)
+        f.seek(max(0, f.tell() - (_END_RECORD.size + 0xFFFF)))
+        tail = f.read()
+    at = tail.rfind(_END_SIGNATURE)
+    if at < 0 or len(tail) - at < _END_RECORD.size:
+        return None
+    entries = _END_RECORD.unpack_from(tail, at)[4]
+    return None if entries == 0xFFFF else entries
+
+
 def read_npz(path: str | Path) -> dict[str, np.ndarray]:
     """Every array of an `.npz`, without pickle. Raises FileNotFoundError, or ValueError with
-    one line saying why for anything else the archive, zlib or numpy's reader refuses, and for
-    a member that is not a `.npy` array (numpy hands such a member back as raw bytes)."""
+    one line saying why for anything else the archive, zlib or numpy's reader refuses, for a
+    member that is not a `.npy` array (numpy hands such a member back as raw bytes), and for a
+    central directory that lists fewer entries than the archive declares (zipfile reads a
+    corrupted comment length as the entries after it, silently)."""
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
+            listed = len(z.zip.infolist())
+        declared = _declared_entries(path)
     except FileNotFoundError:
         raise
     except Exception as e:  # zipfile, zlib, numpy's header parser and the OS raise many types
         raise ValueError(f"not a readable .npz ({type(e).__name__}: {one_line(e)})") from None
+    if declared is not None and listed != declared:
+        raise ValueError(f"not a readable .npz (its directory lists {listed} of the {declared} "
+                         "entries it declares)")
+    if len(arrays) != listed:
+        raise ValueError(f"not a readable .npz ({listed - len(arrays)} member names repeat)")
     for k, v in arrays.items():
         if not isinstance(v, np.ndarray):
             raise ValueError(f"not a readable .npz (member {k!r} is not a .npy array)")

@@ -3,6 +3,7 @@ flipped, a span zeroed, bytes appended), a valid container of wrong dtypes or sh
 valid file of another kind, either returns the original content intact or raises the project's
 own error naming the file on one line; the command line prints that line and exits non-zero."""
 
+import io
 import json
 import os
 import shutil
@@ -404,6 +405,32 @@ def test_an_npz_member_that_is_not_an_array_is_refused_naming_it(tmp_path):
     with zipfile.ZipFile(path, "a") as z:
         z.writestr("notes", b"not an array")
     with pytest.raises(ValueError, match="member 'notes' is not a .npy array"):
+        read_npz(path)
+
+
+def test_an_npz_whose_directory_lost_entries_is_refused(tmp_path):
+    """A flipped bit in a central-directory entry's comment length (APPNOTE.TXT 4.3.12) makes
+    zipfile read the entries after it as that comment and list fewer members, without an
+    error (a fuzzed retrieval episodes.npz lost 3 to 42 of its 180 arrays so); `read_npz`
+    counts them against the end record's total, and refuses a repeated member name."""
+    import struct
+    import zipfile
+    path = tmp_path / "e.npz"
+    np.savez(path, **{f"a{i}": np.arange(i + 1) for i in range(4)})
+    assert set(read_npz(path)) == {"a0", "a1", "a2", "a3"}
+    data = bytearray(path.read_bytes())
+    first = data.index(b"PK\x01\x02")  # the first central-directory entry; comment length at 32
+    struct.pack_into("<H", data, first + 32, 0x2000)
+    (tmp_path / "lost.npz").write_bytes(bytes(data))
+    with zipfile.ZipFile(tmp_path / "lost.npz") as z:
+        assert len(z.namelist()) == 1  # what zipfile itself makes of it
+    with pytest.raises(ValueError, match="lists 1 of the 4 entries it declares"):
+        read_npz(tmp_path / "lost.npz")
+    other = io.BytesIO()
+    np.save(other, np.arange(7))
+    with pytest.warns(UserWarning, match="Duplicate name"), zipfile.ZipFile(path, "a") as z:
+        z.writestr("a0.npy", other.getvalue())  # which of the two would a0 be?
+    with pytest.raises(ValueError, match="1 member names repeat"):
         read_npz(path)
 
 
