@@ -321,7 +321,8 @@ def test_session_with_an_undecodable_array_is_refused_naming_the_line(tmp_path, 
 @pytest.fixture(scope="module")
 def results(tmp_path_factory):
     out = tmp_path_factory.mktemp("results")
-    for name in ("summary.json", "report.json", "table1.json", "retrieval/episodes.npz"):
+    for name in ("summary.json", "report.json", "table1.json", "retrieval/episodes.npz",
+                 "channel/summary.json", "channel/report.json"):  # the compared model's
         (out / name).parent.mkdir(exist_ok=True)
         shutil.copy(RESULTS / name, out / name)
     return out, render_report(out), read_retrieval_episodes(out / "retrieval" / "episodes.npz")
@@ -359,7 +360,8 @@ def _leaf_paths(value, at=()):
             yield from _leaf_paths(v, (*at, k))
 
 
-@pytest.mark.parametrize("name", ["summary.json", "report.json"])
+@pytest.mark.parametrize("name", ["summary.json", "report.json", "channel/summary.json",
+                                  "channel/report.json"])
 def test_every_field_the_report_reads_is_checked_when_it_is_missing(tmp_path, results, name):
     """Each key of the shipped results, dropped in turn, gives a report (a key the report
     does not read, or one whose section it leaves out) or `ReportError` naming the file and the

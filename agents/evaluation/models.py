@@ -112,8 +112,11 @@ def _bound(v) -> str:
 
 
 def _rate(r: dict) -> str:
-    f = r.get("reread_fraction")
-    return "–" if f is None else f"{100 * f:.1f}% ({r['rereads']} of {r['moves']})"
+    """The re-read fraction of a method's summary; "–" without one (no moves, or a summary
+    written before re-reads were counted, which has none of `model_summary`'s keys)."""
+    if "moves" not in r or r["reread_fraction"] is None:
+        return "–"
+    return f"{100 * r['reread_fraction']:.1f}% ({r['rereads']} of {r['moves']})"
 
 
 _BAR_NOTE = ("Bar: pooled, travel ratio ≥ 1.9× at an error gap ≤ 0.5 cm (issue 5); each "

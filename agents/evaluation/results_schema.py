@@ -37,7 +37,8 @@ _ORDERED_MODE = {"n": int, "all_success_rate": _NUM,
                  "items": [{k: _NUM for k in ("success_rate", "median_picks", "median_travel_m",
                                               "median_vantage_points")}]}
 SUMMARY_SCHEMA = {
-    "commit": (str, type(None)), "config_hash": str, "seed": int, "rf_model": MayLack(str),
+    "commit": (str, type(None)), "config_hash": str, "seed": int, "policy": str,
+    "rf_model": MayLack(str),
     "bank": [{"category": str, "scenes": int, "generator_version": int}],
     "methods": {str: {
         "n": int, "median_error_m": _OPT, "p90_error_m": _OPT, "median_travel_m": _OPT,
