@@ -13,8 +13,7 @@ not have produced that return, and depth noise up to the margin does not carve o
 
 Offers the grid (`voxel_grid_from_config`, `voxel_centres`, `empty_grid`, `masked_box`), the
 table plane (`fit_table_plane`, RANSAC with nothing below the table; `plane_distance`,
-`TABLE_PRIOR`) and carving (`carve`,
-from `view_keep` and `above_plane`, with `carve_margin`).
+`TABLE_PRIOR`) and carving (`carve`, from `view_keep` and `above_plane`, with `carve_margin`).
 """
 
 from __future__ import annotations
@@ -155,9 +154,8 @@ def fit_table_plane(key: jax.Array, points: jax.Array, valid: jax.Array, hypothe
     by_height = jnp.argsort(jnp.where(valid, pts[:, 2], jnp.inf), stable=True)
     idx = jnp.concatenate([by_valid[ranks_all], by_height[ranks_low]])
     normals, offsets, ok_h = jax.vmap(_plane_through)(pts[idx])
-    up = jnp.where(normals[:, 2] < 0, -1.0, 1.0)  # normals up: "below" is n·x + c < 0
-    normals, offsets = normals * up[:, None], offsets * up
-    signed = pts @ normals.T + offsets                                 # (N, hypotheses)
+    up = jax.vmap(_orient_up)(normals, offsets)  # normals up: "below" is n·x + c < 0
+    signed = pts @ up[:, :3].T + up[:, 3]                              # (N, hypotheses)
     inliers = (jnp.abs(signed) < threshold) & valid[:, None]
     below = (signed < -BELOW_MARGIN * threshold) & valid[:, None]
     score = jnp.sum(inliers, axis=0) - below_weight * jnp.sum(below, axis=0)
