@@ -94,10 +94,15 @@ def _orient_up(n: jax.Array, c: jax.Array) -> jax.Array:
 
 
 # A table hypothesis loses BELOW_WEIGHT inliers for each valid point more than BELOW_MARGIN
-# thresholds under it: nothing lies under the table, while a box's top has the table around the
-# box under it (noise and a hypothesis' tilt keep table points within a few thresholds).
+# thresholds under it, measured vertically (a steep plane has half the view under it): nothing
+# lies under the table, while a box's top has the table around the box under it (noise and a
+# hypothesis' tilt keep table points within a few thresholds).
 BELOW_WEIGHT = 10.0
 BELOW_MARGIN = 3.0
+# The table is within this of horizontal in the world frame (piles rest on it; the robot's base
+# is on it): steeper hypotheses, a box's side or a plane that cuts a top's edge and the table,
+# never compete.
+MAX_TILT_DEG = 30.0
 
 
 def _tls_plane(pts: jax.Array, w: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -119,11 +124,12 @@ def fit_table_plane(key: jax.Array, points: jax.Array, valid: jax.Array, hypothe
     least-squares refits.
 
     Each of `hypotheses` (static) hypotheses is the plane through three valid points: half of
-    them drawn uniformly, half from the lowest quarter of the valid points (world z), so that a
+    them drawn uniformly, half from the lowest tenth of the valid points (world z), so that a
     table seen only around a box whose top fills a close view is still drawn. A hypothesis
     scores its inliers (within `threshold`) less `below_weight` per valid point further than
-    `BELOW_MARGIN` thresholds below it: the paper's "largest plane", except that a box's top
-    has the table under it. The winner is refit to its inliers by total least squares, then
+    `BELOW_MARGIN` thresholds below it (vertically): the paper's "largest plane", except that a
+    box's top has the table under it; hypotheses tilted more than `MAX_TILT_DEG` from
+    horizontal do not compete. The winner is refit to its inliers by total least squares, then
     `refits` (static) times to the inliers of the refit plane: a hypothesis through three noisy
     points is tilted and holds only part of the table, and near-equal winners (which the
     rounding of two compiled programs may pick between) end on one plane. The table is taken
@@ -144,12 +150,12 @@ def fit_table_plane(key: jax.Array, points: jax.Array, valid: jax.Array, hypothe
     valid = valid & jnp.all(jnp.isfinite(points), axis=-1)
     pts = jnp.where(valid[:, None], points, 0.0)
     # Three valid points per hypothesis: the r-th valid point (uniform) or the r-th lowest of
-    # the lowest quarter, for uniform ranks r (no valid point: slot 0, flagged below).
+    # the lowest tenth, for uniform ranks r (no valid point: slot 0, flagged below).
     count = jnp.sum(valid, dtype=jnp.int32)
     k_all, k_low = jax.random.split(key)
     n_low = hypotheses // 2
     ranks_all = jax.random.randint(k_all, (hypotheses - n_low, 3), 0, jnp.maximum(count, 1))
-    ranks_low = jax.random.randint(k_low, (n_low, 3), 0, jnp.maximum(count // 4, 1))
+    ranks_low = jax.random.randint(k_low, (n_low, 3), 0, jnp.maximum(count // 10, 1))
     by_valid = jnp.argsort(~valid, stable=True)   # the valid points first, in order
     by_height = jnp.argsort(jnp.where(valid, pts[:, 2], jnp.inf), stable=True)
     idx = jnp.concatenate([by_valid[ranks_all], by_height[ranks_low]])
@@ -157,9 +163,10 @@ def fit_table_plane(key: jax.Array, points: jax.Array, valid: jax.Array, hypothe
     up = jax.vmap(_orient_up)(normals, offsets)  # normals up: "below" is n·x + c < 0
     signed = pts @ up[:, :3].T + up[:, 3]                              # (N, hypotheses)
     inliers = (jnp.abs(signed) < threshold) & valid[:, None]
-    below = (signed < -BELOW_MARGIN * threshold) & valid[:, None]
+    below = (signed < -BELOW_MARGIN * threshold * up[:, 2]) & valid[:, None]  # vertically
     score = jnp.sum(inliers, axis=0) - below_weight * jnp.sum(below, axis=0)
-    best = inliers[:, jnp.argmax(jnp.where(ok_h, score, -jnp.inf))]
+    level = up[:, 2] >= math.cos(math.radians(MAX_TILT_DEG))
+    best = inliers[:, jnp.argmax(jnp.where(ok_h & level, score, -jnp.inf))]
     plane, ok = _tls_plane(pts, best.astype(points.dtype))
     for _ in range(refits):
         again = valid & (jnp.abs(plane_distance(plane, pts)) < threshold)

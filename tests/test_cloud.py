@@ -12,6 +12,7 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
+from rfusion_jax import cloud
 from rfusion_jax.camera import add_depth_noise, deproject, look_at, render_depth, top_down_rotation
 from rfusion_jax.cloud import (
     TABLE_PRIOR,
@@ -115,8 +116,9 @@ def carve_views(scene, views, grid=GRID, key=None, noise_coeff=0.0):
 def test_fit_table_plane_finds_tilted_plane_under_40_percent_clutter(seed):
     rng = np.random.default_rng(seed)
     n_pts = 2560
-    normal = rng.normal(size=3) * [0.2, 0.2, 0.0] + [0, 0, 1]
+    normal = rng.normal(size=3) * [0.15, 0.15, 0.0] + [0, 0, 1]
     normal /= np.linalg.norm(normal)
+    assert np.degrees(np.arccos(normal[2])) < cloud.MAX_TILT_DEG  # 2-26° for seeds 0-3
     offset = rng.uniform(-0.05, 0.05)
     # 60% on the plane with 3 mm noise, 40% clutter: boxes' tops and loose points above
     u = np.cross(normal, [1.0, 0, 0])
@@ -209,6 +211,8 @@ def test_fit_table_plane_without_valid_points_is_flagged_and_finite():
 @settings(max_examples=6, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), n_views=st.integers(1, 4))
 @example(seed=1501, n_views=1)  # a close view whose largest plane is a box's top (below-weight)
+@example(seed=1365995857, n_views=1)  # the same, and 1459174190 (4 views) before session 15
+@example(seed=1459174190, n_views=4)
 def test_carve_never_removes_a_tag_inside_an_object_even_under_a_pile(seed, n_views):
     """A tag inside a box, deeper than half a voxel diagonal plus a pixel footprint, survives.
 
