@@ -224,10 +224,7 @@ class UR5eArm:
                 stamp = self._stamp()
             except HardwareError as e:
                 raise self._fail(HardwareError, f"{e.why} during {where}") from None
-            mode = int(self._recv.getSafetyMode())
-            if mode not in OK_MODES:
-                raise self._fail(ProtectiveStop, f"safety mode {SAFETY_MODES.get(mode, mode)} "
-                                 f"during {where}")
+            self._check_moving_mode(where)
             if now - stamp > hw.max_staleness_s:
                 raise self._fail(StaleData, f"the RTDE stream stalled for {now - stamp:.2f} s "
                                  f"during {where} (limit hardware.max_staleness_s = "
@@ -239,10 +236,19 @@ class UR5eArm:
                                  f"{START_TIMEOUT_S:g} s (async operation id stayed {before})")
             if started and not running and np.linalg.norm(
                     np.asarray(self._recv.getActualTCPPose())[:3] - goal) <= hw.arrive_tolerance:
+                # a stop that ended the move after the mode was read above (a turn in place
+                # ends where it began) must not read as an arrival
+                self._check_moving_mode(where)
                 return
             if now - start > hw.move_timeout_s:
                 raise self._fail(DeviceTimeout, f"{where} did not finish within "
                                  f"hardware.move_timeout_s = {hw.move_timeout_s:g} s")
+
+    def _check_moving_mode(self, where: str) -> None:
+        mode = int(self._recv.getSafetyMode())
+        if mode not in OK_MODES:
+            raise self._fail(ProtectiveStop, f"safety mode {SAFETY_MODES.get(mode, mode)} "
+                             f"during {where}")
 
     def stop(self) -> None:
         """Stops the arm and cancels the polling of a move in flight."""

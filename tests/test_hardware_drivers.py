@@ -426,6 +426,31 @@ def test_ur5e_turn_in_place_returns_only_after_the_controller_ran_it(controller)
     np.testing.assert_allclose(arm.tool_pose().rotation, _top_down(0.5), atol=1e-9)
 
 
+def test_ur5e_a_stop_that_ends_a_turn_in_place_between_two_reads_is_not_an_arrival(monkeypatch):
+    """The driver reads the safety mode, then the async status: a protective stop that lands
+    between the two ends a turn in place where it began, within the arrive tolerance, so only
+    a second look at the mode tells it from an arrival (a fresh clone's suite drew this race)."""
+    from hardware.ur5e import UR5eArm
+
+    class StopsAtTheStatusRead(FakeController):
+        def answer(self, line):
+            if json.loads(line)[0] == "status" and self.move is not None:
+                self._tick()
+                self.mode, self.move = 3, None  # after the driver's mode read of this poll
+            return super().answer(line)
+
+    fake = StopsAtTheStatusRead(BASE_START)
+    _fake_rtde(monkeypatch, fake.server.port)
+    arm = UR5eArm(_ur_cfg(fake.server.port))
+    try:
+        with pytest.raises(ProtectiveStop, match="safety mode PROTECTIVE_STOP during the move"):
+            arm.move_linear(np.array([0.0, 0.0, 0.4]), _top_down(0.5), 0.25, 0.5)
+        assert "stopL" in fake.commands
+    finally:
+        arm.close()
+        fake.server.close()
+
+
 @pytest.mark.parametrize("failure,error,message", [
     ("protective_stop", ProtectiveStop, "safety mode PROTECTIVE_STOP during the move"),
     ("stall", StaleData, "RTDE stream stalled"),
