@@ -444,7 +444,8 @@ def test_ur5e_a_stop_that_ends_a_turn_in_place_between_two_reads_is_not_an_arriv
     arm = UR5eArm(_ur_cfg(fake.server.port))
     try:
         with pytest.raises(ProtectiveStop, match="safety mode PROTECTIVE_STOP during the move"):
-            arm.move_linear(np.array([0.0, 0.0, 0.4]), _top_down(0.5), 0.25, 0.5)
+            # slow (the fake turns in place as a 1 mm move): still running at the first read
+            arm.move_linear(np.array([0.0, 0.0, 0.4]), _top_down(0.5), 0.002, 0.5)
         assert "stopL" in fake.commands
     finally:
         arm.close()
