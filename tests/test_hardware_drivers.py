@@ -430,10 +430,10 @@ def test_ur5e_a_stop_that_ends_a_turn_in_place_between_two_reads_is_not_an_arriv
     """The driver reads the safety mode, then the async status: a protective stop that lands
     between the two ends a turn in place where it began, within the arrive tolerance, so only
     a second look at the mode tells it from an arrival (a fresh clone's suite drew this race).
-    The two are separate requests in ur_rtde (`RTDEReceiveInterface::getSafetyMode`, from the
-    RTDE output `safety_mode`; `RTDEControlInterface::getAsyncOperationProgressEx`, from the
-    control script's output register; rtde_receive_interface.h, rtde_control_interface.h), so
-    the controller may change state between them."""
+    The two are separate requests of two ur_rtde interfaces
+    (`RTDEReceiveInterface::getSafetyMode`, rtde_receive_interface.h;
+    `RTDEControlInterface::getAsyncOperationProgressEx`, rtde_control_interface.h), so the
+    controller may change state between them."""
     from hardware.ur5e import UR5eArm
 
     class StopsAtTheStatusRead(FakeController):
