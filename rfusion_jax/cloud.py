@@ -124,7 +124,7 @@ def fit_table_plane(key: jax.Array, points: jax.Array, valid: jax.Array, hypothe
     least-squares refits.
 
     Each of `hypotheses` (static) hypotheses is the plane through three valid points: half of
-    them drawn uniformly, half from the lowest tenth of the valid points (world z), so that a
+    them drawn uniformly, half from the lowest quarter of the valid points (world z), so that a
     table seen only around a box whose top fills a close view is still drawn. A hypothesis
     scores its inliers (within `threshold`) less `below_weight` per valid point further than
     `BELOW_MARGIN` thresholds below it (vertically): the paper's "largest plane", except that a
@@ -150,12 +150,12 @@ def fit_table_plane(key: jax.Array, points: jax.Array, valid: jax.Array, hypothe
     valid = valid & jnp.all(jnp.isfinite(points), axis=-1)
     pts = jnp.where(valid[:, None], points, 0.0)
     # Three valid points per hypothesis: the r-th valid point (uniform) or the r-th lowest of
-    # the lowest tenth, for uniform ranks r (no valid point: slot 0, flagged below).
+    # the lowest quarter, for uniform ranks r (no valid point: slot 0, flagged below).
     count = jnp.sum(valid, dtype=jnp.int32)
     k_all, k_low = jax.random.split(key)
     n_low = hypotheses // 2
     ranks_all = jax.random.randint(k_all, (hypotheses - n_low, 3), 0, jnp.maximum(count, 1))
-    ranks_low = jax.random.randint(k_low, (n_low, 3), 0, jnp.maximum(count // 10, 1))
+    ranks_low = jax.random.randint(k_low, (n_low, 3), 0, jnp.maximum(count // 4, 1))
     by_valid = jnp.argsort(~valid, stable=True)   # the valid points first, in order
     by_height = jnp.argsort(jnp.where(valid, pts[:, 2], jnp.inf), stable=True)
     idx = jnp.concatenate([by_valid[ranks_all], by_height[ranks_low]])

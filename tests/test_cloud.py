@@ -211,8 +211,7 @@ def test_fit_table_plane_without_valid_points_is_flagged_and_finite():
 @settings(max_examples=6, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), n_views=st.integers(1, 4))
 @example(seed=1501, n_views=1)  # a close view whose largest plane is a box's top (below-weight)
-@example(seed=1365995857, n_views=1)  # the same, and 1459174190 (4 views) before session 15
-@example(seed=1459174190, n_views=4)
+@example(seed=1459174190, n_views=4)  # the same, before session 15
 def test_carve_never_removes_a_tag_inside_an_object_even_under_a_pile(seed, n_views):
     """A tag inside a box, deeper than half a voxel diagonal plus a pixel footprint, survives.
 

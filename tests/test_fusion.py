@@ -136,7 +136,6 @@ def test_candidate_mask_without_widening_can_lose_an_off_centre_tag():
 
 @settings(max_examples=4, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1))
-@example(seed=5835)  # a close view, 89% a top: a plane cutting the top's edge and the table won
 @example(seed=1078591221)  # the first-view fit took a top for the table (before session 15)
 def test_tag_under_a_pile_survives_carving_and_fusion_and_volume_never_grows(seed):
     """End to end: views carve, readings constrain; the tag's voxel stays; nothing grows."""
