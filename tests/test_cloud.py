@@ -12,9 +12,9 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from rfusion_jax import cloud
 from rfusion_jax.camera import add_depth_noise, deproject, look_at, render_depth, top_down_rotation
 from rfusion_jax.cloud import (
+    MAX_TILT_DEG,
     TABLE_PRIOR,
     carve,
     carve_margin,
@@ -118,7 +118,7 @@ def test_fit_table_plane_finds_tilted_plane_under_40_percent_clutter(seed):
     n_pts = 2560
     normal = rng.normal(size=3) * [0.15, 0.15, 0.0] + [0, 0, 1]
     normal /= np.linalg.norm(normal)
-    assert np.degrees(np.arccos(normal[2])) < cloud.MAX_TILT_DEG  # 2-26° for seeds 0-3
+    assert np.degrees(np.arccos(normal[2])) < MAX_TILT_DEG  # 2-26° for seeds 0-3
     offset = rng.uniform(-0.05, 0.05)
     # 60% on the plane with 3 mm noise, 40% clutter: boxes' tops and loose points above
     u = np.cross(normal, [1.0, 0, 0])
@@ -174,7 +174,7 @@ def test_fit_table_plane_never_takes_a_top_that_fills_the_view_for_the_table(see
 def test_fit_table_plane_batched_equals_plain_on_close_views_of_piles():
     """The fitted plane decides which voxels are carved, so `vmap` (as training and the vector
     environments run it) and one view at a time give the same plane to 1e-6 on close views of
-    tall piles (the refits make near-equal RANSAC winners end on one plane)."""
+    tall piles."""
     rng = np.random.default_rng(5)
     depths, poses = [], []
     for i in range(12):

@@ -9,9 +9,9 @@ checked.
 `fig11`, `fig12`, `fig13`, `table1` and `report_rows`; the PNGs from `plot_all`);
 `add_retrieval` adds the retrieval evaluation; `read_episodes` and `read_retrieval_episodes`
 read the arrays back, and `agents.evaluation.results_schema.read_json` the JSON files, refusing
-a bad one with `ReportError`. The
-re-reads, the Cramér-Rao bound, the bar per category and a second RF model's columns come from
-`agents.evaluation.models` (report.json's "bar" and "bound_by_vantage").
+a bad one with `ReportError`. The re-reads, the Cramér-Rao bound, the bar per category and a
+second RF model's columns come from `agents.evaluation.models` (report.json's "bar" and
+"bound_by_vantage").
 """
 
 from __future__ import annotations
