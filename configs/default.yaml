@@ -123,12 +123,12 @@ grasp_train:  # GG-CNN training
   seed: 0  # PRNG seed
   bank: data/train.npz  # scenes of the training crops, relative to the repository
   val_banks: data/eval_*.npz  # glob of the held-out validation banks (every designated target)
-  train_crops: 3000  # training crops rendered before training
+  train_crops: 12000  # training crops rendered before training
   target_banks: data/grasp_train_nlos_*.npz  # glob of banks with designated targets (never the validation banks) whose targets' crops are added: the covers over buried targets
-  target_crops: 1000  # augmented crops above target_banks' designated targets, added to train_crops (0: none)
+  target_crops: 4000  # augmented crops above target_banks' designated targets, added to train_crops (0: none)
   crop_slots: 16  # a training crop renders this many objects nearest its centre
-  steps: 2000  # Adam steps
-  batch_size: 16  # crops per step
+  steps: 20000  # Adam steps
+  batch_size: 32  # crops per step
   patch_size: 96  # a step trains on random square cuts of this size (px) of its crops, a multiple of 12, at most grasp.crop_size
   learning_rate: 0.001  # Adam learning rate, cosine-decayed to 10%
   estimate_noise: 0.02  # σ of the crop centre's error about the tag (m)
@@ -138,8 +138,8 @@ grasp_train:  # GG-CNN training
   depth_noise: 0.005  # depth noise σ = this · z² (1/m)
   dropout: 0.002  # probability a crop pixel reads 0
   max_tilt_deg: 30.0  # boxes tilted more, and capsules standing within this of vertical, are special (labels)
-  log_interval: 50  # steps between progress reports
-  checkpoint_interval: 500  # steps between checkpoints and validations
+  log_interval: 500  # steps between progress reports
+  checkpoint_interval: 2000  # steps between checkpoints and validations
 
 retrieval:  # retrieval loop
   fingertip_offset: [0.0, 0.0, -0.17]  # fingertip centre in the wrist frame (m): the 2F-85's pads below the wrist antennas, §6.1
