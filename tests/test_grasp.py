@@ -365,7 +365,9 @@ def test_shipped_weights_find_correct_grasps_on_fixed_validation_crops():
     ok = [grasp_correct(*p[:4], jax.tree.map(lambda x: x[i], crops.truth))
           for i, p in enumerate(pred["best"]) if crops.truth["present"][i].any()]
     assert len(ok) >= 15
-    assert np.mean(ok) >= 0.6, f"{np.mean(ok):.2f} of {len(ok)} crops correct"
+    # the shipped weights: 23 of 24; the session-3 weights they replaced (trained at 0.24-0.375 m
+    # for 2000 steps): 19 of 24, under this floor
+    assert np.mean(ok) >= 0.85, f"{np.mean(ok):.2f} of {len(ok)} crops correct"
 
 
 # --- Depth refinement of GG-CNN's grasp ---------------------------------------------------
