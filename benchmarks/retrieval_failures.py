@@ -23,7 +23,8 @@ verification, the grasp events (held slot, verified, centre, width, valid) and a
   max_picks          the pick cap reached, estimate within 5 cm
   other              anything else
 
-Per scene also `uncover_picks` (`uncover_picks`): 1 + the items resting on the target directly
+Per scene also `uncover_picks` (`uncover_picks`, also listed alone: `--methods ""` computes
+only it, without localizing): 1 + the items resting on the target directly
 or transitively in the bank's settled scene (MuJoCo contacts within `CONTACT_GAP`, the normal
 within 60° of vertical, `resting_on`): the picks of a method that lifts each of them off before
 the target. It bounds the picks from below only as far as every such item must be picked, which
@@ -188,14 +189,15 @@ def diagnose(bank, path, args, renv, localize, view, plan) -> None:
     keys = list(bank_episode_keys(args.seed, 0, n))
     methods = [m for m in args.methods.split(",") if m]
     out = {"bank": str(path), "category": bank.category, "seed": args.seed, "scenes": n,
-           **{m: [] for m in methods}}
+           "uncover_picks": [], **{m: [] for m in methods}}
     t0 = time.perf_counter()
     for i in range(n):
         task = bank.task(i)
         target = int(bank.target[i])
-        estimate = localize(keys[i], task)
+        estimate = localize(keys[i], task) if methods else None
         active = int(np.asarray(task.scene.active).sum())
         bound = uncover_picks(task.scene, bank.item[i], target, renv.cfg)
+        out["uncover_picks"].append(bound)
         for method in methods:
             state = renv.reset(task, bank.item[i], target, estimate)
             if method == "rfusion":
@@ -227,6 +229,8 @@ def diagnose(bank, path, args, renv, localize, view, plan) -> None:
                                            for r in rows)),
             "failure_modes": modes}
         print(method, json.dumps(out[f"{method}_summary"]))
+    print(f"uncover_picks: median {np.median(out['uncover_picks']):.1f}, counts of 1, 2, ... "
+          f"{np.bincount(out['uncover_picks']).tolist()[1:]}")
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / f"{bank.category}.json").write_text(json.dumps(out, indent=1) + "\n")
 

@@ -33,3 +33,20 @@ def test_uncover_picks_counts_what_rests_on_the_target_directly_or_through_other
     assert [bench.uncover_picks(scene, items, t, CFG) for t in range(5)] == [3, 2, 1, 1, 1]
     on = bench.resting_on(scene, items, CFG)
     assert on[1, 0] and on[2, 1] and not on[3, 0] and not on[0, 3] and not on[0, 1]
+
+
+def test_bounds_alone_list_every_scenes_uncover_picks(bench, tmp_path):
+    """`--methods ""` writes only the bound, scene by scene, the same as `uncover_picks` on the
+    bank's settled scenes."""
+    import json
+
+    from envs.scenes.banks import load_bank
+    path = REPO_ROOT / "data" / "eval_nlos_two_piles.npz"
+    assert bench.main(["--bank", str(path), "--scenes", "4", "--methods", "",
+                       "--out", str(tmp_path)]) == 0
+    out = json.loads((tmp_path / "nlos_two_piles.json").read_text())
+    bank = load_bank(path)
+    want = [bench.uncover_picks(bank.task(i).scene, bank.item[i], int(bank.target[i]), CFG)
+            for i in range(4)]
+    assert out["uncover_picks"] == want and all(isinstance(b, int) for b in want)
+    assert out["scenes"] == 4 and not any(k.endswith("_summary") for k in out)
