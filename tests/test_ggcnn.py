@@ -1,5 +1,10 @@
 """GG-CNN: the published architecture, its transposed convolutions against flax and a float64
-scatter, post-processing against scipy, peaks, and weights files."""
+scatter, post-processing against scipy, peaks, weights files, and `rfusion train-grasp`'s
+loop end to end (files, exact resume, refusals)."""
+
+import dataclasses
+import json
+from pathlib import Path
 
 import flax.linen as nn
 import jax
@@ -8,7 +13,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from agents.checkpoint import CheckpointError, save
+from agents.checkpoint import CheckpointError, read_header, save
 from agents.grasping.ggcnn import (
     GGCNN,
     MAPS,
@@ -20,7 +25,11 @@ from agents.grasping.ggcnn import (
     save_ggcnn,
     select_peak,
 )
+from agents.grasping.train import CHECKPOINT, WEIGHTS, run_grasp_training
+from envs.scenes.banks import BANK_ARRAYS, load_bank, save_bank
 from rfusion_jax.config import config_from_dict
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _reference_param_count(filters=(32, 16, 8), kernels=(9, 5, 3)) -> int:
@@ -159,3 +168,47 @@ def test_weights_round_trip_and_refuse_corrupt_or_mismatched_files(tmp_path):
     save_ggcnn(tmp_path / "small.msgpack", _random_params(GGCNN(filters=(16, 8, 4))), cfg)
     with pytest.raises(CheckpointError, match="shape"):
         load_ggcnn(tmp_path / "small.msgpack")
+
+
+class _Killed(Exception):
+    pass
+
+
+def test_grasp_training_writes_its_files_resumes_exactly_and_refuses_to_overwrite(tmp_path):
+    """A tiny run of the real loop (training bank crops, target-bank crops, validation on three
+    held-out scenes): every checkpoint writes a metrics line and loadable weights; a run killed
+    after its first checkpoint and resumed ends bit for bit where the uninterrupted run ends."""
+    bank = load_bank(ROOT / "data" / "eval_los_scattered.npz")
+    small = dataclasses.replace(bank, header={**bank.header, "count": 3},
+                                **{k: getattr(bank, k)[:3] for k in BANK_ARRAYS})
+    save_bank(small, tmp_path / "val" / "eval_los_scattered.npz")
+    tiny = [f"grasp_train.val_banks={tmp_path}/val/*.npz", "grasp_train.train_crops=6",
+            "grasp_train.target_crops=2", "grasp_train.batch_size=2",
+            "grasp_train.patch_size=48", "grasp_train.log_interval=1",
+            "grasp_train.checkpoint_interval=2"]
+    cfg = config_from_dict({}, [*tiny, "grasp_train.steps=4"])
+    full = run_grasp_training(cfg, tmp_path / "full")
+    assert full["step"] == 4 and full["val_crops"] == 3 and np.isfinite(full["val_loss"])
+    metrics = (tmp_path / "full" / "metrics.jsonl").read_text().splitlines()
+    lines = [json.loads(x) for x in metrics]
+    assert [r["step"] for r in lines] == [2, 4]
+    with pytest.raises(FileExistsError, match="--resume"):
+        run_grasp_training(cfg, tmp_path / "full")
+
+    def kill(record):
+        if record["step"] == 2 and "val_loss" in record:
+            raise _Killed
+    with pytest.raises(_Killed):
+        run_grasp_training(cfg, tmp_path / "cut", on_progress=kill)
+    _, _, header = load_ggcnn(tmp_path / "cut" / WEIGHTS, cfg)
+    assert header["step"] == 2
+    run_grasp_training(cfg, tmp_path / "cut", resume=True)
+    _, want, _ = load_ggcnn(tmp_path / "full" / WEIGHTS, cfg)
+    _, got, header = load_ggcnn(tmp_path / "cut" / WEIGHTS, cfg)
+    assert header["step"] == 4
+    for a, b in zip(jax.tree.leaves(want), jax.tree.leaves(got)):
+        np.testing.assert_array_equal(a, b)
+    longer = config_from_dict({}, [*tiny, "grasp_train.steps=6"])
+    with pytest.raises(CheckpointError):  # another config's checkpoint is not continued
+        run_grasp_training(longer, tmp_path / "cut", resume=True)
+    assert read_header(tmp_path / "cut" / CHECKPOINT)[0]["step"] == 4  # and is left as it was

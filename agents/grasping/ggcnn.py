@@ -18,6 +18,7 @@ checksummed JSON header), and the post-processing `post_process` (`gaussian_blur
 
 from __future__ import annotations
 
+import functools
 import math
 from pathlib import Path
 
@@ -169,10 +170,16 @@ def _image_fields(cfg: Config) -> dict:
             "max_width_px": g.max_width_px}
 
 
+@functools.lru_cache(maxsize=4)
+def _jitted_init(network: GGCNN):
+    """`network.init`, jitted once per architecture (its compilation takes seconds on a CPU)."""
+    return jax.jit(network.init)
+
+
 def init_ggcnn(key: jax.Array, crop_size: int, network: GGCNN | None = None):
     """(network, params) of a freshly initialized GG-CNN for crops of `crop_size` px."""
     network = network or GGCNN()
-    return network, jax.jit(network.init)(key, jnp.zeros((1, crop_size, crop_size, 1)))
+    return network, _jitted_init(network)(key, jnp.zeros((1, crop_size, crop_size, 1)))
 
 
 def save_ggcnn(path, params, cfg: Config, extra: dict | None = None) -> Path:

@@ -27,6 +27,7 @@ Offers `render_crop` and `render_crops` (a `CropSet`, joined by `concat_crops`),
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -269,30 +270,38 @@ def render_crop(key: jax.Array, scene: Scene, tag: jax.Array, cfg: Config, augme
     return depth, maps, truth, estimate, cam_pos, cam_rot
 
 
+@functools.partial(jax.jit, static_argnames=("cfg", "augment"))
+def _render_chunk(keys: jax.Array, tasks, cfg: Config, augment: bool):
+    """`render_crop` of each (key, task) in turn: one compilation per chunk shape and config."""
+    return jax.lax.map(lambda a: render_crop(a[0], a[1].scene, a[1].tag, cfg, augment),
+                       (keys, tasks))
+
+
 def render_crops(key: jax.Array, tasks, cfg: Config, augment: bool, chunk: int = 128,
                  progress=None) -> CropSet:
     """`render_crop` for every task of a batched `envs.search.Task` (its scene and tag), in
-    jitted chunks of `chunk` (one compilation); key i is fold_in(key, i).
+    jitted chunks of `chunk` (compiled once per chunk shape and config); key i is
+    fold_in(key, i).
 
     Args:
       key: PRNG key; crop i uses fold_in(key, i).
       tasks: a batched `envs.search.Task` with leading axis N.
       cfg: the whole config (`render_crop`).
       augment: apply the training augmentations (`render_crop`).
-      chunk: crops per jitted call (the last chunk is padded).
+      chunk: crops per jitted call (the last chunk is padded; at most N).
       progress: called as progress(done, N) after every chunk, or None.
 
     Returns:
       A `CropSet` of N crops (numpy).
     """
     n = int(tasks.tag.shape[0])
-    run = jax.jit(lambda keys, t: jax.lax.map(
-        lambda a: render_crop(a[0], a[1].scene, a[1].tag, cfg, augment), (keys, t)))
+    chunk = min(chunk, n)
     parts = []
     for start in range(0, n, chunk):
         idx = np.minimum(np.arange(start, start + chunk), n - 1)  # pad the last chunk
         keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.asarray(idx))
-        out = jax.device_get(run(keys, jax.tree.map(lambda x: x[idx], tasks)))
+        out = jax.device_get(_render_chunk(keys, jax.tree.map(lambda x: x[idx], tasks), cfg,
+                                           augment))
         parts.append(jax.tree.map(lambda x: x[: min(chunk, n - start)], out))
         if progress is not None:
             progress(min(start + chunk, n), n)

@@ -218,11 +218,6 @@ def run_grasp_training(cfg: Config, out_dir: Path, resume: bool = False,
     if not resume and ckpt.exists():
         raise FileExistsError(f"{out_dir} already holds a run; pass --resume to continue it or "
                               f"choose another --out")
-    status = on_status or (lambda msg: None)
-    status("rendering training crops")
-    train = training_crops(cfg, lambda i, n: status(f"rendering training crops {i}/{n}"))
-    status("rendering validation crops")
-    val = validation_crops(cfg)
     network, params = init_ggcnn(jax.random.PRNGKey(t.seed), cfg.grasp.crop_size)
     schedule = optax.cosine_decay_schedule(t.learning_rate, t.steps, alpha=0.1)
     optimizer = optax.adam(schedule)
@@ -233,6 +228,11 @@ def run_grasp_training(cfg: Config, out_dir: Path, resume: bool = False,
         if int(carry["step"]) > t.steps:
             raise CheckpointError(f"{ckpt}: at step {int(carry['step'])}, beyond "
                                   f"grasp_train.steps={t.steps}")
+    status = on_status or (lambda msg: None)
+    status("rendering training crops")  # after the checks: a refused resume renders nothing
+    train = training_crops(cfg, lambda i, n: status(f"rendering training crops {i}/{n}"))
+    status("rendering validation crops")
+    val = validation_crops(cfg)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "config.json").write_text(json.dumps(to_dict(cfg), indent=2) + "\n")
     step = make_step(network, optimizer, t.batch_size, t.patch_size)

@@ -262,16 +262,16 @@ class GraspTrainConfig(_Section):
                        "repository")
     val_banks: str = _field("data/eval_*.npz", "glob of the held-out validation banks (every "
                             "designated target)")
-    train_crops: int = _field(3000, "training crops rendered before training", lo=1)
+    train_crops: int = _field(12000, "training crops rendered before training", lo=1)
     target_banks: str = _field("data/grasp_train_nlos_*.npz", "glob of banks with designated "
                                "targets (never the validation banks) whose targets' crops are "
                                "added: the covers over buried targets")
-    target_crops: int = _field(1000, "augmented crops above target_banks' designated targets, "
+    target_crops: int = _field(4000, "augmented crops above target_banks' designated targets, "
                                "added to train_crops (0: none)", lo=0)
     crop_slots: int = _field(16, "a training crop renders this many objects nearest its centre",
                              lo=1)
-    steps: int = _field(2000, "Adam steps", lo=1)
-    batch_size: int = _field(16, "crops per step", lo=1)
+    steps: int = _field(20000, "Adam steps", lo=1)
+    batch_size: int = _field(32, "crops per step", lo=1)
     patch_size: int = _field(96, "a step trains on random square cuts of this size (px) of its "
                              "crops, a multiple of 12, at most grasp.crop_size", lo=12)
     learning_rate: float = _field(1e-3, "Adam learning rate, cosine-decayed to 10%",
@@ -286,8 +286,8 @@ class GraspTrainConfig(_Section):
     dropout: float = _field(0.002, "probability a crop pixel reads 0", lo=0.0, hi=1.0)
     max_tilt_deg: float = _field(30.0, "boxes tilted more, and capsules standing within this "
                                  "of vertical, are special (labels)", lo=0.0, hi=90.0)
-    log_interval: int = _field(50, "steps between progress reports", lo=1)
-    checkpoint_interval: int = _field(500, "steps between checkpoints and validations", lo=1)
+    log_interval: int = _field(500, "steps between progress reports", lo=1)
+    checkpoint_interval: int = _field(2000, "steps between checkpoints and validations", lo=1)
 
     def check(self):
         if self.zoom_max < self.zoom_min:
