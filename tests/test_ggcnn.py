@@ -2,7 +2,6 @@
 scatter, post-processing against scipy, peaks, weights files, and `rfusion train-grasp`'s
 loop end to end (files, exact resume, refusals)."""
 
-import dataclasses
 import json
 from pathlib import Path
 
@@ -14,6 +13,7 @@ import pytest
 from scipy import ndimage
 
 from agents.checkpoint import CheckpointError, read_header, save
+from agents.evaluation.retrieval import first_scenes
 from agents.grasping.ggcnn import (
     GGCNN,
     MAPS,
@@ -26,7 +26,7 @@ from agents.grasping.ggcnn import (
     select_peak,
 )
 from agents.grasping.train import CHECKPOINT, WEIGHTS, run_grasp_training
-from envs.scenes.banks import BANK_ARRAYS, load_bank, save_bank
+from envs.scenes.banks import load_bank, save_bank
 from rfusion_jax.config import config_from_dict
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -178,10 +178,8 @@ def test_grasp_training_writes_its_files_resumes_exactly_and_refuses_to_overwrit
     """A tiny run of the real loop (training bank crops, target-bank crops, validation on three
     held-out scenes): every checkpoint writes a metrics line and loadable weights; a run killed
     after its first checkpoint and resumed ends bit for bit where the uninterrupted run ends."""
-    bank = load_bank(ROOT / "data" / "eval_los_scattered.npz")
-    small = dataclasses.replace(bank, header={**bank.header, "count": 3},
-                                **{k: getattr(bank, k)[:3] for k in BANK_ARRAYS})
-    save_bank(small, tmp_path / "val" / "eval_los_scattered.npz")
+    bank = first_scenes(load_bank(ROOT / "data" / "eval_los_scattered.npz"), 3)
+    save_bank(bank, tmp_path / "val" / "eval_los_scattered.npz")
     tiny = [f"grasp_train.val_banks={tmp_path}/val/*.npz", "grasp_train.train_crops=6",
             "grasp_train.target_crops=2", "grasp_train.batch_size=2",
             "grasp_train.patch_size=48", "grasp_train.log_interval=1",
